@@ -1,0 +1,348 @@
+"""Pattern definitions shared by the instrument (``phasepose``) and the simulator (``synth``).
+
+A pattern is a lattice of dots of period ``P = period_um``; dot ``(i, j)`` (row ``i``,
+column ``j``) is centred at pattern coordinates ``(u, v) = (j*P, i*P)`` micrometres
+(see ``conventions.md``). Two kinds exist:
+
+* :class:`PeriodicPattern`: every dot present (optionally a finite ``n_rows x n_cols``
+  extent), square dots or a pure sinusoidal (``"cosine"``) lattice;
+* :class:`MegarenaPattern`: the absolute coded target (dots left out to spell a binary
+  code, :mod:`phasepose.megarena`).
+
+Files: :func:`save_pattern` writes phasepose's JSON, :func:`load_pattern` reads it and the
+Vernier-style JSON (one top-level key naming the class).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Union
+
+import numpy as np
+
+from . import megarena as _mg
+from ._version import __version__
+
+__all__ = ["PeriodicPattern", "MegarenaPattern", "Pattern", "load_pattern", "save_pattern"]
+
+PROFILES = ("square", "cosine")
+
+
+def _positive_finite(name: str, value) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a positive number in micrometres (got {value!r})") from None
+    if not math.isfinite(v) or v <= 0:
+        raise ValueError(f"{name} must be a positive finite number in micrometres (got {value!r})")
+    return v
+
+
+def _dot_size(period_um: float, dot_size_um) -> float:
+    if dot_size_um is None:
+        return period_um / 2.0
+    d = _positive_finite("dot_size_um", dot_size_um)
+    if d >= period_um:
+        raise ValueError(
+            f"dot_size_um must be smaller than period_um (got {d} >= {period_um}); "
+            "dots would touch or overlap"
+        )
+    return d
+
+
+def _roi(value) -> tuple[float, float, float, float] | None:
+    if value is None:
+        return None
+    try:
+        roi = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"region_of_interest must be 4 numbers (u0, v0, width, height) in um (got {value!r})") from None
+    if len(roi) != 4 or not all(math.isfinite(v) for v in roi) or roi[2] <= 0 or roi[3] <= 0:
+        raise ValueError(
+            "region_of_interest must be (u0_um, v0_um, width_um, height_um) with positive "
+            f"width and height (got {value!r})"
+        )
+    return roi  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class PeriodicPattern:
+    """A plain dot lattice without code.
+
+    Parameters
+    ----------
+    period_um : float
+        Lattice period ``P`` in micrometres (> 0).
+    dot_size_um : float, optional
+        Side of the square dots in micrometres; default ``P/2``. Ignored for ``"cosine"``.
+    profile : {"square", "cosine"}
+        ``"square"``: bright square dots of side ``dot_size_um`` on a dark background.
+        ``"cosine"``: the pure sinusoidal lattice
+        ``I(u, v) = (1 + cos(2 pi u/P)) (1 + cos(2 pi v/P)) / 4`` (range 0..1), whose image
+        is known in closed form: the renderer's analytic oracle.
+    n_rows, n_cols : int, optional
+        Finite extent (dots ``0..n_rows-1`` by ``0..n_cols-1``); default unbounded.
+
+    Examples
+    --------
+    >>> PeriodicPattern(period_um=9.0).dot_size_um
+    4.5
+    """
+
+    period_um: float
+    dot_size_um: float | None = None
+    profile: str = "square"
+    n_rows: int | None = None
+    n_cols: int | None = None
+    description: str = ""
+
+    def __post_init__(self):
+        p = _positive_finite("period_um", self.period_um)
+        object.__setattr__(self, "period_um", p)
+        object.__setattr__(self, "dot_size_um", _dot_size(p, self.dot_size_um))
+        if self.profile not in PROFILES:
+            raise ValueError(f"profile must be one of {PROFILES} (got {self.profile!r})")
+        for name in ("n_rows", "n_cols"):
+            v = getattr(self, name)
+            if v is not None:
+                if isinstance(v, bool) or int(v) != v or int(v) < 1:
+                    raise ValueError(f"{name} must be a positive integer or None (got {v!r})")
+                object.__setattr__(self, name, int(v))
+
+    @property
+    def kind(self) -> str:
+        """``"periodic"``."""
+        return "periodic"
+
+    @property
+    def absolute(self) -> bool:
+        """False: the pose is defined modulo the lattice."""
+        return False
+
+    def dot_present(self, i, j) -> np.ndarray:
+        """Whether dot ``(i, j)`` exists (all dots inside the extent); vectorised."""
+        i = np.asarray(i)
+        j = np.asarray(j)
+        out = np.ones(np.broadcast(i, j).shape, dtype=bool)
+        if self.n_rows is not None:
+            out &= (i >= 0) & (i < self.n_rows)
+        if self.n_cols is not None:
+            out &= (j >= 0) & (j < self.n_cols)
+        return out
+
+    def to_dict(self) -> dict:
+        d = {"period_um": self.period_um, "dot_size_um": self.dot_size_um, "profile": self.profile}
+        if self.n_rows is not None:
+            d["n_rows"] = self.n_rows
+        if self.n_cols is not None:
+            d["n_cols"] = self.n_cols
+        if self.description:
+            d["description"] = self.description
+        return d
+
+
+@dataclass(frozen=True)
+class MegarenaPattern:
+    """The Megarena absolute coded target (``megarena.md``).
+
+    Parameters
+    ----------
+    period_um : float
+        Lattice period ``P`` in micrometres (> 0); real targets: 9 um.
+    code_depth : int
+        Code depth ``n`` in 4..12; the target has ``3K`` lines per axis, ``K = 2**n + n - 2``.
+    dot_size_um : float, optional
+        Side of the square dots; default ``P/2``.
+    region_of_interest : (u0, v0, width, height), optional
+        Part of the target (pattern coordinates, um) that fabrication files cover; default
+        the whole target.
+
+    Examples
+    --------
+    >>> pat = MegarenaPattern(period_um=9.0, code_depth=12)
+    >>> pat.n_lines, round(pat.size_um / 1000, 1)
+    (12318, 110.9)
+    """
+
+    period_um: float
+    code_depth: int
+    dot_size_um: float | None = None
+    region_of_interest: tuple[float, float, float, float] | None = None
+    description: str = ""
+    profile: str = field(default="square", init=False)
+
+    def __post_init__(self):
+        p = _positive_finite("period_um", self.period_um)
+        object.__setattr__(self, "period_um", p)
+        object.__setattr__(self, "code_depth", _mg._check_depth(self.code_depth))
+        object.__setattr__(self, "dot_size_um", _dot_size(p, self.dot_size_um))
+        object.__setattr__(self, "region_of_interest", _roi(self.region_of_interest))
+
+    @property
+    def kind(self) -> str:
+        """``"megarena"``."""
+        return "megarena"
+
+    @property
+    def absolute(self) -> bool:
+        """True: decoding gives the absolute pose."""
+        return True
+
+    @property
+    def bits(self) -> np.ndarray:
+        """Coding bits ``B`` (read-only, length ``K``)."""
+        return _mg.code_bits(self.code_depth)
+
+    @property
+    def line_sequence(self) -> np.ndarray:
+        """Line sequence ``S`` (read-only, length ``3K``)."""
+        return _mg.line_sequence(self.code_depth)
+
+    @property
+    def n_lines(self) -> int:
+        """Lines per axis, ``3K``."""
+        return _mg.n_lines(self.code_depth)
+
+    @property
+    def size_um(self) -> float:
+        """Side of the full target, ``3K * P`` micrometres."""
+        return self.n_lines * self.period_um
+
+    def dot_present(self, i, j) -> np.ndarray:
+        """Whether dot ``(i, j)`` exists; vectorised, never materialises the whole target."""
+        return _mg.dot_present(self.code_depth, i, j)
+
+    def to_dict(self) -> dict:
+        d = {"period_um": self.period_um, "code_depth": self.code_depth, "dot_size_um": self.dot_size_um}
+        if self.region_of_interest is not None:
+            d["region_of_interest"] = list(self.region_of_interest)
+        if self.description:
+            d["description"] = self.description
+        return d
+
+
+Pattern = Union[PeriodicPattern, MegarenaPattern]
+
+_KINDS = {"PeriodicPattern": PeriodicPattern, "MegarenaPattern": MegarenaPattern}
+
+# Vernier-style keys -> our keyword names, per kind.
+_VERNIER_KEYS = {
+    "PeriodicPattern": {"period": "period_um", "dotSize": "dot_size_um", "nRows": "n_rows",
+                        "nCols": "n_cols", "description": "description"},
+    "MegarenaPattern": {"period": "period_um", "codeDepth": "code_depth", "dotSize": "dot_size_um",
+                        "regionOfInterest": "region_of_interest", "description": "description"},
+}
+_OWN_EXTRA = {"PeriodicPattern": {"profile"}, "MegarenaPattern": set()}
+_UNITS_UM = {"µm", "um", "micrometer", "micrometre", "micrometers", "micrometres", "micron", "microns"}
+_UNITS_SCALE = {"nm": 1e-3, "nanometer": 1e-3, "mm": 1e3, "millimeter": 1e3, "m": 1e6, "meter": 1e6}
+
+
+def save_pattern(pattern: Pattern, path) -> None:
+    """Write ``pattern`` as JSON readable by :func:`load_pattern` (and by Vernier-style readers).
+
+    The file holds one top-level key, the class name, with the Vernier-style keys
+    (``period``, ``codeDepth``, ``dotSize``, ``unit``, ...) plus phasepose's own fields.
+    """
+    kind = type(pattern).__name__
+    if kind not in _KINDS:
+        raise ValueError(f"cannot save a {kind}; supported: {sorted(_KINDS)}")
+    body: dict = {"unit": "micrometer", "period": pattern.period_um, "dotSize": pattern.dot_size_um}
+    if isinstance(pattern, MegarenaPattern):
+        body["codeDepth"] = pattern.code_depth
+        if pattern.region_of_interest is not None:
+            body["regionOfInterest"] = list(pattern.region_of_interest)
+    else:
+        body["profile"] = pattern.profile
+        if pattern.n_rows is not None:
+            body["nRows"] = pattern.n_rows
+        if pattern.n_cols is not None:
+            body["nCols"] = pattern.n_cols
+    if pattern.description:
+        body["description"] = pattern.description
+    body["phaseposeVersion"] = __version__
+    with open(os.fspath(path), "w", encoding="utf-8") as f:
+        json.dump({kind: body}, f, indent=2, ensure_ascii=False)
+        f.write("\n")
+
+
+def pattern_from_dict(data: dict) -> Pattern:
+    """Build a pattern from the parsed JSON of :func:`load_pattern` (one top-level kind key)."""
+    if not isinstance(data, dict) or len(data) != 1:
+        raise ValueError(
+            "a pattern file holds exactly one top-level key naming the pattern kind, one of "
+            f"{sorted(_KINDS)} (got keys {list(data) if isinstance(data, dict) else type(data).__name__})"
+        )
+    (kind, body), = data.items()
+    if kind not in _KINDS:
+        raise ValueError(f"unsupported pattern kind {kind!r}; supported kinds: {sorted(_KINDS)}")
+    if not isinstance(body, dict):
+        raise ValueError(f"the value of {kind!r} must be an object of fields")
+    mapping = _VERNIER_KEYS[kind]
+    scale = 1.0
+    kwargs = {}
+    unknown = []
+    for key, value in body.items():
+        if key == "unit":
+            unit = str(value).strip()
+            if unit in _UNITS_UM:
+                scale = 1.0
+            elif unit in _UNITS_SCALE:
+                scale = _UNITS_SCALE[unit]
+            else:
+                raise ValueError(
+                    f"unsupported unit {value!r} in {kind}; use one of 'micrometer' ('µm', 'um'), "
+                    "'nm', 'mm' or 'm'"
+                )
+        elif key == "phaseposeVersion":
+            continue
+        elif key in mapping:
+            kwargs[mapping[key]] = value
+        elif key in _OWN_EXTRA[kind]:
+            kwargs[key] = value
+        else:
+            unknown.append(key)
+    if unknown:
+        supported = sorted(set(mapping) | _OWN_EXTRA[kind] | {"unit"})
+        raise ValueError(f"unsupported field(s) {unknown} for {kind}; supported fields: {supported}")
+    if "period_um" not in kwargs:
+        raise ValueError(f"{kind} needs a 'period' field (in the file's unit, micrometres by default)")
+    for name in ("period_um", "dot_size_um"):
+        if kwargs.get(name) is not None:
+            kwargs[name] = float(kwargs[name]) * scale
+    if kwargs.get("region_of_interest") is not None:
+        kwargs["region_of_interest"] = [float(v) * scale for v in kwargs["region_of_interest"]]
+    if kind == "MegarenaPattern" and "code_depth" not in kwargs:
+        raise ValueError("MegarenaPattern needs a 'codeDepth' field (4..12)")
+    return _KINDS[kind](**kwargs)
+
+
+def load_pattern(path) -> Pattern:
+    """Read a pattern from phasepose's JSON or the Vernier-style JSON.
+
+    Examples of accepted files::
+
+        {"MegarenaPattern": {"unit": "µm", "period": 9.0, "codeDepth": 12}}
+        {"PeriodicPattern": {"unit": "micrometer", "period": 15.0, "nRows": 37, "nCols": 31}}
+
+    Raises
+    ------
+    FileNotFoundError
+        The file does not exist.
+    ValueError
+        Not JSON, an unknown kind, an unknown field or an invalid value; the message names it.
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"pattern file not found: {path}")
+    with open(path, encoding="utf-8") as f:
+        try:
+            data = json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"pattern file {path} is not valid JSON: {e}") from None
+    try:
+        return pattern_from_dict(data)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
