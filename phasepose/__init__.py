@@ -9,6 +9,7 @@ The public API (see ``conventions.md`` for units, frames and the pose definition
 
 from ._version import __version__
 from .errors import DecodingError, MeasurementError, PatternNotFoundError
+from .measure import measure
 from .measurement import DecodingInfo, Measurement
 from .patterns import MegarenaPattern, PeriodicPattern, load_pattern, save_pattern
 
@@ -17,6 +18,7 @@ __all__ = [
     "MeasurementError",
     "PatternNotFoundError",
     "DecodingError",
+    "measure",
     "Measurement",
     "DecodingInfo",
     "PeriodicPattern",

@@ -157,7 +157,8 @@ class MegarenaPattern:
     dot_size_um : float, optional
         Side of the square dots; default ``P/2``.
     region_of_interest : (u0, v0, width, height), optional
-        Part of the target (pattern coordinates, um) that fabrication files cover; default
+        Part of the target that fabrication files cover, in layout coordinates (pattern
+        coordinates plus ``P/4`` on both axes, the frame of fabrication files), um; default
         the whole target.
 
     Examples

@@ -1,0 +1,371 @@
+"""The ``phasepose`` command: measure recorded stacks, then read their noise figures.
+
+Subcommands are registered in :data:`COMMANDS` (one :class:`Command` each: its arguments
+and the function that runs it), so a new one is one more ``register(Command(...))``.
+
+Exit status: 0 success; 1 some frames could not be measured (the table says why);
+2 bad input or usage (the message says what to change); 130 interrupted (Ctrl-C; the rows
+measured so far are kept, ``--resume`` continues).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from ._version import __version__
+
+__all__ = ["main", "Command", "COMMANDS", "register", "build_parser"]
+
+EXIT_OK, EXIT_FAILED_FRAMES, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+@dataclass(frozen=True)
+class Command:
+    """One subcommand: ``add_arguments(parser)`` declares its options, ``run(args)``
+    does the work and returns the exit status."""
+
+    name: str
+    help: str
+    description: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+    epilog: str = ""
+
+
+COMMANDS: dict[str, Command] = {}
+
+
+def register(cmd: Command) -> Command:
+    """Add a subcommand to ``phasepose``."""
+    if cmd.name in COMMANDS:
+        raise ValueError(f"subcommand {cmd.name!r} is already registered")
+    COMMANDS[cmd.name] = cmd
+    return cmd
+
+
+def _ints(text: str, n: int, what: str) -> tuple[int, ...]:
+    parts = [p for p in text.replace(" ", "").split(",") if p]
+    try:
+        vals = tuple(int(p) for p in parts)
+    except ValueError:
+        vals = ()
+    if len(vals) != n:
+        raise argparse.ArgumentTypeError(f"{what}: expected {n} comma-separated integers (got {text!r})")
+    return vals
+
+
+def _roi_arg(text):
+    return _ints(text, 4, "--roi ROW0,ROW1,COL0,COL1")
+
+
+def _range_arg(text):
+    parts = text.replace(" ", "").split(",")
+    try:
+        lo, hi = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--period-range MIN,MAX: expected two numbers of pixels (got {text!r})") from None
+    if not (0 < lo < hi and math.isfinite(hi)):
+        raise argparse.ArgumentTypeError(f"--period-range MIN,MAX: need 0 < MIN < MAX (got {text!r})")
+    return (lo, hi)
+
+
+def _positive_int(text):
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1 (got {text!r})")
+    return v
+
+
+def _positive_float(text):
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number (got {text!r})")
+    return v
+
+
+def _read_mask(path):
+    import numpy as np
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"mask file not found: {path}")
+    if path.lower().endswith(".npy"):
+        m = np.load(path, allow_pickle=False)
+    else:
+        import cv2
+
+        m = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            raise ValueError(f"mask {path} is not a readable image; give a PNG/TIFF (non-zero = ignored) or a .npy")
+    return np.asarray(m) != 0
+
+
+# --------------------------------------------------------------------------- measure
+
+
+def _measure_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("inputs", nargs="+", metavar="INPUT",
+                   help="image stacks: multi-page TIFF files, image files (PNG/TIFF/JPEG), folders of them, "
+                        "glob patterns in quotes ('frames/*.png') or video files; several are concatenated")
+    p.add_argument("--pattern", "-p", required=True, metavar="PATTERN.json",
+                   help="the pattern file (phasepose or Vernier-style JSON), e.g. "
+                        '{"PeriodicPattern": {"unit": "micrometer", "period": 9.0}}')
+    p.add_argument("--output", "-o", required=True, metavar="POSES.csv",
+                   help="the pose table to write, one row per frame, streamed as frames are measured; "
+                        "its provenance goes to POSES.json beside it")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run: measure only the frames not yet in POSES.csv")
+    g.add_argument("--overwrite", action="store_true", help="replace an existing POSES.csv")
+    p.add_argument("--workers", "-j", type=_positive_int, default=1, metavar="N",
+                   help="worker processes on this machine (default 1: in this process)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on a Dask cluster instead, e.g. tcp://10.0.0.5:8786 (needs phasepose[dask])")
+    p.add_argument("--chunk-size", type=_positive_int, default=1, metavar="N",
+                   help="frames per task with --workers/--scheduler (default 1)")
+    p.add_argument("--roi", type=_roi_arg, metavar="ROW0,ROW1,COL0,COL1",
+                   help="measure only rows ROW0:ROW1 and columns COL0:COL1 of every frame (pixels)")
+    p.add_argument("--mask", metavar="MASK",
+                   help="image or .npy of the frame size, non-zero where pixels must be ignored (dust, defects)")
+    p.add_argument("--period-range", type=_range_arg, metavar="MIN,MAX",
+                   help="search the lattice period only in MIN..MAX pixels")
+    p.add_argument("--no-unwrap", action="store_true",
+                   help="do not fill the *_unwrapped columns (pose followed over time)")
+    p.add_argument("--parquet", action="store_true", help="also write POSES.parquet (needs phasepose[parquet])")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _print_summary(res, out) -> None:
+    counts = res.counts
+    ok = counts.get("ok", 0)
+    failed = {k: v for k, v in counts.items() if k != "ok"}
+    print(f"{res.n_frames} frames: {ok} measured, {sum(failed.values())} failed"
+          + (f", {res.n_missing} not measured" if res.n_missing else ""), file=out)
+    if failed:
+        print("failures by reason: " + ", ".join(f"{k} {v}" for k, v in sorted(failed.items())), file=out)
+        import numpy as np
+
+        bad = np.flatnonzero(res.table["status"] != "ok")
+        for i in bad[:5]:
+            print(f"  frame {res.table['frame'][i]}: {res.table['status'][i]}: {res.table['message'][i]}", file=out)
+        if bad.size > 5:
+            print(f"  ... and {bad.size - 5} more (see the status and message columns)", file=out)
+
+
+def _measure_run(args) -> int:
+    from .patterns import load_pattern
+    from .stack import measure_stack
+
+    pattern = load_pattern(args.pattern)
+    mask = _read_mask(args.mask) if args.mask else None
+    res = measure_stack(
+        args.inputs, pattern, output=args.output, workers=args.workers, scheduler=args.scheduler,
+        progress=not args.no_progress, roi=args.roi, mask=mask, period_range_px=args.period_range,
+        resume=args.resume, overwrite=args.overwrite, unwrap=not args.no_unwrap, chunk_size=args.chunk_size,
+        parquet=args.parquet,
+    )
+    _print_summary(res, sys.stdout)
+    kind = "periodic: the *_unwrapped columns follow the pose over time" if not pattern.absolute else "absolute"
+    print(f"wrote {res.output} and {res.sidecar} ({kind})")
+    return EXIT_OK if res.n_failed == 0 and res.n_missing == 0 else EXIT_FAILED_FRAMES
+
+
+register(Command(
+    name="measure",
+    help="measure every frame of image stacks into a pose table (CSV)",
+    description="Measure the pose (x_um, y_um, theta_rad) and its uncertainty in every frame of recorded "
+                "image stacks. One row per frame is written to the CSV as soon as it is measured: an "
+                "interrupted run loses nothing and --resume continues it. Frames that cannot be read or "
+                "measured get a row with the reason; the command then exits with status 1.",
+    add_arguments=_measure_args,
+    run=_measure_run,
+    epilog="examples:\n"
+           "  phasepose measure stack.tif --pattern pattern.json -o poses.csv\n"
+           "  phasepose measure 'frames/*.png' -p pattern.json -o poses.csv --workers 2\n"
+           "  phasepose measure stack.tif -p pattern.json -o poses.csv --resume\n"
+           "then: phasepose noise poses.csv --plot noise.png",
+))
+
+
+# --------------------------------------------------------------------------- noise
+
+
+def _noise_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("table", metavar="POSES.csv", help="a pose table written by `phasepose measure`")
+    p.add_argument("--average", "-k", type=_positive_int, default=1, metavar="K",
+                   help="average K consecutive poses first (the robot paper averages 3)")
+    p.add_argument("--frame-interval", type=_positive_float, metavar="SECONDS",
+                   help="time between frames, for drifts per second and times in seconds")
+    p.add_argument("--plot", metavar="FIGURE.png",
+                   help="draw positions, distances to the mean, angle deviations and Allan deviations "
+                        "(needs phasepose[plot])")
+    p.add_argument("--allan", action="store_true", help="print the Allan deviation against averaging time")
+    p.add_argument("--labels", metavar="LABELS.csv",
+                   help="CSV with columns frame,label naming the commanded position of each frame: prints the "
+                        "repeatability of returns to each position")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON instead of text")
+
+
+def _read_labels(path):
+    import csv
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"labels file not found: {path}")
+    out = {}
+    with open(path, encoding="utf-8", newline="") as f:
+        rd = csv.DictReader(f)
+        if rd.fieldnames is None or not {"frame", "label"} <= set(rd.fieldnames):
+            raise ValueError(f"{path} must have a header with columns frame,label (got {rd.fieldnames})")
+        for k, rec in enumerate(rd, start=2):
+            try:
+                out[int(rec["frame"])] = rec["label"]
+            except ValueError:
+                raise ValueError(f"{path} line {k}: frame must be an integer (got {rec['frame']!r})") from None
+    return out
+
+
+def _noise_run(args) -> int:
+    from .output import read_poses
+    from .precision import allan_deviation, average_frames, noise_report, plot_noise, poses_from_table, repeatability
+
+    table = read_poses(args.table)
+    rep = noise_report(table, average=args.average, frame_interval_s=args.frame_interval)
+    frame, x, y, t, *_ = poses_from_table(table)
+    result = {"table": args.table, **rep.to_dict()}
+    if args.allan:
+        k = rep.average
+        step = (args.frame_interval or 1.0) * k
+        al = {}
+        for name, vals, scale in (("x_nm", x, 1e3), ("y_nm", y, 1e3), ("theta_urad", t, 1e6)):
+            ad = allan_deviation(average_frames(vals, k) * scale, dt=step)
+            al[name] = ad.adev.tolist()
+        al["tau"] = ad.tau.tolist()
+        result["allan"] = al
+    groups = None
+    if args.labels:
+        lab = _read_labels(args.labels)
+        missing = [int(f) for f in frame if int(f) not in lab]
+        if missing:
+            raise ValueError(f"{args.labels} has no label for frame(s) {missing[:5]}; label every measured frame")
+        groups = repeatability(x, y, t, [lab[int(f)] for f in frame])
+        result["repeatability"] = [
+            {"label": g.label, "n_visits": g.n_visits, "std_l_nm": g.std_l * 1e3, "std_a_urad": g.std_a * 1e6,
+             "std_x_nm": g.std_x * 1e3, "std_y_nm": g.std_y * 1e3, "max_l_nm": g.max_l * 1e3} for g in groups]
+    if args.plot:
+        plot_noise(table, args.plot, average=args.average, frame_interval_s=args.frame_interval,
+                   title=os.path.basename(args.table))
+    if args.json:
+        print(json.dumps(result, indent=2, default=lambda o: None if isinstance(o, float) and math.isnan(o) else o))
+    else:
+        _print_noise(rep, args, result, groups)
+    if args.plot:
+        print(f"figure written to {args.plot}")
+    return EXIT_OK
+
+
+def _print_noise(rep, args, result, groups) -> None:
+    tunit = "s" if args.frame_interval else "frame"
+    avg = f"averages of {rep.average} consecutive frames" if rep.average > 1 else "single frames"
+    print(f"{args.table}: {rep.n_poses} poses used ({rep.n_excluded} rows without a pose excluded), {avg}")
+    print(f"  position precision    std_l = {rep.std_l_nm:.3f} nm    (eq. 7: std of distances to the mean)")
+    print(f"  orientation precision std_a = {rep.std_a_urad:.3f} urad  (eq. 8)")
+    print(f"  per axis              std_x = {rep.std_x_nm:.3f} nm, std_y = {rep.std_y_nm:.3f} nm")
+    print(f"  largest deviations    l = {rep.max_l_nm:.3f} nm, |theta - mean| = {rep.max_abs_dtheta_urad:.3f} urad")
+    print(f"  stated uncertainty    sigma_x = {rep.mean_sigma_x_nm:.3f} nm, sigma_y = {rep.mean_sigma_y_nm:.3f} nm, "
+          f"sigma_theta = {rep.mean_sigma_theta_urad:.3f} urad (mean over frames, single frame)")
+    if args.frame_interval:
+        dr = (f"x {rep.drift_x_nm_per_s:+.4g} nm/s, y {rep.drift_y_nm_per_s:+.4g} nm/s, "
+              f"theta {rep.drift_theta_urad_per_s:+.4g} urad/s")
+    else:
+        dr = (f"x {rep.drift_x_nm_per_frame:+.4g} +- {rep.drift_x_sigma_nm_per_frame:.2g} nm/frame, "
+              f"y {rep.drift_y_nm_per_frame:+.4g} +- {rep.drift_y_sigma_nm_per_frame:.2g} nm/frame, "
+              f"theta {rep.drift_theta_urad_per_frame:+.4g} +- {rep.drift_theta_sigma_urad_per_frame:.2g} urad/frame")
+    print(f"  drift (linear fit)    {dr}")
+    print(f"  without the drift     std_l = {rep.std_l_detrended_nm:.3f} nm, std_a = {rep.std_a_detrended_urad:.3f} urad")
+    print(f"  mean pose             x = {rep.mean_x_um:.6f} um, y = {rep.mean_y_um:.6f} um, "
+          f"theta = {rep.mean_theta_rad:.9f} rad")
+    if "allan" in result:
+        al = result["allan"]
+        print(f"  Allan deviation    tau ({tunit})       x (nm)     y (nm)  theta (urad)")
+        for k in range(len(al["tau"])):
+            print(f"                  {al['tau'][k]:10.4g} {al['x_nm'][k]:10.4f} {al['y_nm'][k]:10.4f} "
+                  f"{al['theta_urad'][k]:12.4f}")
+    if groups is not None:
+        print("  repeatability by commanded position (visit = run of consecutive frames, poses averaged):")
+        for g in groups:
+            print(f"    {g.label}: {g.n_visits} visits, std_l = {g.std_l * 1e3:.3f} nm, "
+                  f"std_a = {g.std_a * 1e6:.3f} urad, max l = {g.max_l * 1e3:.3f} nm")
+
+
+register(Command(
+    name="noise",
+    help="precision and noise figures of a pose table (std_l, std_a, drift, plot)",
+    description="Compute the robot paper's precision figures from a pose table: std_l (eq. 7, nm), "
+                "std_a (eq. 8, urad), per-axis standard deviations, drift, optionally averaged over K "
+                "consecutive frames, and draw a figure like the paper's Fig. 8/9.",
+    add_arguments=_noise_args,
+    run=_noise_run,
+    epilog="examples:\n"
+           "  phasepose noise poses.csv\n"
+           "  phasepose noise poses.csv --average 3 --plot noise.png --frame-interval 0.154",
+))
+
+
+# --------------------------------------------------------------------------- main
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every registered subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="phasepose",
+        description="Nanometre pose measurement of dot-lattice patterns in recorded camera frames. "
+                    "Typical use: `phasepose measure` a stack into a CSV, then `phasepose noise` it.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Units: micrometres (_um) and radians (_rad) in files; nm and urad in noise figures.\n"
+               "Run `phasepose COMMAND --help` for the options of a command.",
+    )
+    parser.add_argument("--version", action="version", version=f"phasepose {__version__}")
+    parser.add_argument("--verbose", "-v", action="count", default=0, help="more log messages (-vv: debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for cmd in COMMANDS.values():
+        p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.description, epilog=cmd.epilog or None,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        cmd.add_arguments(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def main(argv=None) -> int:
+    """Run the ``phasepose`` command; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "_run", None) is None:
+        parser.print_help()
+        return EXIT_USAGE
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args._run(args))
+    except KeyboardInterrupt:
+        print("\ninterrupted: the rows measured so far are kept; run again with --resume to continue",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (FileNotFoundError, FileExistsError, ValueError, ImportError) as e:
+        print(f"phasepose {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

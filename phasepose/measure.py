@@ -1,0 +1,305 @@
+"""``measure(image, pattern)``: one image in, pose with uncertainty out."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from ._validate import as_grey_image, region_weights, saturation_level
+from .errors import PatternNotFoundError
+from .lattice_fit import LatticeFit, component_frequencies, estimate_variance_model, fit_lattice
+from .measurement import Measurement
+from .patterns import MegarenaPattern, PeriodicPattern
+from .spectrum import DEFAULT_FALSE_ALARM, find_carriers
+
+__all__ = ["measure", "fit_periodic", "DEFAULT_MIN_SNR"]
+
+log = logging.getLogger(__name__)
+
+#: Minimum amplitude signal-to-noise ratio of each fundamental carrier after the fit.
+DEFAULT_MIN_SNR = 8.0
+
+_FUNDAMENTALS = [(1, 0), (0, 1)]
+_FIRST_CROSS = [(1, 1), (1, -1)]
+# Candidate harmonics beyond the fundamentals, lowest orders first (one of each +-pair).
+_CANDIDATES = [(1, 1), (1, -1), (2, 0), (0, 2), (2, 1), (1, 2), (2, -1), (1, -2), (2, 2), (2, -2),
+               (3, 0), (0, 3), (3, 1), (1, 3), (3, -1), (1, -3)]
+_MAX_SATURATED = 0.25
+
+
+def _coords(shape, rows: slice, cols: slice):
+    H, W = shape
+    xi_x = np.arange(cols.start, cols.stop) - (W - 1) / 2.0
+    xi_y = np.arange(rows.start, rows.stop) - (H - 1) / 2.0
+    return xi_x, xi_y
+
+
+def _wrap_freq(w: np.ndarray) -> np.ndarray:
+    return (w + np.pi) % (2 * np.pi) - np.pi
+
+
+def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple[np.ndarray, np.ndarray]:
+    """Orders worth modelling (significant amplitude, no alias collision with another), and
+    their amplitudes projected on the whole field."""
+    cand = np.array(_FUNDAMENTALS + _CANDIDATES)
+    omega = component_frequencies(cand, fit.kappa, fit.theta)
+    from .lattice_fit import _bases, _Grid, _project  # local: private helpers of the fit
+
+    grid = _Grid(xi[0], xi[1], weights)
+    # image is mean-subtracted (and weighted): the projection is the amplitude of each order,
+    # up to leakage of order 1/periods from the others, enough to judge significance.
+    S, _, _, _ = _project(image, cand @ fit.phi, _bases(omega, grid), grid)
+    amp = S.real / (0.5 * grid.n)
+    sigma = fit.residual_rms / math.sqrt(0.5 * grid.n)
+    keep = [0, 1]
+    min_sep = 2 * np.pi * 3.0 / n_side  # three bins of the fitted field
+    wrapped = _wrap_freq(omega)
+    for m in range(2, len(cand)):
+        if abs(amp[m]) < 4.0 * sigma:
+            continue
+        w = wrapped[m]
+        if np.hypot(*w) < min_sep:
+            continue
+        clash = False
+        for k in keep:
+            for sgn in (1, -1):
+                if np.hypot(*_wrap_freq(w - sgn * wrapped[k])) < min_sep:
+                    clash = True
+        if not clash:
+            keep.append(m)
+    return cand[keep], amp[keep]
+
+
+def _reduce_quarter_turn(phi: np.ndarray, theta: float) -> tuple[np.ndarray, float]:
+    """Relabel the carriers so that theta lies in (-pi/4, pi/4] (90-degree lattice symmetry)."""
+    phi = phi.copy()
+    while theta > math.pi / 4:
+        theta -= math.pi / 2
+        phi = np.array([-phi[1], phi[0]])
+    while theta <= -math.pi / 4:
+        theta += math.pi / 2
+        phi = np.array([phi[1], -phi[0]])
+    return phi, theta
+
+
+def fit_periodic(
+    image,
+    *,
+    roi=None,
+    mask=None,
+    period_range_px=(3.0, 50.0),
+    harmonics: bool = True,
+    false_alarm: float = DEFAULT_FALSE_ALARM,
+    min_snr: float = DEFAULT_MIN_SNR,
+    weighting: str = "auto",
+) -> tuple[LatticeFit, tuple[np.ndarray, np.ndarray], tuple[int, int]]:
+    """Fit the lattice model to an image; returns the fit, the grid coordinates and the shape.
+
+    This is the pattern-independent core of :func:`measure`; see there for the parameters.
+    """
+    if weighting not in ("auto", "uniform"):
+        raise ValueError(f"weighting must be 'auto' or 'uniform' (got {weighting!r})")
+    arr = as_grey_image(image)
+    (rows, cols), weights = region_weights(arr.shape, roi, mask)
+    img = np.array(arr[rows, cols], dtype=np.float32)
+    sat = saturation_level(arr)
+    if sat is not None and arr[rows, cols].max() >= sat:
+        saturated = img >= sat
+        n_sat = int(saturated.sum())
+        if n_sat:
+            if n_sat > _MAX_SATURATED * img.size:
+                raise PatternNotFoundError(
+                    f"{100 * n_sat / img.size:.0f} % of the pixels are saturated (at {sat:g}); "
+                    "reduce the exposure or the illumination"
+                )
+            w_sat = (~saturated).astype(np.float32)
+            weights = w_sat if weights is None else weights * w_sat
+    n_used = img.size if weights is None else float(weights.sum())
+    if n_used < 0.1 * img.size:
+        raise PatternNotFoundError("fewer than 10 % of the pixels are left after masking")
+    mean = float((img if weights is None else img * weights).sum(dtype=np.float64)) / n_used
+    img -= np.float32(mean)
+    if weights is not None:
+        img *= weights
+    if not np.any(img):
+        raise PatternNotFoundError("the image is constant: no lattice to measure")
+
+    carriers = find_carriers(img, weights, period_range_px=period_range_px, false_alarm=false_alarm)
+    xi_x, xi_y = _coords(arr.shape, rows, cols)
+
+    # Stage 1: a central crop of about 24 periods, fundamentals and first cross terms.
+    period = 2 * math.pi / carriers.kappa
+    side = int(min(max(256, 24 * period), 1 << 30))
+    H, W = img.shape
+    ch, cw = min(H, side), min(W, side)
+    r0, c0 = (H - ch) // 2, (W - cw) // 2
+    sub = img[r0:r0 + ch, c0:c0 + cw]
+    sub_w = None if weights is None else weights[r0:r0 + ch, c0:c0 + cw]
+    orders1 = np.array(_FUNDAMENTALS + (_FIRST_CROSS if harmonics else []))
+    fit = fit_lattice(sub, (xi_x[c0:c0 + cw], xi_y[r0:r0 + ch]), sub_w,
+                      kappa=carriers.kappa, theta=carriers.theta, phi=None, orders=orders1)
+    full = (ch, cw) != (H, W)
+    if harmonics:
+        # Judged on the crop (cheap); what is insignificant there adds little on the whole field.
+        orders, amps = _select_harmonics(fit, sub, (xi_x[c0:c0 + cw], xi_y[r0:r0 + ch]), sub_w, min(ch, cw))
+    else:
+        orders, amps = orders1, fit.amps
+    same = len(orders) == len(orders1) and np.array_equal(orders, orders1)
+    if full or not same:
+        fit = fit_lattice(img, (xi_x, xi_y), weights, kappa=fit.kappa, theta=fit.theta,
+                          phi=fit.phi, orders=orders, amps=fit.amps if same else amps,
+                          a0=fit.a0, noise_var=fit.residual_rms**2)
+    if not fit.converged:
+        raise PatternNotFoundError(f"the lattice fit did not converge in {fit.iterations} iterations")
+    if weighting == "auto":
+        # Shot noise makes the variance follow the pattern; weighting by its inverse restores
+        # the efficiency of maximum likelihood (up to 2x in variance at full contrast) and
+        # makes the reported uncertainty honest.
+        variance = estimate_variance_model(img, weights, fit, (xi_x, xi_y))
+        if variance is not None:
+            fit = fit_lattice(img, (xi_x, xi_y), weights, kappa=fit.kappa, theta=fit.theta, phi=fit.phi,
+                              orders=fit.orders, amps=fit.amps, a0=fit.a0, variance=variance)
+            if not fit.converged:
+                raise PatternNotFoundError(f"the weighted lattice fit did not converge in {fit.iterations} iterations")
+    # Gauge: bright dots, so both fundamentals have positive amplitude at phase 0.
+    for axis in (0, 1):
+        if fit.amps[axis] < 0:
+            fit.phi[axis] += math.pi
+            fit.amps = np.where(fit.orders[:, axis] % 2 == 1, -fit.amps, fit.amps)
+    snr = float(np.min(np.abs(fit.amps[:2]) / fit.sigma_amps[:2]))
+    if snr < min_snr:
+        raise PatternNotFoundError(
+            f"the lattice carriers are not significant (amplitude SNR {snr:.1f} < {min_snr}); "
+            "the image is too noisy or has too little contrast"
+        )
+    return fit, (xi_x, xi_y), arr.shape
+
+
+def measure(
+    image,
+    pattern,
+    *,
+    roi=None,
+    mask=None,
+    period_range_px=(3.0, 50.0),
+    harmonics: bool = True,
+    false_alarm: float = DEFAULT_FALSE_ALARM,
+    min_snr: float = DEFAULT_MIN_SNR,
+    weighting: str = "auto",
+) -> Measurement:
+    """Measure the pose of a lattice pattern in one image.
+
+    Parameters
+    ----------
+    image : array_like (H, W)
+        Grey image, uint8/uint16/float; pixel ``(row, col)`` covers
+        ``[col-1/2, col+1/2] x [row-1/2, row+1/2]``.
+    pattern : PeriodicPattern or MegarenaPattern
+        What the image shows; its ``period_um`` scales the result to micrometres.
+    roi : (row0, row1, col0, col1), optional
+        Only these rows and columns are fitted; the pose still refers to the whole image's
+        centre.
+    mask : bool array (H, W), optional
+        True where pixels must be ignored (dust, defects). Saturated pixels of integer
+        images are ignored automatically.
+    period_range_px : (min, max)
+        Accepted lattice periods in pixels (default 3 to 50).
+    harmonics : bool
+        Model the significant harmonics of the dots (default): on square dots they carry a
+        large share of the position information.
+    false_alarm : float
+        Probability that a white-noise image passes the carrier-peak test (default 1e-6).
+    min_snr : float
+        Minimum amplitude signal-to-noise ratio of each fundamental after the fit (default 8).
+    weighting : {"auto", "uniform"}
+        ``"auto"``: when the residual variance grows with the signal (shot noise), refit
+        with inverse-variance weights (maximum likelihood; the noise model ``alpha + beta
+        mu`` is estimated from the image itself). ``"uniform"``: plain least squares.
+
+    Returns
+    -------
+    Measurement
+        Pose in the conventions of ``conventions.md``: for a periodic pattern ``theta`` in
+        ``(-pi/4, pi/4]`` and ``(x_um, y_um)`` the position of the dot nearest the image centre.
+
+    Raises
+    ------
+    ValueError
+        Wrong shape, dtype, NaN/inf, bad roi or mask.
+    PatternNotFoundError
+        No significant square lattice in the period range, too few periods in view, or a
+        saturated image.
+
+    Examples
+    --------
+    >>> import numpy as np, phasepose
+    >>> yy, xx = np.mgrid[:128, :128] - 63.5
+    >>> img = (1 + np.cos(2 * np.pi * (xx - 1.25) / 8)) * (1 + np.cos(2 * np.pi * yy / 8))
+    >>> m = phasepose.measure(img, phasepose.PeriodicPattern(period_um=8.0, profile="cosine"))
+    >>> round(m.x_um, 6), round(m.pixel_size_um, 6)
+    (1.25, 1.0)
+    """
+    if isinstance(pattern, MegarenaPattern):
+        from .decode import measure_megarena
+
+        return measure_megarena(image, pattern, roi=roi, mask=mask, period_range_px=period_range_px,
+                                harmonics=harmonics, false_alarm=false_alarm, min_snr=min_snr,
+                                weighting=weighting)
+    if not isinstance(pattern, PeriodicPattern):
+        raise ValueError(
+            f"pattern must be a phasepose.PeriodicPattern or MegarenaPattern (got {type(pattern).__name__}); "
+            "load one with phasepose.load_pattern(path)"
+        )
+    fit, _, _ = fit_periodic(image, roi=roi, mask=mask, period_range_px=period_range_px,
+                             harmonics=harmonics, false_alarm=false_alarm, min_snr=min_snr,
+                             weighting=weighting)
+    return periodic_measurement(fit, pattern.period_um)
+
+
+def pose_from_phases(phi, theta, kappa, period_um):
+    """Pattern point at the centre ``c`` (um), pixel size (um) from fitted phases."""
+    c = np.asarray(phi, dtype=float) * period_um / (2 * math.pi)
+    return c, kappa * period_um / (2 * math.pi)
+
+
+def _pose_covariance(fit: LatticeFit, theta: float, c: np.ndarray, period_um: float, flip) -> np.ndarray:
+    """Covariance of (x, y, theta, pixel size) from that of (phi1, phi2, theta, kappa)."""
+    k = period_um / (2 * math.pi)
+    cth, sth = math.cos(theta), math.sin(theta)
+    R = np.array([[cth, -sth], [sth, cth]])
+    dR = np.array([[-sth, -cth], [cth, -sth]])
+    J = np.zeros((4, 4))
+    J[:2, :2] = -R @ flip * k
+    J[:2, 2] = -dR @ c
+    J[2, 2] = 1.0
+    J[3, 3] = k
+    return J @ fit.cov @ J.T
+
+
+def periodic_measurement(fit: LatticeFit, period_um: float) -> Measurement:
+    """Measurement of a periodic pattern from a lattice fit (t of the dot nearest the centre)."""
+    phi, theta = _reduce_quarter_turn(fit.phi, fit.theta)
+    # The relabelling is a signed permutation of the phases: carry it into the covariance.
+    flip = np.array([[1.0, 0.0], [0.0, 1.0]])
+    t0 = fit.theta
+    while t0 > math.pi / 4:
+        t0 -= math.pi / 2
+        flip = np.array([[0.0, -1.0], [1.0, 0.0]]) @ flip
+    while t0 <= -math.pi / 4:
+        t0 += math.pi / 2
+        flip = np.array([[0.0, 1.0], [-1.0, 0.0]]) @ flip
+    c, pixel = pose_from_phases(phi, theta, fit.kappa, period_um)
+    c = c - period_um * np.round(c / period_um)
+    R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+    t = -R @ c
+    cov = _pose_covariance(fit, theta, c, period_um, flip)
+    sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return Measurement(
+        x_um=float(t[0]), y_um=float(t[1]), theta_rad=float(theta), pixel_size_um=float(pixel),
+        sigma_x_um=float(sig[0]), sigma_y_um=float(sig[1]), sigma_theta_rad=float(sig[2]),
+        sigma_pixel_size_um=float(sig[3]), absolute=False, period_px=2 * math.pi / fit.kappa,
+        snr=float(np.min(np.abs(fit.amps[:2]) / fit.sigma_amps[:2])),
+        residual=fit.residual_rms, n_periods=float(math.sqrt(fit.n_pixels)) * fit.kappa / (2 * math.pi),
+    )

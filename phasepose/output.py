@@ -1,0 +1,385 @@
+"""Pose tables on disk: a CSV streamed one row per frame and its JSON sidecar.
+
+The CSV has one row per frame with the fixed columns :data:`COLUMNS` (units in the names,
+conventions.md). Rows are appended and flushed one at a time while a stack is measured,
+so an interruption loses nothing already measured; a resumed run reads the frame indices
+already present and measures the others. When the run ends, the table is rewritten in
+frame order (atomically, through a temporary file) with the unwrapped columns filled.
+
+The sidecar ``<name>.json`` beside ``<name>.csv`` records the provenance: package version,
+pattern, options, inputs, the start and end time of each run, and the counts by status.
+
+A *table* here is a mapping from column name to a 1-D numpy array (a ``pandas.DataFrame``
+works the same where only reading is needed).
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import io
+import json
+import logging
+import math
+import os
+import tempfile
+
+import numpy as np
+
+__all__ = [
+    "COLUMNS",
+    "COLUMN_DOCS",
+    "STATUS_OK",
+    "PoseWriter",
+    "read_poses",
+    "write_poses",
+    "sidecar_path",
+    "read_sidecar",
+    "write_sidecar",
+    "row_from_measurement",
+    "table_from_rows",
+    "to_pandas",
+    "write_parquet",
+    "now_iso",
+]
+
+logger = logging.getLogger(__name__)
+
+STATUS_OK = "ok"
+
+_INT = ("frame", "page", "decoding_row_index", "decoding_col_index", "decoding_bits_visible_row",
+        "decoding_bits_visible_col", "decoding_bit_errors_row", "decoding_bit_errors_col",
+        "decoding_margin_row", "decoding_margin_col", "decoding_quadrant")
+_BOOL = ("absolute",)
+_STR = ("source", "status", "message")
+
+#: Column name -> meaning and unit, in file order.
+COLUMN_DOCS = {
+    "frame": "frame index in the input stack (0-based)",
+    "source": "file the frame was read from",
+    "page": "page or frame number inside that file (0 for single images)",
+    "status": "'ok', or why the frame has no pose: read_error, shape_mismatch, "
+              "pattern_not_found, decoding_failed, measurement_error, error",
+    "message": "the reason when status is not 'ok'",
+    "x_um": "pattern position x in the camera frame as measured on this frame, um "
+            "(periodic pattern: the dot nearest the image centre)",
+    "y_um": "pattern position y in the camera frame as measured on this frame, um",
+    "theta_rad": "pattern rotation as measured on this frame, rad "
+                 "(periodic: (-pi/4, pi/4]; coded: (-pi, pi])",
+    "sigma_x_um": "1-sigma uncertainty of x_um, um",
+    "sigma_y_um": "1-sigma uncertainty of y_um, um",
+    "sigma_theta_rad": "1-sigma uncertainty of theta_rad, rad",
+    "pixel_size_um": "object-space pixel size measured from the lattice, um",
+    "sigma_pixel_size_um": "1-sigma uncertainty of pixel_size_um, um",
+    "absolute": "true when the absolute code was decoded",
+    "period_px": "lattice period in pixels",
+    "snr": "carrier signal-to-noise ratio (weakest carrier)",
+    "residual": "RMS phase-fit residual, rad",
+    "n_periods": "lattice periods inside the fitted region",
+    "decoding_row_index": "coded target: row index i of the dot nearest the image centre",
+    "decoding_col_index": "coded target: column index j of that dot",
+    "decoding_bits_visible_row": "coded target: coding lines read along the row axis",
+    "decoding_bits_visible_col": "coded target: coding lines read along the column axis",
+    "decoding_bit_errors_row": "coded target: bit errors along the row axis",
+    "decoding_bit_errors_col": "coded target: bit errors along the column axis",
+    "decoding_margin_row": "coded target: decoding margin along the row axis",
+    "decoding_margin_col": "coded target: decoding margin along the column axis",
+    "decoding_quadrant": "coded target: quarter turns resolved from the super-cell",
+    "x_unwrapped_um": "x of one material point of the pattern followed over time, um "
+                      "(periodic: unwrapped across frames; coded: x_um)",
+    "y_unwrapped_um": "y of that point, um",
+    "theta_unwrapped_rad": "rotation followed over time without 90-degree (periodic) or "
+                           "360-degree jumps, rad",
+}
+COLUMNS = tuple(COLUMN_DOCS)
+UNWRAPPED_COLUMNS = ("x_unwrapped_um", "y_unwrapped_um", "theta_unwrapped_rad")
+
+
+def now_iso() -> str:
+    """The current time, ISO 8601 with the UTC offset."""
+    return _dt.datetime.now(_dt.timezone.utc).astimezone().isoformat(timespec="seconds")
+
+
+def row_from_measurement(measurement) -> dict:
+    """The pose columns of one :class:`~phasepose.Measurement` (pairs split into _row/_col)."""
+    d = measurement.to_dict()
+    row = {}
+    for k, v in d.items():
+        if isinstance(v, tuple):
+            row[f"{k}_row"], row[f"{k}_col"] = v
+        else:
+            row[k] = v
+    unknown = set(row) - set(COLUMNS)
+    if unknown:
+        # A Measurement field this table does not know: say so rather than drop it.
+        raise ValueError(f"Measurement fields {sorted(unknown)} have no column in phasepose.output.COLUMNS")
+    return row
+
+
+def _format(name: str, value) -> str:
+    if value is None:
+        return ""
+    if name in _BOOL:
+        return "true" if bool(value) else "false"
+    if name in _STR:
+        # One physical line per row: the resume logic relies on it.
+        return " ".join(str(value).split())
+    if name in _INT:
+        if isinstance(value, float) and not math.isfinite(value):
+            return ""
+        return str(int(value))
+    v = float(value)
+    return "" if math.isnan(v) else repr(v)
+
+
+def sidecar_path(path) -> str:
+    """``poses.csv`` -> ``poses.json`` (the provenance sidecar)."""
+    root, ext = os.path.splitext(os.fspath(path))
+    if ext.lower() == ".json":
+        raise ValueError(f"the pose table must not end in .json (got {path}); use e.g. poses.csv")
+    return root + ".json"
+
+
+def _atomic_write_text(path: str, text: str) -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.basename(path), dir=d)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_sidecar(path, meta: dict) -> None:
+    """Write the sidecar of table ``path`` atomically."""
+    _atomic_write_text(sidecar_path(path), json.dumps(meta, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, os.PathLike):
+        return os.fspath(o)
+    raise TypeError(f"cannot write {type(o).__name__} to JSON")
+
+
+def read_sidecar(path) -> dict | None:
+    """The sidecar of table ``path``, or None when there is none."""
+    p = sidecar_path(path)
+    if not os.path.exists(p):
+        return None
+    with open(p, encoding="utf-8") as f:
+        try:
+            return json.load(f)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"sidecar {p} is not valid JSON: {e}; delete it or pass overwrite") from None
+
+
+class PoseWriter:
+    """Append rows to a pose CSV, flushing each one.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The CSV file.
+    resume : bool
+        Continue an existing file: its header must be :data:`COLUMNS`; a last line cut by
+        an interruption is removed (that frame is measured again). Without ``resume`` the
+        file is created (``overwrite`` replaces an existing one, else FileExistsError).
+    overwrite : bool
+        Replace an existing file.
+
+    Attributes
+    ----------
+    done : set of int
+        Frame indices already in the file.
+    """
+
+    def __init__(self, path, *, resume: bool = False, overwrite: bool = False):
+        self.path = os.fspath(path)
+        sidecar_path(self.path)  # refuses a .json name early
+        self.done: set[int] = set()
+        exists = os.path.exists(self.path)
+        if exists and not (resume or overwrite):
+            raise FileExistsError(
+                f"output {self.path} already exists; pass resume=True (--resume) to measure only the "
+                "frames not yet in it, or overwrite=True (--overwrite) to replace it"
+            )
+        if resume and overwrite:
+            raise ValueError("resume and overwrite exclude each other; choose one")
+        d = os.path.dirname(os.path.abspath(self.path))
+        if not os.path.isdir(d):
+            raise FileNotFoundError(f"the output folder {d} does not exist; create it first")
+        if resume and exists:
+            self.done = _scan_done(self.path)
+            self._f = open(self.path, "a", encoding="utf-8", newline="")
+        else:
+            self._f = open(self.path, "w", encoding="utf-8", newline="")
+            self._f.write(",".join(COLUMNS) + "\n")
+            self._f.flush()
+        self._w = csv.writer(self._f, lineterminator="\n")
+
+    def write(self, row: dict) -> None:
+        """Append one row (missing columns are left empty) and flush it to the OS."""
+        self._w.writerow([_format(c, row.get(c)) for c in COLUMNS])
+        self._f.flush()
+        self.done.add(int(row["frame"]))
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.flush()
+            os.fsync(self._f.fileno())
+            self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+def _check_header(path: str, header: list[str]) -> None:
+    if tuple(header) != COLUMNS:
+        raise ValueError(
+            f"{path} is not a phasepose pose table of this version (its columns differ); "
+            "measure into a new file, or pass overwrite to replace it"
+        )
+
+
+def _scan_done(path: str) -> set[int]:
+    """Frame indices in an existing table; cuts a last line left incomplete by a crash."""
+    with open(path, "rb+") as f:
+        data = f.read()
+        if not data:
+            f.write((",".join(COLUMNS) + "\n").encode())
+            return set()
+        if not data.endswith(b"\n"):
+            cut = data.rfind(b"\n") + 1
+            logger.warning("%s: removing an incomplete last row left by an interruption", path)
+            f.truncate(cut)
+            data = data[:cut]
+            if cut == 0:
+                f.seek(0)
+                f.write((",".join(COLUMNS) + "\n").encode())
+                return set()
+    lines = data.decode("utf-8").splitlines()
+    reader = csv.reader(lines)
+    _check_header(path, next(reader))
+    done = set()
+    for k, rec in enumerate(reader, start=2):
+        if len(rec) != len(COLUMNS):
+            raise ValueError(f"{path} line {k} has {len(rec)} fields, expected {len(COLUMNS)}; the file is damaged")
+        frame = int(rec[0])
+        if frame in done:
+            raise ValueError(f"{path} holds frame {frame} twice (line {k}); the file is damaged")
+        done.add(frame)
+    return done
+
+
+def table_from_rows(rows) -> dict:
+    """Column arrays from row dicts (missing values: NaN, -1 for integers, '' for text)."""
+    rows = list(rows)
+    out = {}
+    for c in COLUMNS:
+        vals = [r.get(c) for r in rows]
+        if c in _STR:
+            out[c] = np.array(["" if v is None else " ".join(str(v).split()) for v in vals], dtype=object)
+        elif c in _BOOL:
+            out[c] = np.array([bool(v) if v is not None else False for v in vals], dtype=bool)
+        elif c in _INT:
+            out[c] = np.array([-1 if v is None or (isinstance(v, float) and not math.isfinite(v)) else int(v)
+                               for v in vals], dtype=np.int64)
+        else:
+            out[c] = np.array([math.nan if v is None else float(v) for v in vals], dtype=np.float64)
+    return out
+
+
+def _parse(name: str, text: str):
+    if name in _STR:
+        return text
+    if text == "":
+        return None
+    if name in _BOOL:
+        if text not in ("true", "false"):
+            raise ValueError(f"column {name}: expected true or false (got {text!r})")
+        return text == "true"
+    if name in _INT:
+        return int(text)
+    return float(text)
+
+
+def read_poses(path) -> dict:
+    """Read a pose table written by :func:`phasepose.measure_stack`.
+
+    Returns
+    -------
+    dict of numpy arrays, one per column of :data:`COLUMNS`, in file order. Missing floats
+    are NaN, missing integers -1.
+
+    Raises
+    ------
+    FileNotFoundError, ValueError
+        The file does not exist, or is not a pose table (its columns are named).
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"pose table not found: {path}")
+    with open(path, encoding="utf-8", newline="") as f:
+        reader = csv.reader(f)
+        try:
+            header = next(reader)
+        except StopIteration:
+            raise ValueError(f"{path} is empty; it is not a pose table") from None
+        _check_header(path, header)
+        rows = []
+        for k, rec in enumerate(reader, start=2):
+            if len(rec) != len(COLUMNS):
+                if k > 1 and not rec:
+                    continue
+                raise ValueError(f"{path} line {k} has {len(rec)} fields, expected {len(COLUMNS)}")
+            rows.append({c: _parse(c, t) for c, t in zip(COLUMNS, rec)})
+    return table_from_rows(rows)
+
+
+def write_poses(path, table) -> None:
+    """Write a whole table (column arrays) atomically, replacing ``path``."""
+    n = len(table["frame"])
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(COLUMNS)
+    for k in range(n):
+        row = {}
+        for c in COLUMNS:
+            v = table[c][k]
+            if c in _INT and int(v) == -1 and c != "frame":
+                v = None
+            row[c] = v
+        w.writerow([_format(c, row[c]) for c in COLUMNS])
+    _atomic_write_text(os.fspath(path), buf.getvalue())
+
+
+def to_pandas(table):
+    """The table as a ``pandas.DataFrame`` (needs pandas: ``pip install phasepose[parquet]``)."""
+    try:
+        import pandas as pd
+    except ImportError:
+        raise ImportError("to_pandas needs pandas; install it with `pip install phasepose[parquet]`") from None
+    return pd.DataFrame({c: np.asarray(table[c]) for c in COLUMNS})
+
+
+def write_parquet(path, table) -> None:
+    """Write the table as Parquet (needs pandas and pyarrow: ``pip install phasepose[parquet]``)."""
+    df = to_pandas(table)
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        raise ImportError("Parquet output needs pyarrow; install it with `pip install phasepose[parquet]`") from None
+    df.to_parquet(os.fspath(path), index=False)

@@ -1,0 +1,258 @@
+"""Carrier search: find the two fundamental spatial frequencies of a square lattice.
+
+A Hann-windowed real FFT of (a central crop of) the image gives the power spectrum; the
+strongest peak in the allowed band of periods, its 90-degree partner, and a check that no
+lower-order lattice explains them give the carriers to a fraction of a bin, the starting
+point of the least-squares fit (:mod:`phasepose.lattice_fit`).
+
+Significance: the power of a white-noise spectrum bin is exponentially distributed, so the
+largest of ``N`` bins exceeds ``ln(N / p)`` times the mean with probability about ``p``.
+The mean is estimated locally, as the median over the ring of frequencies around the peak
+divided by ``ln 2``, so that a broadband, non-periodic image (whose low frequencies are
+strong in every direction) is not taken for a lattice.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import scipy.fft as sfft
+
+from .errors import PatternNotFoundError
+
+__all__ = ["CarrierEstimate", "find_carriers", "DEFAULT_FALSE_ALARM"]
+
+#: Default probability that pure white noise passes the peak test.
+DEFAULT_FALSE_ALARM = 1e-6
+# Smallest power of a partner or sub-harmonic peak relative to the strongest one.
+_RELATIVE_POWER = 1e-2
+
+
+@dataclass(frozen=True)
+class CarrierEstimate:
+    """Coarse lattice carriers.
+
+    Attributes
+    ----------
+    kappa : float
+        Wavenumber of the fundamentals, rad/px.
+    theta : float
+        Direction of the first carrier in (-pi/4, pi/4], rad.
+    peak_snr : float
+        Power of the weaker fundamental over the local mean noise power.
+    threshold : float
+        The power ratio the peaks had to exceed.
+    """
+
+    kappa: float
+    theta: float
+    peak_snr: float
+    threshold: float
+
+
+@lru_cache(maxsize=16)
+def _hann(n: int) -> np.ndarray:
+    return (0.5 - 0.5 * np.cos(2 * np.pi * (np.arange(n) + 0.5) / n)).astype(np.float32)
+
+
+@lru_cache(maxsize=16)
+def _frequency_grid(ch: int, cw: int):
+    """Radial frequency (cycles/px) of the rfft2 bins, and the bins sorted by it."""
+    fy = sfft.fftfreq(ch)[:, None]
+    fx = sfft.rfftfreq(cw)[None, :]
+    fr = np.hypot(fx, fy)
+    order = np.argsort(fr, axis=None, kind="stable")
+    return fy, fx, fr, order, fr.ravel()[order]
+
+
+def _refine_peak(power: np.ndarray, r: int, c: int) -> tuple[float, float]:
+    """Sub-bin peak position by parabolic interpolation of log power (Hann window)."""
+    H, Wr = power.shape
+
+    def parab(a, b, cc):
+        la, lb, lc = np.log(a + 1e-30), np.log(b + 1e-30), np.log(cc + 1e-30)
+        den = la - 2 * lb + lc
+        return 0.0 if den >= 0 else 0.5 * (la - lc) / den
+
+    dr = parab(power[(r - 1) % H, c], power[r, c], power[(r + 1) % H, c])
+    if 0 < c < Wr - 1:
+        dc = parab(power[r, c - 1], power[r, c], power[r, c + 1])
+    else:
+        dc = 0.0
+    return r + float(np.clip(dr, -0.5, 0.5)), c + float(np.clip(dc, -0.5, 0.5))
+
+
+def find_carriers(
+    image: np.ndarray,
+    weights: np.ndarray | None,
+    *,
+    period_range_px: tuple[float, float] = (3.0, 50.0),
+    min_periods: float = 6.0,
+    max_crop: int = 512,
+    false_alarm: float = DEFAULT_FALSE_ALARM,
+) -> CarrierEstimate:
+    """Locate the lattice's fundamental carriers.
+
+    Parameters
+    ----------
+    image : ndarray (H, W) float32
+        The image (any offset).
+    weights : ndarray or None
+        0/1 weights; ignored pixels are set to the mean before the FFT.
+    period_range_px : (min, max)
+        Accepted lattice periods in pixels.
+    min_periods : float
+        Periods that must fit across the shorter side of the image.
+    max_crop : int
+        Largest side of the central crop searched (the fit then refines on the whole image).
+    false_alarm : float
+        Probability that white noise alone passes the peak test.
+
+    Raises
+    ------
+    PatternNotFoundError
+        Constant image, no significant peak, no 90-degree partner, a lattice outside the
+        period range, or too few periods in view.
+    """
+    H, W = image.shape
+    pmin, pmax = period_range_px
+    pmax_view = min(H, W) / min_periods
+    # Crop big enough for min_periods of the largest period, at least 256 px (frequency
+    # resolution for the fit's basin) and at most max_crop.
+    need = min(max(256, int(math.ceil(min_periods * min(pmax, pmax_view)))), max_crop)
+    ch = min(H, need)
+    cw = min(W, need)
+    ch = sfft.next_fast_len(ch, real=True) if sfft.next_fast_len(ch, real=True) <= H else ch
+    cw = sfft.next_fast_len(cw, real=True) if sfft.next_fast_len(cw, real=True) <= W else cw
+    r0, c0 = (H - ch) // 2, (W - cw) // 2
+    crop = np.array(image[r0:r0 + ch, c0:c0 + cw], dtype=np.float32)
+    if weights is not None:
+        wc = weights[r0:r0 + ch, c0:c0 + cw]
+        n_ok = float(wc.sum())
+        if n_ok < 0.25 * wc.size:
+            raise PatternNotFoundError("too few unmasked pixels in the centre of the image to find the lattice")
+        mean = float((crop * wc).sum(dtype=np.float64)) / n_ok
+        crop = np.where(wc > 0, crop - mean, 0.0).astype(np.float32)
+    else:
+        crop -= np.float32(crop.mean(dtype=np.float64))
+    if not np.any(crop):
+        raise PatternNotFoundError("the image is constant: no lattice to measure")
+    crop *= _hann(ch)[:, None]
+    crop *= _hann(cw)[None, :]
+    spec = sfft.rfft2(crop, workers=-1)
+    power = (spec.real**2 + spec.imag**2).astype(np.float64)
+    fy, fx, fr, order, fr_sorted = _frequency_grid(ch, cw)
+    power_sorted = power.ravel()[order]
+    f_lo = max(1.0 / pmax, 1.0 / max(pmax_view, 1e-9))
+    f_hi = 1.0 / pmin
+    band = (fr >= 1.0 / pmax) & (fr <= 1.0 / pmin) & (fr >= 1.0 / max(pmax_view, 1e-9))
+    # Frequencies below the view limit but above the user's limit: a lattice there is too coarse.
+    coarse = (fr >= 1.0 / pmax) & (fr < 1.0 / pmax_view) if pmax > pmax_view else None
+    if not band.any():
+        raise PatternNotFoundError(
+            f"image {H}x{W} is too small for periods {pmin}-{pmax} px (need {min_periods} periods per side)"
+        )
+    pw = np.where(band, power, 0.0)
+    r, c = np.unravel_index(int(np.argmax(pw)), pw.shape)
+
+    def ring_range(f0: float) -> tuple[int, int]:
+        lo = np.searchsorted(fr_sorted, max(0.8 * f0, f_lo), side="left")
+        hi = np.searchsorted(fr_sorted, min(1.25 * f0, f_hi), side="right")
+        return int(lo), int(hi)
+
+    def local_noise(f0: float) -> float:
+        # median of an exponential distribution is ln 2 times its mean
+        lo, hi = ring_range(f0)
+        if hi - lo < 16:
+            lo, hi = ring_range(1.0 / pmax)[0], ring_range(1.0 / pmin)[1]
+        return float(np.median(power_sorted[lo:hi])) / math.log(2.0)
+
+    def lattice_from(rr: float, cc: float):
+        fyy = fy[int(round(rr)) % ch, 0] + (rr - round(rr)) / ch
+        fxx = cc / cw
+        return fxx, fyy
+
+    rr, cc = _refine_peak(power, r, c)
+    f1x, f1y = lattice_from(rr, cc)
+    f0 = math.hypot(f1x, f1y)
+    noise = local_noise(f0)
+    n_ring = max(-np.subtract(*ring_range(f0)), 1)
+    thr1 = math.log(max(n_ring, 2) / false_alarm)
+    snr1 = power[r, c] / noise
+    if coarse is not None and coarse.any():
+        pc = np.where(coarse, power, 0.0)
+        rc, cc2 = np.unravel_index(int(np.argmax(pc)), pc.shape)
+        if pc[rc, cc2] / local_noise(fr[rc, cc2]) > thr1 and pc[rc, cc2] > power[r, c]:
+            period = 1.0 / fr[rc, cc2]
+            raise PatternNotFoundError(
+                f"a lattice of period ~{period:.1f} px has fewer than {min_periods} periods across "
+                f"the {min(H, W)}-px side; use a larger field of view"
+            )
+    if snr1 < thr1:
+        raise PatternNotFoundError(
+            f"no significant lattice peak (strongest at {1 / f0:.2f} px has power ratio {snr1:.1f}, "
+            f"threshold {thr1:.1f}); check focus, contrast and period_range_px={tuple(period_range_px)}"
+        )
+
+    def power_at(fxx: float, fyy: float) -> tuple[float, int, int]:
+        # rfft half plane: use the conjugate for negative x frequencies
+        if fxx < 0:
+            fxx, fyy = -fxx, -fyy
+        cc_ = int(round(fxx * cw))
+        rr_ = int(round(fyy * ch)) % ch
+        best, br, bc = 0.0, rr_, cc_
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                r_, c_ = (rr_ + dr) % ch, cc_ + dc
+                if 0 <= c_ < power.shape[1] and power[r_, c_] > best:
+                    best, br, bc = power[r_, c_], r_, c_
+        return best, br, bc
+
+    thr2 = math.log(9 / false_alarm)
+    # Is the strongest peak a harmonic of a finer-grained lattice? Try (1,1)/2 combinations and /2.
+    candidates = [(f1x, f1y)]
+    for hx, hy in (((f1x - f1y) / 2, (f1y + f1x) / 2), ((f1x + f1y) / 2, (f1y - f1x) / 2), (f1x / 2, f1y / 2)):
+        if math.hypot(hx, hy) >= 1.0 / pmax:
+            pwr, _, _ = power_at(hx, hy)
+            # Significant, and not mere window leakage of the strong peak (power ratio 1e-2,
+            # an amplitude of 10 %: real fundamentals are comparable to their harmonics).
+            if pwr / local_noise(math.hypot(hx, hy)) > thr1 and pwr > _RELATIVE_POWER * power[r, c]:
+                candidates.insert(0, (hx, hy))
+                break
+    fx1, fy1 = candidates[0]
+    pw1, r1, c1 = power_at(fx1, fy1)
+    pw2, r2, c2 = power_at(-fy1, fx1)
+    noise = local_noise(math.hypot(fx1, fy1))
+    snr2 = pw2 / noise
+    if snr2 < thr2 or pw2 < _RELATIVE_POWER * pw1:
+        raise PatternNotFoundError(
+            f"a peak at period {1 / math.hypot(fx1, fy1):.2f} px has no 90-degree partner (power ratio "
+            f"{snr2:.1f} < {thr2:.1f}): the image is not a square lattice"
+        )
+    # Refine both fundamentals and average them into one rotation and scale.
+    a_r, a_c = _refine_peak(power, r1, c1)
+    b_r, b_c = _refine_peak(power, r2, c2)
+    ax, ay = lattice_from(a_r, a_c)
+    bx, by = lattice_from(b_r, b_c)
+    # Orient both as k1 and k2 = R90 k1 (choose signs), then average.
+    k1 = np.array([ax, ay])
+    if np.dot(k1, [fx1, fy1]) < 0:
+        k1 = -k1
+    k2 = np.array([bx, by])
+    if np.dot(k2, [-fy1, fx1]) < 0:
+        k2 = -k2
+    # k2 rotated back by -90 degrees should equal k1
+    k = 0.5 * (k1 + np.array([k2[1], -k2[0]]))
+    theta = math.atan2(k[1], k[0])
+    # Reduce to (-pi/4, pi/4] by the lattice's 90-degree symmetry.
+    theta = theta - (math.pi / 2) * math.floor((theta + math.pi / 4) / (math.pi / 2))
+    if theta <= -math.pi / 4:
+        theta += math.pi / 2
+    kappa = 2 * math.pi * float(np.hypot(*k))
+    period = 2 * math.pi / kappa
+    if not (pmin <= period <= pmax):
+        raise PatternNotFoundError(f"lattice period {period:.2f} px is outside period_range_px={tuple(period_range_px)}")
+    return CarrierEstimate(kappa=kappa, theta=theta, peak_snr=float(min(snr1, snr2)), threshold=thr1)
