@@ -22,6 +22,7 @@ only affects the convergence rate, never the fixed point.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,6 +74,8 @@ class LatticeFit:
     n_pixels: float
     iterations: int
     converged: bool
+    variance: tuple[float, float, float] | None = None
+    weighted: bool = False
 
 
 def component_frequencies(orders: np.ndarray, kappa: float, theta: float) -> np.ndarray:
@@ -188,13 +191,6 @@ def _residual_projection(image, weights, a0, amps, Phi, bases, grid: _Grid):
     return _reduce_rows((D @ cols.astype(np.float32)).astype(float), Phi, bases, grid)
 
 
-def _weighted_residual_projection(image, wimg, a0, amps, Phi, bases, grid: _Grid):
-    """Projections of ``W (image - mu)`` for a weight image ``W``."""
-    D = image - _synthesise(a0, amps, Phi, bases, grid)
-    D *= wimg
-    return _reduce_rows((D @ _columns(bases, grid).astype(np.float32)).astype(float), Phi, bases, grid)
-
-
 def _residual_sum_squares(image, weights, a0, amps, Phi, bases, grid: _Grid) -> float:
     D = image - _synthesise(a0, amps, Phi, bases, grid)
     if weights is not None:
@@ -216,16 +212,96 @@ def _pose_design(orders, omega, kappa):
     return G
 
 
-def _cell_averages(a0, amps, orders, variance, n: int = 48):
+def _pose_gradient(amps, orders, omega, kappa, S, Sx, Sy) -> np.ndarray:
+    """Exact ``sum D dmu/dp`` for p = (phi1, phi2, theta, kappa) from the projections of D."""
+    g = np.empty(4)
+    g[0] = -np.sum(amps * orders[:, 0] * S.imag)
+    g[1] = -np.sum(amps * orders[:, 1] * S.imag)
+    g[2] = -np.sum(amps * (-omega[:, 1] * Sx + omega[:, 0] * Sy).imag)
+    g[3] = -np.sum(amps * (omega[:, 0] * Sx + omega[:, 1] * Sy).imag) / kappa
+    return g
+
+
+def _variance_model_from(D, mu, weights, grid, a0, amps, Phi, bases, ss):
+    """Least-squares line ``E[r^2] = alpha + beta mu`` through the squared residuals ``D^2``.
+
+    Returns ``(alpha, beta, floor)``, or None when the noise is consistent with a uniform
+    variance (beta not positive, or the variance varying by less than 20 % over the
+    pattern's range, where weighting gains under 1 % of efficiency) or is at rounding level.
+    """
+    n = grid.n
+    if ss <= 1e-10 * n * max(float(np.sum(amps**2)), 1e-300):
+        return None  # noise-free: nothing to weight
+    r2 = D * D
+    s_mr2 = float(np.vdot(r2.ravel(), mu.ravel()))
+    del r2
+    if weights is None:
+        # sums of mu and mu^2 from the model's low-rank form, without a pass over the pixels
+        cx, sx, cy, sy = bases
+        L = np.concatenate([(cy * np.cos(Phi) - sy * np.sin(Phi)) * amps,
+                            -(sy * np.cos(Phi) + cy * np.sin(Phi)) * amps], axis=1)
+        R = np.concatenate([cx, sx], axis=1)
+        lsum, rsum = L.sum(axis=0), R.sum(axis=0)
+        s_mu = float(lsum @ rsum) + a0 * n
+        s_mu2 = float(np.sum((L.T @ L) * (R.T @ R))) + 2 * a0 * float(lsum @ rsum) + a0 * a0 * n
+    else:
+        mu_w = mu * weights
+        s_mu = float(mu_w.sum())
+        s_mu2 = float(np.vdot(mu_w.ravel(), mu.ravel()))
+    den = n * s_mu2 - s_mu**2
+    if den <= 0:
+        return None
+    beta = (n * s_mr2 - s_mu * ss) / den
+    alpha = (ss - beta * s_mu) / n
+    spread = 2.0 * float(np.abs(amps).sum())
+    v_mean = alpha + beta * a0
+    if v_mean <= 0 or beta <= 0 or beta * spread < 0.2 * v_mean:
+        return None
+    return (float(alpha), float(beta), float(0.05 * v_mean))
+
+
+_CELL_BINS = 48
+
+
+def _phase_occupancy(grid: "_Grid", kappa, theta, phi, n: int = _CELL_BINS) -> np.ndarray | None:
+    """Fraction of unmasked pixels per lattice-phase bin, normalised to mean 1 (None: no mask).
+
+    A mask that follows the pattern (saturated dot tops) changes the cell averages of the
+    Hessian; this histogram, taken on at most ~250k pixels, carries that into them.
+    """
+    w = grid.weights
+    if w is None:
+        return None
+    H, W = w.shape
+    step = max(1, int(math.ceil(math.sqrt(H * W / 250_000))))
+    xs, ys = grid.xi_x[::step], grid.xi_y[::step]
+    c, s = math.cos(theta), math.sin(theta)
+    two_pi = 2 * math.pi
+    p1 = (kappa * (c * xs[None, :] + s * ys[:, None]) + phi[0]) % two_pi
+    p2 = (kappa * (-s * xs[None, :] + c * ys[:, None]) + phi[1]) % two_pi
+    idx = (np.minimum((p1 * (n / two_pi)).astype(int), n - 1) * n
+           + np.minimum((p2 * (n / two_pi)).astype(int), n - 1)).ravel()
+    allc = np.bincount(idx, minlength=n * n).astype(float)
+    kept = np.bincount(idx, weights=w[::step, ::step].ravel().astype(float), minlength=n * n)
+    frac = np.divide(kept, allc, out=np.zeros_like(kept), where=allc > 0)
+    # empty bins (few periods): fall back on the mean fraction
+    mean = kept.sum() / max(allc.sum(), 1.0)
+    frac[allc == 0] = mean
+    if mean <= 0:
+        return None
+    return (frac / mean).reshape(n, n)
+
+
+def _cell_averages(a0, amps, orders, variance, occupancy=None, n: int = _CELL_BINS):
     """Averages over one lattice cell of ``W sin sin``, ``W cos cos``, ``W cos`` and ``W``.
 
     ``W = 1 / (alpha + beta mu)`` for a variance model ``(alpha, beta)``, else 1. Over a
     field of many periods, a pixel sum of a lattice-periodic function times a smooth one is
     the cell average times the smooth sum (large-field approximation): this gives the
     Hessian without a pass over the pixels. Exact for trigonometric polynomials of degree
-    below ``n``.
+    below ``n``. ``occupancy`` (mean 1) weights the cell by the share of unmasked pixels.
     """
-    t = 2 * np.pi * np.arange(n) / n
+    t = 2 * np.pi * (np.arange(n) + 0.5) / n
     p1, p2 = np.meshgrid(t, t, indexing="ij")
     arg = orders[:, 0, None, None] * p1 + orders[:, 1, None, None] * p2  # (M, n, n)
     C, S = np.cos(arg), np.sin(arg)
@@ -234,6 +310,8 @@ def _cell_averages(a0, amps, orders, variance, n: int = 48):
     else:
         mu = a0 + np.tensordot(amps, C, axes=1)
         w = 1.0 / _variance_of(mu, variance)
+    if occupancy is not None:
+        w = w * occupancy
     M = len(amps)
     Cf, Sf, wf = C.reshape(M, -1), S.reshape(M, -1), w.ravel()
     k = wf.size
@@ -258,44 +336,6 @@ def _hessians(amps, G, moments, cells, n):
     return Hp, Ha * n
 
 
-def estimate_variance_model(image, weights, fit: "LatticeFit", grid_xi):
-    """Fit ``var(r) = alpha + beta mu`` to the residual of a fit (photon transfer in one image).
-
-    Returns ``(alpha, beta, floor)`` or None when the noise is consistent with being
-    uniform (beta not significant, or the variance varies by less than 20 % over the cell).
-    """
-    grid = _Grid(grid_xi[0], grid_xi[1], weights)
-    omega = component_frequencies(fit.orders, fit.kappa, fit.theta)
-    bases = _bases(omega, grid)
-    mu = _synthesise(fit.a0, fit.amps, fit.orders @ fit.phi, bases, grid)
-    r2 = image - mu
-    r2 *= r2
-    if weights is not None:
-        r2 *= weights
-        mu_w = mu * weights
-    else:
-        mu_w = mu
-    n = grid.n
-    s_mu = float(mu_w.sum(dtype=np.float64))
-    s_mu2 = float(np.vdot(mu_w.ravel(), mu.ravel()))
-    s_r2 = float(r2.sum(dtype=np.float64))
-    s_mr2 = float(np.vdot(r2.ravel(), mu.ravel()))
-    den = n * s_mu2 - s_mu**2
-    if den <= 0:
-        return None
-    beta = (n * s_mr2 - s_mu * s_r2) / den
-    alpha = (s_r2 - beta * s_mu) / n
-    lo = fit.a0 - np.abs(fit.amps).sum()
-    hi = fit.a0 + np.abs(fit.amps).sum()
-    v_mean = alpha + beta * fit.a0
-    if v_mean <= 0 or beta <= 0:
-        return None
-    if beta * (hi - lo) < 0.2 * v_mean:
-        return None
-    floor = 0.05 * v_mean
-    return (float(alpha), float(beta), float(floor))
-
-
 def fit_lattice(
     image: np.ndarray,
     grid_xi: tuple[np.ndarray, np.ndarray],
@@ -309,6 +349,7 @@ def fit_lattice(
     a0: float | None = None,
     noise_var: float | None = None,
     variance: tuple[float, float, float] | None = None,
+    weighting: str = "auto",
     max_iter: int = 40,
     tol: float = 1e-8,
     noise_tol: float = 0.01,
@@ -337,9 +378,14 @@ def fit_lattice(
         measures it when the fit is near the optimum (one extra pass).
     variance : (alpha, beta, floor) or None
         Pixel noise variance model ``max(alpha + beta mu, floor)`` (shot noise: ``beta`` is
-        the gain). Given, the fit is weighted by its inverse (maximum likelihood for
-        Gaussian noise of that variance; the weights are computed once from the starting
-        model) and the covariance is that of the weighted fit. None: uniform weights.
+        the gain), e.g. from a previous fit of a crop; None: estimated (see ``weighting``).
+    weighting : {"uniform", "auto", "none"}
+        ``"auto"``: when a variance model is given or found (estimated from the residual at
+        the uniform-weight optimum when the variance follows the signal, as shot noise
+        does), the last iterations are weighted by its inverse: the first weighted Newton
+        step from the uniform optimum is an efficient one-step estimator, and the
+        covariance is that of the weighted fit. ``"uniform"``: uniform weights, but the
+        variance model is still estimated and returned. ``"none"``: neither.
     max_iter : int
     tol : float
         Convergence on the largest step of the phases (rad), of ``theta`` times the
@@ -374,33 +420,59 @@ def fit_lattice(
     Phi = orders @ p[:2]
     a0 = float(a0)
     amps = np.asarray(amps, dtype=float).copy()
-    wimg = weights
-    if variance is not None:
-        # Inverse-variance weights from the starting model, held fixed (IRLS step).
-        mu0 = _synthesise(a0, amps, Phi, bases, grid)
-        wimg = (1.0 / _variance_of(mu0, variance)).astype(np.float32)
-        if weights is not None:
-            wimg *= weights
-        del mu0
-    elif weights is not None:
+    if weights is not None:
         image = image * weights  # the residual is w (image - mu) = w image - w mu for 0/1 w
-
+    if weighting not in ("auto", "uniform", "none"):
+        raise ValueError(f"weighting must be 'auto', 'uniform' or 'none' (got {weighting!r})")
+    n_par = 5 + M
+    dof = max(grid.n - n_par, 1.0)
+    occupancy = _phase_occupancy(grid, p[3], p[2], p[:2])
+    # Cheap iterations project the residual without synthesising it (unmasked images); the
+    # last ones synthesise it, which also gives the residual variance, the noise model for
+    # the weighting and the chi-square for the covariance.
+    weighted = False
+    final = False
+    one_step = False
+    scale = noise_var
+    ss = math.nan
     converged = False
     it = 0
-    n_par = 5 + M
-    for it in range(1, max_iter + 1):
-        if variance is None:
+    while it < max_iter:
+        it += 1
+        if not final:
             S, Sx, Sy, Ssum = _residual_projection(image, weights, a0, amps, Phi, bases, grid)
         else:
-            S, Sx, Sy, Ssum = _weighted_residual_projection(image, wimg, a0, amps, Phi, bases, grid)
-        # Exact gradient terms sum(D * dmu/dbeta).
-        g = np.empty(4)
-        g[0] = -np.sum(amps * orders[:, 0] * S.imag)
-        g[1] = -np.sum(amps * orders[:, 1] * S.imag)
-        g[2] = -np.sum(amps * (-omega[:, 1] * Sx + omega[:, 0] * Sy).imag)
-        g[3] = -np.sum(amps * (omega[:, 0] * Sx + omega[:, 1] * Sy).imag) / p[3]
+            mu = _synthesise(a0, amps, Phi, bases, grid)
+            D = image - mu
+            if weights is not None:
+                D *= weights
+            flat = D.ravel()
+            ss = float(np.vdot(flat, flat))
+            if variance is None and weighting != "none":
+                variance = _variance_model_from(D, mu, weights, grid, a0, amps, Phi, bases, ss)
+            use_weights = weighting == "auto" and variance is not None
+            if use_weights:
+                one_step = not weighted
+                weighted = True
+                # Inverse-variance weighting with the variance of this model (IRLS): from the
+                # uniform-weight optimum, the first weighted Newton step is already an
+                # efficient one-step estimator (Le Cam).
+                var = mu  # reuse the buffer: var = max(alpha + beta mu, floor)
+                var *= np.float32(variance[1])
+                var += np.float32(variance[0])
+                np.maximum(var, np.float32(variance[2]), out=var)
+                D /= var
+                chi2 = float(np.vdot(D.ravel(), (D * var).ravel()))
+            else:
+                chi2 = ss
+            del mu
+            scale = chi2 / dof
+            S, Sx, Sy, Ssum = _reduce_rows((D @ _columns(bases, grid).astype(np.float32)).astype(float),
+                                           Phi, bases, grid)
+            del D
+        g = _pose_gradient(amps, orders, omega, p[3], S, Sx, Sy)
         G = _pose_design(orders, omega, p[3])
-        cells = _cell_averages(a0, amps, orders, variance)
+        cells = _cell_averages(a0, amps, orders, variance if weighted else None, occupancy)
         Hp, Ha = _hessians(amps, G, grid.moments, cells, grid.n)
         Hinv = np.linalg.inv(Hp)
         dp = Hinv @ g
@@ -412,41 +484,25 @@ def fit_lattice(
         bases = _bases(omega, grid)
         Phi = orders @ p[:2]
         step = max(abs(dp[0]), abs(dp[1]), abs(dp[2]) * np.abs(grid.xi_x).max(), abs(dp[3] / p[3]))
-        log.debug("iteration %d: step %.3g", it, step)
-        if step < tol:
-            converged = True
-            break
-        if it >= 2 and step < 1e-4:
-            # Near the optimum: compare with the noise (one extra pass for the residual).
-            if variance is not None:
-                var = 1.0  # weighted residuals have unit variance under the model
-            else:
-                if noise_var is None:
-                    noise_var = _residual_sum_squares(image, weights, a0, amps, Phi, bases, grid) / max(grid.n - n_par, 1.0)
-                var = noise_var
-            if step < noise_tol * np.sqrt(var * min(Hinv[0, 0], Hinv[1, 1])):
+        sigma_phi = math.sqrt(scale * min(Hinv[0, 0], Hinv[1, 1])) if scale is not None else 0.0
+        log.debug("iteration %d (%s): step %.3g, sigma %.3g", it, "final" if final else "cheap", step, sigma_phi)
+        if final:
+            if step < max(tol, noise_tol * sigma_phi) or (weighted and one_step and step < 3 * sigma_phi):
                 converged = True
                 break
+            one_step = False
+        elif step < tol or (scale is not None and step < sigma_phi) or (scale is None and step < 1e-4):
+            # close: the next Newton step lands within ~1 % of sigma; make it the final one
+            final = True
 
-    if variance is None:
-        ss = _residual_sum_squares(image, weights, a0, amps, Phi, bases, grid)
-        chi2 = ss
-    else:
-        D = image - _synthesise(a0, amps, Phi, bases, grid)
-        if weights is not None:
-            D *= weights
-        ss = float(np.vdot(D.ravel(), D.ravel()))
-        D *= D
-        chi2 = float(np.vdot(D.ravel(), wimg.ravel()))
-    dof = max(grid.n - n_par, 1.0)
-    scale = chi2 / dof
+    scale = scale if scale is not None else 0.0
     G = _pose_design(orders, omega, p[3])
-    cells = _cell_averages(a0, amps, orders, variance)
+    cells = _cell_averages(a0, amps, orders, variance if weighted else None, occupancy)
     Hp, Ha = _hessians(amps, G, grid.moments, cells, grid.n)
     cov = scale * np.linalg.inv(Hp)
     sigma_amps = np.sqrt(scale * np.diag(np.linalg.inv(Ha))[1:])
     return LatticeFit(
         phi=p[:2].copy(), theta=float(p[2]), kappa=float(p[3]), a0=float(a0), orders=orders,
-        amps=amps, cov=cov, sigma_amps=sigma_amps, residual_rms=float(np.sqrt(ss / grid.n)),
-        n_pixels=grid.n, iterations=it, converged=converged,
+        amps=amps, cov=cov, sigma_amps=sigma_amps, residual_rms=float(np.sqrt(ss / grid.n)) if ss == ss else math.nan,
+        n_pixels=grid.n, iterations=it, converged=converged, variance=variance, weighted=weighted,
     )

@@ -9,7 +9,7 @@ import numpy as np
 
 from ._validate import as_grey_image, region_weights, saturation_level
 from .errors import PatternNotFoundError
-from .lattice_fit import LatticeFit, component_frequencies, estimate_variance_model, fit_lattice
+from .lattice_fit import LatticeFit, component_frequencies, fit_lattice
 from .measurement import Measurement
 from .patterns import MegarenaPattern, PeriodicPattern
 from .spectrum import DEFAULT_FALSE_ALARM, find_carriers
@@ -56,17 +56,16 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
     keep = [0, 1]
     min_sep = 2 * np.pi * 3.0 / n_side  # three bins of the fitted field
     wrapped = _wrap_freq(omega)
+    a_ref = float(np.max(np.abs(amp[:2])))
     for m in range(2, len(cand)):
-        if abs(amp[m]) < 4.0 * sigma:
+        # significant against the noise, and not numerically nil (noise-free images)
+        if abs(amp[m]) < 4.0 * sigma or abs(amp[m]) < 1e-4 * a_ref:
             continue
         w = wrapped[m]
-        if np.hypot(*w) < min_sep:
+        # near DC or aliased onto its own conjugate (Nyquist): phase not identifiable
+        if np.hypot(*w) < min_sep or np.hypot(*_wrap_freq(2 * w)) < min_sep:
             continue
-        clash = False
-        for k in keep:
-            for sgn in (1, -1):
-                if np.hypot(*_wrap_freq(w - sgn * wrapped[k])) < min_sep:
-                    clash = True
+        clash = any(np.hypot(*_wrap_freq(w - sgn * wrapped[k])) < min_sep for k in keep for sgn in (1, -1))
         if not clash:
             keep.append(m)
     return cand[keep], amp[keep]
@@ -138,31 +137,24 @@ def fit_periodic(
     sub = img[r0:r0 + ch, c0:c0 + cw]
     sub_w = None if weights is None else weights[r0:r0 + ch, c0:c0 + cw]
     orders1 = np.array(_FUNDAMENTALS + (_FIRST_CROSS if harmonics else []))
-    fit = fit_lattice(sub, (xi_x[c0:c0 + cw], xi_y[r0:r0 + ch]), sub_w,
-                      kappa=carriers.kappa, theta=carriers.theta, phi=None, orders=orders1)
     full = (ch, cw) != (H, W)
+    # The noise model is estimated on the crop; the crop fit itself stays uniform-weighted.
+    fit = fit_lattice(sub, (xi_x[c0:c0 + cw], xi_y[r0:r0 + ch]), sub_w,
+                      kappa=carriers.kappa, theta=carriers.theta, phi=None, orders=orders1,
+                      weighting="uniform" if weighting == "auto" else "none")
     if harmonics:
         # Judged on the crop (cheap); what is insignificant there adds little on the whole field.
         orders, amps = _select_harmonics(fit, sub, (xi_x[c0:c0 + cw], xi_y[r0:r0 + ch]), sub_w, min(ch, cw))
     else:
         orders, amps = orders1, fit.amps
     same = len(orders) == len(orders1) and np.array_equal(orders, orders1)
-    if full or not same:
+    if full or not same or fit.variance is not None:
         fit = fit_lattice(img, (xi_x, xi_y), weights, kappa=fit.kappa, theta=fit.theta,
                           phi=fit.phi, orders=orders, amps=fit.amps if same else amps,
-                          a0=fit.a0, noise_var=fit.residual_rms**2)
+                          a0=fit.a0, noise_var=fit.residual_rms**2, variance=fit.variance,
+                          weighting=weighting)
     if not fit.converged:
         raise PatternNotFoundError(f"the lattice fit did not converge in {fit.iterations} iterations")
-    if weighting == "auto":
-        # Shot noise makes the variance follow the pattern; weighting by its inverse restores
-        # the efficiency of maximum likelihood (up to 2x in variance at full contrast) and
-        # makes the reported uncertainty honest.
-        variance = estimate_variance_model(img, weights, fit, (xi_x, xi_y))
-        if variance is not None:
-            fit = fit_lattice(img, (xi_x, xi_y), weights, kappa=fit.kappa, theta=fit.theta, phi=fit.phi,
-                              orders=fit.orders, amps=fit.amps, a0=fit.a0, variance=variance)
-            if not fit.converged:
-                raise PatternNotFoundError(f"the weighted lattice fit did not converge in {fit.iterations} iterations")
     # Gauge: bright dots, so both fundamentals have positive amplitude at phase 0.
     for axis in (0, 1):
         if fit.amps[axis] < 0:

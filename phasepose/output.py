@@ -340,12 +340,17 @@ def read_poses(path) -> dict:
             raise ValueError(f"{path} is empty; it is not a pose table") from None
         _check_header(path, header)
         rows = []
+        bad = None
         for k, rec in enumerate(reader, start=2):
+            if bad is not None:
+                raise ValueError(f"{path} line {bad[0]} has {bad[1]} fields, expected {len(COLUMNS)}")
             if len(rec) != len(COLUMNS):
-                if k > 1 and not rec:
-                    continue
-                raise ValueError(f"{path} line {k} has {len(rec)} fields, expected {len(COLUMNS)}")
+                bad = (k, len(rec))
+                continue
             rows.append({c: _parse(c, t) for c, t in zip(COLUMNS, rec)})
+        if bad is not None:
+            # Only the last line is cut: a run interrupted while writing it (resume removes it).
+            logger.warning("%s: ignoring the incomplete last line %d (an interrupted run)", path, bad[0])
     return table_from_rows(rows)
 
 

@@ -470,7 +470,7 @@ def plot_noise(table, path, *, average: int = 1, frame_interval_s: float | None 
     ax = axs[0, 1]
     ax.scatter(time, l, c=time, s=12, cmap="viridis")
     ax.axhline(l.mean(), color="k", lw=1, label=f"mean {l.mean():.3g} nm")
-    ax.axhspan(l.mean() - rep.std_l_nm, l.mean() + rep.std_l_nm, color="0.8", alpha=0.6,
+    ax.axhspan(l.mean() - rep.std_l_nm, l.mean() + rep.std_l_nm, color="0.85", zorder=0,
                label=f"std_l = {rep.std_l_nm:.3g} nm")
     ax.set_xlabel(f"time ({tunit})")
     ax.set_ylabel("distance to the mean l_j (nm)")
@@ -478,7 +478,7 @@ def plot_noise(table, path, *, average: int = 1, frame_interval_s: float | None 
     ax.legend(loc="upper right", fontsize=8)
     ax = axs[1, 0]
     ax.scatter(time, dth, c=time, s=12, cmap="viridis")
-    ax.axhspan(-rep.std_a_urad, rep.std_a_urad, color="0.8", alpha=0.6, label=f"std_a = {rep.std_a_urad:.3g} urad")
+    ax.axhspan(-rep.std_a_urad, rep.std_a_urad, color="0.85", zorder=0, label=f"std_a = {rep.std_a_urad:.3g} urad")
     ax.axhline(0.0, color="k", lw=1)
     ax.set_xlabel(f"time ({tunit})")
     ax.set_ylabel("theta - mean (urad)")

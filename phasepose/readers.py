@@ -446,8 +446,8 @@ def open_frames(inputs) -> FrameSource:
     Parameters
     ----------
     inputs : FrameSource, array, path, glob, or sequence of paths/globs
-        A :class:`FrameSource` is returned as is; an array ``(N, H, W)`` is wrapped in
-        :class:`ArrayFrames`. Paths: a TIFF file gives all its pages, another image file
+        A :class:`FrameSource` is returned as is; an array ``(N, H, W)`` or a list of
+        2-D arrays is wrapped in :class:`ArrayFrames`. Paths: a TIFF file gives all its pages, another image file
         one frame, a video file all its frames; a folder gives its image and video files
         in natural order; a glob the files it matches, in natural order. Several inputs
         are concatenated in the order given.
@@ -476,6 +476,8 @@ def open_frames(inputs) -> FrameSource:
         return ArrayFrames(inputs)
     if isinstance(inputs, (str, os.PathLike)):
         inputs = [inputs]
+    if isinstance(inputs, Sequence) and len(inputs) and isinstance(inputs[0], np.ndarray):
+        return ArrayFrames(inputs)
     items = [os.fspath(p) for p in inputs]
     if not items:
         raise ValueError("inputs is empty: give at least one image file, folder, glob or video")
