@@ -86,34 +86,66 @@ def component_frequencies(orders: np.ndarray, kappa: float, theta: float) -> np.
     return kappa * np.stack([n1 * c - n2 * s, n1 * s + n2 * c], axis=1)
 
 
-class _Grid:
-    """Pixel coordinates of a crop and the weight moments the Hessian needs."""
+def edge_taper(n: int, width: float) -> np.ndarray:
+    """Raised-cosine apodisation of ``n`` samples, rising over ``width`` samples at each end.
 
-    def __init__(self, xi_x: np.ndarray, xi_y: np.ndarray, weights: np.ndarray | None):
+    Multiplying the residual by it suppresses the spectral leakage of unmodelled harmonics
+    (the Dirichlet side lobes of a bare rectangular field), at a small cost in variance when
+    ``width`` is short beside ``n``.
+    """
+    d = np.minimum(np.arange(n) + 0.5, n - 0.5 - np.arange(n))  # distance to the nearer edge
+    if width <= 0:
+        return np.ones(n)
+    return np.where(d < width, 0.5 - 0.5 * np.cos(np.pi * d / width), 1.0)
+
+
+class _Grid:
+    """Pixel coordinates of a crop, its weights and the weight moments the Hessian needs.
+
+    The weight of a pixel is ``mask * ty[row] * tx[col]``: an optional 0/1 mask and an
+    optional separable taper.
+    """
+
+    def __init__(self, xi_x: np.ndarray, xi_y: np.ndarray, weights: np.ndarray | None, taper=None):
         self.xi_x = xi_x.astype(float)
         self.xi_y = xi_y.astype(float)
         self.weights = weights
-        if weights is None:
-            H, W = xi_y.size, xi_x.size
-            sx, sy = self.xi_x.sum(), self.xi_y.sum()
-            sxx, syy = (self.xi_x**2).sum(), (self.xi_y**2).sum()
-            n = float(H * W)
-            m = np.array([[n, H * sx, W * sy],
-                          [H * sx, H * sxx, sx * sy],
-                          [W * sy, sx * sy, W * syy]])
+        H, W = self.xi_y.size, self.xi_x.size
+        tx, ty = (np.ones(W), np.ones(H)) if taper is None else (np.asarray(taper[0], float), np.asarray(taper[1], float))
+        self.taper = taper
+        self.tx, self.ty = tx, ty
+        self.n = float(H * W) if weights is None else float(weights.sum(dtype=np.float64))
+        self.moments = self._moments(tx, ty)
+        self.moments2 = self._moments(tx**2, ty**2) if taper is not None else self.moments
+        self._w2d = None
+
+    def _moments(self, tx, ty) -> np.ndarray:
+        px = [tx, tx * self.xi_x, tx * self.xi_x**2]
+        py = [ty, ty * self.xi_y, ty * self.xi_y**2]
+        if self.weights is None:
+            sx = [v.sum() for v in px]
+            sy = [v.sum() for v in py]
+            s = lambda a, b: sx[a] * sy[b]  # noqa: E731  sum of w x^a y^b
         else:
-            w = weights.astype(float)
-            row = w.sum(axis=1)  # per row
-            col = w.sum(axis=0)  # per column
-            n = row.sum()
-            sx = col @ self.xi_x
-            sy = row @ self.xi_y
-            sxx = col @ self.xi_x**2
-            syy = row @ self.xi_y**2
-            sxy = self.xi_y @ w @ self.xi_x
-            m = np.array([[n, sx, sy], [sx, sxx, sxy], [sy, sxy, syy]])
-        self.n = float(n)
-        self.moments = m
+            w = self.weights.astype(float)
+            cols = np.stack(px, axis=1)  # (W, 3)
+            rows = np.stack(py, axis=1)  # (H, 3)
+            T = rows.T @ w @ cols  # T[b, a] = sum w ty y^b tx x^a
+            s = lambda a, b: T[b, a]  # noqa: E731
+        return np.array([[s(0, 0), s(1, 0), s(0, 1)],
+                         [s(1, 0), s(2, 0), s(1, 1)],
+                         [s(0, 1), s(1, 1), s(0, 2)]])
+
+    @property
+    def w2d(self) -> np.ndarray | None:
+        """The pixel weights ``mask * taper`` as float32, or None when all are 1."""
+        if self._w2d is None and (self.taper is not None or self.weights is not None):
+            w = np.ones((self.xi_y.size, self.xi_x.size), np.float32) if self.taper is None else \
+                np.outer(self.ty, self.tx).astype(np.float32)
+            if self.weights is not None:
+                w *= self.weights
+            self._w2d = w
+        return self._w2d
 
 
 def _bases(omega: np.ndarray, grid: _Grid):
@@ -143,14 +175,14 @@ def _columns(bases, grid: _Grid) -> np.ndarray:
     return np.concatenate([cx, sx, xx * cx, xx * sx, np.ones_like(xx)], axis=1)
 
 
-def _model_rows(a0, amps, Phi, bases, cols: np.ndarray) -> np.ndarray:
-    """Row projections ``mu @ cols`` of the model, from its low-rank form (no pass over pixels)."""
+def _model_rows(a0, amps, Phi, bases, cols: np.ndarray, grid: "_Grid") -> np.ndarray:
+    """Row projections ``(t mu) @ cols`` of the tapered model, from its low-rank form."""
     cx, sx, cy, sy = bases
     ey_re = cy * np.cos(Phi) - sy * np.sin(Phi)
     ey_im = sy * np.cos(Phi) + cy * np.sin(Phi)
-    left = np.concatenate([ey_re * amps, -ey_im * amps], axis=1)  # (H, 2M)
-    right = np.concatenate([cx, sx], axis=1)  # (W, 2M)
-    return left @ (right.T @ cols) + a0 * cols.sum(axis=0)[None, :]
+    left = np.concatenate([ey_re * amps, -ey_im * amps], axis=1) * grid.ty[:, None]  # (H, 2M)
+    right = np.concatenate([cx, sx], axis=1) * grid.tx[:, None]  # (W, 2M)
+    return left @ (right.T @ cols) + a0 * np.outer(grid.ty, grid.tx @ cols)
 
 
 def _reduce_rows(Z: np.ndarray, Phi, bases, grid: _Grid):
@@ -175,19 +207,19 @@ def _project(D: np.ndarray, Phi, bases, grid: _Grid):
     return _reduce_rows((D @ cols).astype(float), Phi, bases, grid)
 
 
-def _residual_projection(image, weights, a0, amps, Phi, bases, grid: _Grid):
-    """Projections of the weighted residual ``w (image - mu)``.
+def _residual_projection(image, data_w, a0, amps, Phi, bases, grid: _Grid):
+    """Projections of the weighted residual ``w (image - mu)``, ``w = mask * taper``.
 
-    Unweighted: the image is projected once and the model's projection, known in closed
-    form from its low-rank structure, is subtracted in float64. Weighted: the model is
-    synthesised and the residual projected.
+    Unmasked: the weighted image ``data_w`` is projected and the model's projection, known
+    in closed form from its low-rank structure (the taper is separable), is subtracted in
+    float64. Masked: the model is synthesised and the residual projected.
     """
     cols = _columns(bases, grid)
-    if weights is None:
-        Z = (image @ cols.astype(np.float32)).astype(float) - _model_rows(a0, amps, Phi, bases, cols)
+    if grid.weights is None:
+        Z = (data_w @ cols.astype(np.float32)).astype(float) - _model_rows(a0, amps, Phi, bases, cols, grid)
         return _reduce_rows(Z, Phi, bases, grid)
     D = image - _synthesise(a0, amps, Phi, bases, grid)
-    D *= weights
+    D *= grid.w2d
     return _reduce_rows((D @ cols.astype(np.float32)).astype(float), Phi, bases, grid)
 
 
@@ -323,11 +355,12 @@ def _variance_of(mu, variance):
     return np.maximum(alpha + beta * mu, floor)
 
 
-def _hessians(amps, G, moments, cells, n):
+def _hessians(amps, G, moments, cells):
     """Pose Hessian (4x4) and amplitude Hessian ((1+M)x(1+M), order a0, a_1..a_M)."""
     ss, cc, c1, w = cells
     # sum W dmu/dp dmu/dq = sum_{m,n} a_m a_n <W sin_m sin_n> G_m Mo G_n^T
     Hp = np.einsum("m,n,mn,mpi,ij,nqj->pq", amps, amps, ss, G, moments, G)
+    n = moments[0, 0]  # sum of the spatial weights
     M = len(amps)
     Ha = np.empty((M + 1, M + 1))
     Ha[0, 0] = w
@@ -350,6 +383,7 @@ def fit_lattice(
     noise_var: float | None = None,
     variance: tuple[float, float, float] | None = None,
     weighting: str = "auto",
+    taper: tuple[np.ndarray, np.ndarray] | None = None,
     max_iter: int = 40,
     tol: float = 1e-8,
     noise_tol: float = 0.01,
@@ -386,6 +420,9 @@ def fit_lattice(
         step from the uniform optimum is an efficient one-step estimator, and the
         covariance is that of the weighted fit. ``"uniform"``: uniform weights, but the
         variance model is still estimated and returned. ``"none"``: neither.
+    taper : (tx (W,), ty (H,)) or None
+        Separable apodisation of the fitted field (:func:`edge_taper`); the covariance is
+        then the sandwich form.
     max_iter : int
     tol : float
         Convergence on the largest step of the phases (rad), of ``theta`` times the
@@ -400,28 +437,28 @@ def fit_lattice(
     LatticeFit
     """
     orders = np.asarray(orders, dtype=int)
-    grid = _Grid(grid_xi[0], grid_xi[1], weights)
+    grid = _Grid(grid_xi[0], grid_xi[1], weights, taper)
     M = orders.shape[0]
     p = np.array([0.0, 0.0, float(theta), float(kappa)]) if phi is None else np.array(
         [phi[0], phi[1], float(theta), float(kappa)])
     omega = component_frequencies(orders, p[3], p[2])
     bases = _bases(omega, grid)
+    w2d = grid.w2d
+    data_w = image if w2d is None else image * w2d  # weighted image, projected by cheap steps
+    n_w = grid.moments[0, 0]
     if phi is None or amps is None or a0 is None:
-        data = image if weights is None else image * weights
-        S0, _, _, total = _project(data, np.zeros(M), bases, grid)
+        S0, _, _, total = _project(data_w, np.zeros(M), bases, grid)
         if phi is None:
             # D ~ (a/2) N e^{i(Phi - phi_true)}: phi_true = -arg S at Phi = 0
             p[0] = -np.angle(S0[0])
             p[1] = -np.angle(S0[1])
         if a0 is None:
-            a0 = total / grid.n
+            a0 = total / n_w
         if amps is None:
-            amps = (S0 * np.exp(1j * (orders @ p[:2]))).real / (0.5 * grid.n)
+            amps = (S0 * np.exp(1j * (orders @ p[:2]))).real / (0.5 * n_w)
     Phi = orders @ p[:2]
     a0 = float(a0)
     amps = np.asarray(amps, dtype=float).copy()
-    if weights is not None:
-        image = image * weights  # the residual is w (image - mu) = w image - w mu for 0/1 w
     if weighting not in ("auto", "uniform", "none"):
         raise ValueError(f"weighting must be 'auto', 'uniform' or 'none' (got {weighting!r})")
     n_par = 5 + M
@@ -440,7 +477,7 @@ def fit_lattice(
     while it < max_iter:
         it += 1
         if not final:
-            S, Sx, Sy, Ssum = _residual_projection(image, weights, a0, amps, Phi, bases, grid)
+            S, Sx, Sy, Ssum = _residual_projection(image, data_w, a0, amps, Phi, bases, grid)
         else:
             mu = _synthesise(a0, amps, Phi, bases, grid)
             D = image - mu
@@ -467,13 +504,15 @@ def fit_lattice(
                 chi2 = ss
             del mu
             scale = chi2 / dof
+            if grid.taper is not None:
+                D *= w2d
             S, Sx, Sy, Ssum = _reduce_rows((D @ _columns(bases, grid).astype(np.float32)).astype(float),
                                            Phi, bases, grid)
             del D
         g = _pose_gradient(amps, orders, omega, p[3], S, Sx, Sy)
         G = _pose_design(orders, omega, p[3])
         cells = _cell_averages(a0, amps, orders, variance if weighted else None, occupancy)
-        Hp, Ha = _hessians(amps, G, grid.moments, cells, grid.n)
+        Hp, Ha = _hessians(amps, G, grid.moments, cells)
         Hinv = np.linalg.inv(Hp)
         dp = Hinv @ g
         da = np.linalg.solve(Ha, np.concatenate([[Ssum], S.real]))
@@ -498,9 +537,16 @@ def fit_lattice(
     scale = scale if scale is not None else 0.0
     G = _pose_design(orders, omega, p[3])
     cells = _cell_averages(a0, amps, orders, variance if weighted else None, occupancy)
-    Hp, Ha = _hessians(amps, G, grid.moments, cells, grid.n)
-    cov = scale * np.linalg.inv(Hp)
-    sigma_amps = np.sqrt(scale * np.diag(np.linalg.inv(Ha))[1:])
+    Hp, Ha = _hessians(amps, G, grid.moments, cells)
+    Hpi, Hai = np.linalg.inv(Hp), np.linalg.inv(Ha)
+    if grid.taper is None:
+        cov = scale * Hpi
+        sigma_amps = np.sqrt(scale * np.diag(Hai)[1:])
+    else:
+        # weights that are not inverse variances (the taper): sandwich covariance
+        Hp2, Ha2 = _hessians(amps, G, grid.moments2, cells)
+        cov = scale * Hpi @ Hp2 @ Hpi
+        sigma_amps = np.sqrt(scale * np.diag(Hai @ Ha2 @ Hai)[1:])
     return LatticeFit(
         phi=p[:2].copy(), theta=float(p[2]), kappa=float(p[3]), a0=float(a0), orders=orders,
         amps=amps, cov=cov, sigma_amps=sigma_amps, residual_rms=float(np.sqrt(ss / grid.n)) if ss == ss else math.nan,

@@ -9,7 +9,7 @@ import numpy as np
 
 from ._validate import as_grey_image, region_weights, saturation_level
 from .errors import PatternNotFoundError
-from .lattice_fit import LatticeFit, component_frequencies, fit_lattice
+from .lattice_fit import LatticeFit, component_frequencies, edge_taper, fit_lattice
 from .measurement import Measurement
 from .patterns import MegarenaPattern, PeriodicPattern
 from .spectrum import DEFAULT_FALSE_ALARM, find_carriers
@@ -25,7 +25,12 @@ _FUNDAMENTALS = [(1, 0), (0, 1)]
 _FIRST_CROSS = [(1, 1), (1, -1)]
 # Candidate harmonics beyond the fundamentals, lowest orders first (one of each +-pair).
 _CANDIDATES = [(1, 1), (1, -1), (2, 0), (0, 2), (2, 1), (1, 2), (2, -1), (1, -2), (2, 2), (2, -2),
-               (3, 0), (0, 3), (3, 1), (1, 3), (3, -1), (1, -3)]
+               (3, 0), (0, 3), (3, 1), (1, 3), (3, -1), (1, -3), (3, 2), (2, 3), (3, -2), (2, -3),
+               (4, 0), (0, 4), (4, 1), (1, 4), (4, -1), (1, -4), (3, 3), (3, -3),
+               (5, 0), (0, 5), (5, 1), (1, 5), (5, -1), (1, -5)]
+# Most components modelled (fundamentals included): beyond, the least informative are
+# dropped; the edge taper keeps what is left out from biasing the fit.
+_MAX_COMPONENTS = 20
 _MAX_SATURATED = 0.25
 
 
@@ -40,9 +45,10 @@ def _wrap_freq(w: np.ndarray) -> np.ndarray:
     return (w + np.pi) % (2 * np.pi) - np.pi
 
 
-def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple[np.ndarray, np.ndarray]:
-    """Orders worth modelling (significant amplitude, no alias collision with another), and
-    their amplitudes projected on the whole field."""
+def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Orders worth modelling (significant amplitude, no alias collision with another), their
+    amplitudes, and whether the model is complete (nothing significant left out, and nothing
+    significant at the highest candidate orders, beyond which more may hide)."""
     cand = np.array(_FUNDAMENTALS + _CANDIDATES)
     omega = component_frequencies(cand, fit.kappa, fit.theta)
     from .lattice_fit import _bases, _Grid, _project  # local: private helpers of the fit
@@ -54,6 +60,7 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
     amp = S.real / (0.5 * grid.n)
     sigma = fit.residual_rms / math.sqrt(0.5 * grid.n)
     keep = [0, 1]
+    complete = True
     min_sep = 2 * np.pi * 3.0 / n_side  # three bins of the fitted field
     wrapped = _wrap_freq(omega)
     a_ref = float(np.max(np.abs(amp[:2])))
@@ -65,10 +72,19 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
         # near DC or aliased onto its own conjugate (Nyquist): phase not identifiable
         if np.hypot(*w) < min_sep or np.hypot(*_wrap_freq(2 * w)) < min_sep:
             continue
+        if np.max(np.abs(cand[m])) >= 4:
+            complete = False  # significant high orders: still higher ones may matter
         clash = any(np.hypot(*_wrap_freq(w - sgn * wrapped[k])) < min_sep for k in keep for sgn in (1, -1))
         if not clash:
             keep.append(m)
-    return cand[keep], amp[keep]
+        else:
+            complete = False
+    if len(keep) > _MAX_COMPONENTS:
+        complete = False
+        info = amp[keep] ** 2 * np.sum(cand[keep] ** 2, axis=1)  # position information ~ a^2 |n|^2
+        order = np.argsort(-info[2:]) + 2
+        keep = [0, 1] + sorted(np.array(keep)[order[: _MAX_COMPONENTS - 2]].tolist())
+    return cand[keep], amp[keep], complete
 
 
 def _reduce_quarter_turn(phi: np.ndarray, theta: float) -> tuple[np.ndarray, float]:
@@ -139,20 +155,28 @@ def fit_periodic(
     orders1 = np.array(_FUNDAMENTALS + (_FIRST_CROSS if harmonics else []))
     full = (ch, cw) != (H, W)
     # The noise model is estimated on the crop; the crop fit itself stays uniform-weighted.
+    # Edges tapered over two periods (at most 1/8 of the side) unless the model is complete:
+    # the leakage of unmodelled harmonics then no longer biases the fit (a bare rectangle
+    # leaves ~1e-3 px; square dots at 37.5 px/period, 512 px: 0.57 nm bias untapered, 0.04 nm
+    # with two periods), for a few % of variance. The crop fit is always tapered.
+    taper_px = min(2.0 * period, min(H, W) / 8.0)
     fit = fit_lattice(sub, (xi_x[c0:c0 + cw], xi_y[r0:r0 + ch]), sub_w,
                       kappa=carriers.kappa, theta=carriers.theta, phi=None, orders=orders1,
-                      weighting="uniform" if weighting == "auto" else "none")
+                      weighting="uniform" if weighting == "auto" else "none",
+                      taper=(edge_taper(cw, taper_px), edge_taper(ch, taper_px)))
     if harmonics:
         # Judged on the crop (cheap); what is insignificant there adds little on the whole field.
-        orders, amps = _select_harmonics(fit, sub, (xi_x[c0:c0 + cw], xi_y[r0:r0 + ch]), sub_w, min(ch, cw))
+        orders, amps, complete = _select_harmonics(fit, sub, (xi_x[c0:c0 + cw], xi_y[r0:r0 + ch]), sub_w,
+                                                   min(ch, cw))
     else:
-        orders, amps = orders1, fit.amps
+        orders, amps, complete = orders1[:2], fit.amps[:2], False
     same = len(orders) == len(orders1) and np.array_equal(orders, orders1)
     if full or not same or fit.variance is not None:
         fit = fit_lattice(img, (xi_x, xi_y), weights, kappa=fit.kappa, theta=fit.theta,
                           phi=fit.phi, orders=orders, amps=fit.amps if same else amps,
                           a0=fit.a0, noise_var=fit.residual_rms**2, variance=fit.variance,
-                          weighting=weighting)
+                          weighting=weighting,
+                          taper=None if complete else (edge_taper(W, taper_px), edge_taper(H, taper_px)))
     if not fit.converged:
         raise PatternNotFoundError(f"the lattice fit did not converge in {fit.iterations} iterations")
     # Gauge: bright dots, so both fundamentals have positive amplitude at phase 0.

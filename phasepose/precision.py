@@ -28,7 +28,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from .crlb import CRLB, crlb
+
 __all__ = [
+    "CRLB",
+    "crlb",
     "distances_to_mean",
     "position_precision",
     "orientation_precision",

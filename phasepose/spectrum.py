@@ -212,17 +212,11 @@ def find_carriers(
         return best, br, bc
 
     thr2 = math.log(9 / false_alarm)
-    # Is the strongest peak a harmonic of a finer-grained lattice? Try (1,1)/2 combinations and /2.
-    candidates = [(f1x, f1y)]
-    for hx, hy in (((f1x - f1y) / 2, (f1y + f1x) / 2), ((f1x + f1y) / 2, (f1y - f1x) / 2), (f1x / 2, f1y / 2)):
-        if math.hypot(hx, hy) >= 1.0 / pmax:
-            pwr, _, _ = power_at(hx, hy)
-            # Significant, and not mere window leakage of the strong peak (power ratio 1e-2,
-            # an amplitude of 10 %: real fundamentals are comparable to their harmonics).
-            if pwr / local_noise(math.hypot(hx, hy)) > thr1 and pwr > _RELATIVE_POWER * power[r, c]:
-                candidates.insert(0, (hx, hy))
-                break
-    fx1, fy1 = candidates[0]
+    # The strongest peak is a fundamental: for square (or round) dots the harmonic
+    # coefficients obey |c(1,1)/c(1,0)| = |c(1,0)/c(0,0)| <= 1 and |c(2,0)| <= |c(1,0)|, and
+    # optics only attenuate higher frequencies more. (Coded targets put broadband power at
+    # sub-harmonic frequencies, so a search for "finer" lattices there is unsafe.)
+    fx1, fy1 = f1x, f1y
     pw1, r1, c1 = power_at(fx1, fy1)
     pw2, r2, c2 = power_at(-fy1, fx1)
     noise = local_noise(math.hypot(fx1, fy1))
