@@ -12,6 +12,31 @@ from .errors import DecodingError, MeasurementError, PatternNotFoundError
 from .measure import measure
 from .measurement import DecodingInfo, Measurement
 from .patterns import MegarenaPattern, PeriodicPattern, load_pattern, save_pattern
+from .precision import (
+    NoiseReport,
+    allan_deviation,
+    average_frames,
+    crlb,
+    distances_to_mean,
+    linear_drift,
+    noise_report,
+    orientation_precision,
+    plot_noise,
+    position_precision,
+    repeatability,
+)
+from .output import read_poses
+from .readers import (
+    ArrayFrames,
+    ConcatenatedFrames,
+    FrameReadError,
+    FrameSource,
+    ImageFiles,
+    TiffStack,
+    VideoFrames,
+    open_frames,
+)
+from .stack import StackResult, measure_stack, unwrap_poses
 
 __all__ = [
     "__version__",
@@ -25,4 +50,27 @@ __all__ = [
     "MegarenaPattern",
     "load_pattern",
     "save_pattern",
+    "measure_stack",
+    "StackResult",
+    "unwrap_poses",
+    "open_frames",
+    "FrameSource",
+    "FrameReadError",
+    "TiffStack",
+    "ImageFiles",
+    "VideoFrames",
+    "ArrayFrames",
+    "ConcatenatedFrames",
+    "read_poses",
+    "crlb",
+    "position_precision",
+    "orientation_precision",
+    "distances_to_mean",
+    "average_frames",
+    "linear_drift",
+    "allan_deviation",
+    "repeatability",
+    "noise_report",
+    "NoiseReport",
+    "plot_noise",
 ]

@@ -293,6 +293,9 @@ def _variance_model_from(D, mu, weights, grid, a0, amps, Phi, bases, ss):
 
 
 _CELL_BINS = 48
+# Steps (rad) below which a stalled iteration has reached the float32 rounding floor of the
+# synthesised model: 1e-6 rad of phase is ~1e-7 period.
+_ROUNDING_FLOOR = 1e-6
 
 
 def _phase_occupancy(grid: "_Grid", kappa, theta, phi, n: int = _CELL_BINS) -> np.ndarray | None:
@@ -473,6 +476,7 @@ def fit_lattice(
     scale = noise_var
     ss = math.nan
     converged = False
+    prev_step = math.inf
     it = 0
     while it < max_iter:
         it += 1
@@ -529,10 +533,15 @@ def fit_lattice(
             if step < max(tol, noise_tol * sigma_phi) or (weighted and one_step and step < 3 * sigma_phi):
                 converged = True
                 break
+            # At the float32 rounding floor (steps of ~1e-8 rad that no longer shrink): done.
+            if step < _ROUNDING_FLOOR and step > 0.3 * prev_step:
+                converged = True
+                break
             one_step = False
         elif step < tol or (scale is not None and step < sigma_phi) or (scale is None and step < 1e-4):
             # close: the next Newton step lands within ~1 % of sigma; make it the final one
             final = True
+        prev_step = step
 
     scale = scale if scale is not None else 0.0
     G = _pose_design(orders, omega, p[3])
