@@ -114,7 +114,7 @@ class _Grid:
         tx, ty = (np.ones(W), np.ones(H)) if taper is None else (np.asarray(taper[0], float), np.asarray(taper[1], float))
         self.taper = taper
         self.tx, self.ty = tx, ty
-        self.n = float(H * W) if weights is None else float(weights.sum(dtype=np.float64))
+        self.n = float(H * W) if weights is None else float(weights.sum())
         self.moments = self._moments(tx, ty)
         self.moments2 = self._moments(tx**2, ty**2) if taper is not None else self.moments
         self._w2d = None
@@ -127,10 +127,10 @@ class _Grid:
             sy = [v.sum() for v in py]
             s = lambda a, b: sx[a] * sy[b]  # noqa: E731  sum of w x^a y^b
         else:
-            w = self.weights.astype(float)
-            cols = np.stack(px, axis=1)  # (W, 3)
+            w = self.weights  # float32 0/1
+            cols = np.stack(px, axis=1).astype(np.float32)  # (W, 3)
             rows = np.stack(py, axis=1)  # (H, 3)
-            T = rows.T @ w @ cols  # T[b, a] = sum w ty y^b tx x^a
+            T = rows.T @ (w @ cols).astype(float)  # T[b, a] = sum w ty y^b tx x^a
             s = lambda a, b: T[b, a]  # noqa: E731
         return np.array([[s(0, 0), s(1, 0), s(0, 1)],
                          [s(1, 0), s(2, 0), s(1, 1)],

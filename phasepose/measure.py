@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -99,23 +100,20 @@ def _reduce_quarter_turn(phi: np.ndarray, theta: float) -> tuple[np.ndarray, flo
     return phi, theta
 
 
-def fit_periodic(
-    image,
-    *,
-    roi=None,
-    mask=None,
-    period_range_px=(3.0, 50.0),
-    harmonics: bool = True,
-    false_alarm: float = DEFAULT_FALSE_ALARM,
-    min_snr: float = DEFAULT_MIN_SNR,
-    weighting: str = "auto",
-) -> tuple[LatticeFit, tuple[np.ndarray, np.ndarray], tuple[int, int]]:
-    """Fit the lattice model to an image; returns the fit, the grid coordinates and the shape.
+@dataclass
+class Prepared:
+    """An image made ready for fitting: float32 crop, weights, pixel coordinates."""
 
-    This is the pattern-independent core of :func:`measure`; see there for the parameters.
-    """
-    if weighting not in ("auto", "uniform"):
-        raise ValueError(f"weighting must be 'auto' or 'uniform' (got {weighting!r})")
+    shape: tuple[int, int]
+    rows: slice
+    cols: slice
+    img: np.ndarray  # float32 crop, mean-subtracted, zero where masked
+    weights: np.ndarray | None  # 0/1 float32 over the crop, None when all pixels count
+    xi: tuple[np.ndarray, np.ndarray]  # pixel coordinates (columns, rows) from the image centre
+
+
+def prepare_image(image, roi=None, mask=None) -> Prepared:
+    """Validate an image, apply ``roi``/``mask``, ignore saturated pixels, subtract the mean."""
     arr = as_grey_image(image)
     (rows, cols), weights = region_weights(arr.shape, roi, mask)
     img = np.array(arr[rows, cols], dtype=np.float32)
@@ -140,57 +138,129 @@ def fit_periodic(
         img *= weights
     if not np.any(img):
         raise PatternNotFoundError("the image is constant: no lattice to measure")
+    return Prepared(arr.shape, rows, cols, img, weights, _coords(arr.shape, rows, cols))
 
-    carriers = find_carriers(img, weights, period_range_px=period_range_px, false_alarm=false_alarm)
-    xi_x, xi_y = _coords(arr.shape, rows, cols)
 
-    # Stage 1: a central crop of about 24 periods, fundamentals and first cross terms.
-    period = 2 * math.pi / carriers.kappa
-    side = int(min(max(256, 24 * period), 1 << 30))
-    H, W = img.shape
+@dataclass
+class CropFit:
+    """Stage 1: the fit of a central crop, and what the whole-field fit needs from it."""
+
+    fit: LatticeFit
+    window: tuple[slice, slice]  # the crop within the prepared region
+    orders: np.ndarray
+    amps: np.ndarray
+    complete: bool
+    taper_px: float
+
+
+def crop_window(prep: Prepared, period: float) -> tuple[slice, slice]:
+    """Central crop of about 24 periods (at least 256 px) of the prepared region."""
+    side = int(max(256, 24 * period))
+    H, W = prep.img.shape
     ch, cw = min(H, side), min(W, side)
     r0, c0 = (H - ch) // 2, (W - cw) // 2
-    sub = img[r0:r0 + ch, c0:c0 + cw]
-    sub_w = None if weights is None else weights[r0:r0 + ch, c0:c0 + cw]
+    return slice(r0, r0 + ch), slice(c0, c0 + cw)
+
+
+def fit_crop(prep: Prepared, kappa: float, theta: float, *, harmonics: bool, weighting: str,
+             phi=None, weights=None, window=None) -> CropFit:
+    """Fit the central crop (fundamentals and first cross terms), then choose the harmonics.
+
+    ``weights`` (over the prepared region) replaces the prepared weights, e.g. to mask the
+    missing dots of a coded target.
+    """
+    period = 2 * math.pi / kappa
+    rs, cs = window if window is not None else crop_window(prep, period)
+    w_all = prep.weights if weights is None else weights
+    sub = prep.img[rs, cs] if w_all is None else prep.img[rs, cs] * w_all[rs, cs]
+    sub_w = None if w_all is None else w_all[rs, cs]
+    xi = (prep.xi[0][cs], prep.xi[1][rs])
+    H, W = prep.img.shape
     orders1 = np.array(_FUNDAMENTALS + (_FIRST_CROSS if harmonics else []))
-    full = (ch, cw) != (H, W)
-    # The noise model is estimated on the crop; the crop fit itself stays uniform-weighted.
     # Edges tapered over two periods (at most 1/8 of the side) unless the model is complete:
     # the leakage of unmodelled harmonics then no longer biases the fit (a bare rectangle
     # leaves ~1e-3 px; square dots at 37.5 px/period, 512 px: 0.57 nm bias untapered, 0.04 nm
     # with two periods), for a few % of variance. The crop fit is always tapered.
     taper_px = min(2.0 * period, min(H, W) / 8.0)
-    fit = fit_lattice(sub, (xi_x[c0:c0 + cw], xi_y[r0:r0 + ch]), sub_w,
-                      kappa=carriers.kappa, theta=carriers.theta, phi=None, orders=orders1,
+    ch, cw = sub.shape
+    # The noise model is estimated on the crop; the crop fit itself stays uniform-weighted.
+    fit = fit_lattice(sub, xi, sub_w, kappa=kappa, theta=theta, phi=phi, orders=orders1,
                       weighting="uniform" if weighting == "auto" else "none",
                       taper=(edge_taper(cw, taper_px), edge_taper(ch, taper_px)))
     if harmonics:
         # Judged on the crop (cheap); what is insignificant there adds little on the whole field.
-        orders, amps, complete = _select_harmonics(fit, sub, (xi_x[c0:c0 + cw], xi_y[r0:r0 + ch]), sub_w,
-                                                   min(ch, cw))
+        orders, amps, complete = _select_harmonics(fit, sub, xi, sub_w, min(ch, cw))
     else:
         orders, amps, complete = orders1[:2], fit.amps[:2], False
-    same = len(orders) == len(orders1) and np.array_equal(orders, orders1)
-    if full or not same or fit.variance is not None:
-        fit = fit_lattice(img, (xi_x, xi_y), weights, kappa=fit.kappa, theta=fit.theta,
-                          phi=fit.phi, orders=orders, amps=fit.amps if same else amps,
-                          a0=fit.a0, noise_var=fit.residual_rms**2, variance=fit.variance,
-                          weighting=weighting,
-                          taper=None if complete else (edge_taper(W, taper_px), edge_taper(H, taper_px)))
-    if not fit.converged:
-        raise PatternNotFoundError(f"the lattice fit did not converge in {fit.iterations} iterations")
-    # Gauge: bright dots, so both fundamentals have positive amplitude at phase 0.
+    return CropFit(fit, (rs, cs), orders, amps, complete, taper_px)
+
+
+def fit_field(prep: Prepared, crop: CropFit, *, weighting: str, weights=None) -> LatticeFit:
+    """Stage 2: the whole prepared region, from the crop fit."""
+    fit = crop.fit
+    w_all = prep.weights if weights is None else weights
+    img = prep.img if w_all is None or w_all is prep.weights else prep.img * w_all
+    H, W = prep.img.shape
+    orders1 = fit.orders
+    same = len(crop.orders) == len(orders1) and np.array_equal(crop.orders, orders1)
+    if (H, W) == fit_shape(crop) and same and fit.variance is None and w_all is prep.weights and not crop.complete:
+        return fit
+    return fit_lattice(img, prep.xi, w_all, kappa=fit.kappa, theta=fit.theta,
+                       phi=fit.phi, orders=crop.orders, amps=fit.amps if same else crop.amps,
+                       a0=fit.a0, noise_var=fit.residual_rms**2, variance=fit.variance,
+                       weighting=weighting,
+                       taper=None if crop.complete else (edge_taper(W, crop.taper_px), edge_taper(H, crop.taper_px)))
+
+
+def fit_shape(crop: CropFit) -> tuple[int, int]:
+    rs, cs = crop.window
+    return (rs.stop - rs.start, cs.stop - cs.start)
+
+
+def bright_dot_gauge(fit: LatticeFit) -> None:
+    """Bright dots: shift phases by pi where needed so that both fundamentals are positive."""
     for axis in (0, 1):
         if fit.amps[axis] < 0:
             fit.phi[axis] += math.pi
             fit.amps = np.where(fit.orders[:, axis] % 2 == 1, -fit.amps, fit.amps)
+
+
+def check_fit(fit: LatticeFit, min_snr: float) -> None:
+    """Raise PatternNotFoundError unless the fit converged with significant carriers."""
+    if not fit.converged:
+        raise PatternNotFoundError(f"the lattice fit did not converge in {fit.iterations} iterations")
     snr = float(np.min(np.abs(fit.amps[:2]) / fit.sigma_amps[:2]))
-    if snr < min_snr:
+    if not snr >= min_snr:
         raise PatternNotFoundError(
             f"the lattice carriers are not significant (amplitude SNR {snr:.1f} < {min_snr}); "
             "the image is too noisy or has too little contrast"
         )
-    return fit, (xi_x, xi_y), arr.shape
+
+
+def fit_periodic(
+    image,
+    *,
+    roi=None,
+    mask=None,
+    period_range_px=(3.0, 50.0),
+    harmonics: bool = True,
+    false_alarm: float = DEFAULT_FALSE_ALARM,
+    min_snr: float = DEFAULT_MIN_SNR,
+    weighting: str = "auto",
+) -> tuple[LatticeFit, tuple[np.ndarray, np.ndarray], tuple[int, int]]:
+    """Fit the lattice model to an image; returns the fit, the grid coordinates and the shape.
+
+    This is the pattern-independent core of :func:`measure`; see there for the parameters.
+    """
+    if weighting not in ("auto", "uniform"):
+        raise ValueError(f"weighting must be 'auto' or 'uniform' (got {weighting!r})")
+    prep = prepare_image(image, roi, mask)
+    carriers = find_carriers(prep.img, prep.weights, period_range_px=period_range_px, false_alarm=false_alarm)
+    crop = fit_crop(prep, carriers.kappa, carriers.theta, harmonics=harmonics, weighting=weighting)
+    fit = fit_field(prep, crop, weighting=weighting)
+    check_fit(fit, min_snr)
+    bright_dot_gauge(fit)
+    return fit, prep.xi, prep.shape
 
 
 def measure(
@@ -204,6 +274,8 @@ def measure(
     false_alarm: float = DEFAULT_FALSE_ALARM,
     min_snr: float = DEFAULT_MIN_SNR,
     weighting: str = "auto",
+    guard_bits: int = 3,
+    max_bit_errors: int | None = None,
 ) -> Measurement:
     """Measure the pose of a lattice pattern in one image.
 
@@ -238,7 +310,10 @@ def measure(
     -------
     Measurement
         Pose in the conventions of ``conventions.md``: for a periodic pattern ``theta`` in
-        ``(-pi/4, pi/4]`` and ``(x_um, y_um)`` the position of the dot nearest the image centre.
+        ``(-pi/4, pi/4]`` and ``(x_um, y_um)`` the position of the dot nearest the image
+        centre; for a decoded Megarena target ``theta`` in ``(-pi, pi]``, ``(x_um, y_um)``
+        the camera position of the target's origin, ``absolute=True`` and ``decoding``
+        details (:mod:`phasepose.decode`).
 
     Raises
     ------
@@ -247,6 +322,9 @@ def measure(
     PatternNotFoundError
         No significant square lattice in the period range, too few periods in view, or a
         saturated image.
+    DecodingError
+        Coded target whose absolute position cannot be vouched for (too few bits in view,
+        inverted contrast, wrong code depth, too much blur, too small a margin).
 
     Examples
     --------
@@ -262,7 +340,7 @@ def measure(
 
         return measure_megarena(image, pattern, roi=roi, mask=mask, period_range_px=period_range_px,
                                 harmonics=harmonics, false_alarm=false_alarm, min_snr=min_snr,
-                                weighting=weighting)
+                                weighting=weighting, guard_bits=guard_bits, max_bit_errors=max_bit_errors)
     if not isinstance(pattern, PeriodicPattern):
         raise ValueError(
             f"pattern must be a phasepose.PeriodicPattern or MegarenaPattern (got {type(pattern).__name__}); "
@@ -280,17 +358,21 @@ def pose_from_phases(phi, theta, kappa, period_um):
     return c, kappa * period_um / (2 * math.pi)
 
 
-def _pose_covariance(fit: LatticeFit, theta: float, c: np.ndarray, period_um: float, flip) -> np.ndarray:
-    """Covariance of (x, y, theta, pixel size) from that of (phi1, phi2, theta, kappa)."""
-    k = period_um / (2 * math.pi)
+def _pose_covariance_matrix(fit: LatticeFit, theta: float, c: np.ndarray, period_um: float,
+                            dc_dphi: np.ndarray) -> np.ndarray:
+    """Covariance of (x, y, theta, pixel size) from that of (phi1, phi2, theta, kappa).
+
+    ``t = -R(theta) c`` with ``c`` the pattern point at the image centre and
+    ``dc/dphi = dc_dphi`` (um/rad); the pixel size is ``kappa P / 2 pi``.
+    """
     cth, sth = math.cos(theta), math.sin(theta)
     R = np.array([[cth, -sth], [sth, cth]])
     dR = np.array([[-sth, -cth], [cth, -sth]])
     J = np.zeros((4, 4))
-    J[:2, :2] = -R @ flip * k
+    J[:2, :2] = -R @ dc_dphi
     J[:2, 2] = -dR @ c
     J[2, 2] = 1.0
-    J[3, 3] = k
+    J[3, 3] = period_um / (2 * math.pi)
     return J @ fit.cov @ J.T
 
 
@@ -310,7 +392,7 @@ def periodic_measurement(fit: LatticeFit, period_um: float) -> Measurement:
     c = c - period_um * np.round(c / period_um)
     R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
     t = -R @ c
-    cov = _pose_covariance(fit, theta, c, period_um, flip)
+    cov = _pose_covariance_matrix(fit, theta, c, period_um, flip * period_um / (2 * math.pi))
     sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
     return Measurement(
         x_um=float(t[0]), y_um=float(t[1]), theta_rad=float(theta), pixel_size_um=float(pixel),

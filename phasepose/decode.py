@@ -1,0 +1,438 @@
+"""Absolute pose on the Megarena coded target: dot presence, orientation, bits, index.
+
+Steps (``megarena.md``, "What decoding has to find"):
+
+1. The lattice fit of a central crop gives the phase planes: the centre of every lattice
+   cell in view. The contrast of each cell (its centre against its four corners, sampled by
+   bilinear interpolation) normalised by the local level of present dots says whether the
+   dot is there.
+2. The crop is refitted with the missing dots masked (they would bias it), and the cells of
+   the whole field are read with that fit.
+3. The 3x3 super-cell (always-missing dots ``(3k, 3l)``, coding lines ``3k+1``) fixes, per
+   lattice axis, the residue of the lines and the direction in which the index grows, hence
+   the orientation over the full turn (right-handed, never mirrored).
+4. Each coding line gives one bit (mean presence over its always-present crossings), or an
+   erasure when too few cells are seen or the level is ambiguous.
+5. The bits are matched against the code at every offset. The decoded offset must be
+   *vouched for*: any other position of the target would need at least ``guard_bits`` more
+   bit errors than the decoded one (its window differs from the decoded window by
+   ``d_local`` visible bits, so a wrong decode needs ``d_local - errors >= guard_bits`` bit
+   errors). Otherwise :class:`~phasepose.DecodingError` is raised with the figures.
+6. The whole field is refitted with the cells of the missing dots masked, and the fine pose
+   is combined with the decoded indices.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from scipy.ndimage import maximum_filter, median_filter, uniform_filter
+
+from .errors import DecodingError, PatternNotFoundError
+from .lattice_fit import LatticeFit
+from .measure import (
+    Prepared,
+    _pose_covariance_matrix,
+    bright_dot_gauge,
+    check_fit,
+    fit_crop,
+    fit_field,
+    prepare_image,
+)
+from .measurement import DecodingInfo, Measurement
+from .patterns import MegarenaPattern
+from .spectrum import find_carriers
+
+__all__ = ["measure_megarena", "DEFAULT_GUARD_BITS"]
+
+log = logging.getLogger(__name__)
+
+#: Extra bit errors that a wrong position would need beyond those of the decoded one.
+DEFAULT_GUARD_BITS = 3
+# Presence score thresholds: a line is a 1 above, a 0 below; between them it is erased.
+_BIT_HIGH, _BIT_LOW = 0.7, 0.3
+# Cells needed on a coding line (its always-present crossings) to read its bit.
+_MIN_LINE_CELLS = 3
+
+
+@dataclass
+class _Cells:
+    """Cells of the lattice in view, indexed by fit-frame cell coordinates (m1, m2)."""
+
+    m1: np.ndarray  # (n1,) cell indices along the first carrier
+    m2: np.ndarray  # (n2,)
+    score: np.ndarray  # (n2, n1) presence score: ~1 present, ~0 missing, NaN unread
+    contrast: np.ndarray  # (n2, n1) raw dot contrast, NaN unread
+
+
+def _renormalise(cells: _Cells, r1, d1, r2, d2, size: int = 7) -> _Cells:
+    """Presence scores against the local level of the dots that are always present.
+
+    Once the super-cell is known, the cells of lines of class 0 and 2 on both axes (but not
+    the (0, 0) marks) must hold dots: their local mean contrast (normalised convolution over
+    ``size`` x ``size`` cells) is the level a present dot has there, whatever the
+    illumination, blur or vignetting.
+    """
+    c1 = ((cells.m1 - r1) * d1) % 3
+    c2 = ((cells.m2 - r2) * d2) % 3
+    C1, C2 = np.meshgrid(c1, c2)
+    always = (C1 != 1) & (C2 != 1) & ~((C1 == 0) & (C2 == 0)) & np.isfinite(cells.contrast)
+    num = uniform_filter(np.where(always, cells.contrast, 0.0), size, mode="constant")
+    den = uniform_filter(always.astype(float), size, mode="constant")
+    level = np.divide(num, den, out=np.zeros_like(num), where=den > 0.5 / size**2)
+    ref = np.median(level[always]) if always.any() else 0.0
+    ok = np.isfinite(cells.contrast) & (level > 0.2 * ref)
+    score = np.where(ok, cells.contrast / np.where(level > 0, level, 1.0), np.nan)
+    return _Cells(cells.m1, cells.m2, score, cells.contrast)
+
+
+def _frame(fit: LatticeFit):
+    c, s = math.cos(fit.theta), math.sin(fit.theta)
+    return np.array([[c, s], [-s, c]])  # rows: unit vectors of the two carriers (pixels)
+
+
+def _sample(img: np.ndarray, x: np.ndarray, y: np.ndarray, border: int, value: float = 0.0) -> np.ndarray:
+    """Bilinear samples of ``img`` at float pixel positions (any shape; cv2.remap per block)."""
+    shape = x.shape
+    xf = x.astype(np.float32).ravel()
+    yf = y.astype(np.float32).ravel()
+    width = 4096  # cv2.remap takes maps below 32767 rows and columns
+    n = xf.size
+    rows = -(-n // width)
+    pad = rows * width - n
+    mx = np.concatenate([xf, np.zeros(pad, np.float32)]).reshape(rows, width)
+    my = np.concatenate([yf, np.zeros(pad, np.float32)]).reshape(rows, width)
+    out = np.empty((rows, width), np.float32)
+    for r0 in range(0, rows, 32000):
+        out[r0:r0 + 32000] = cv2.remap(img, mx[r0:r0 + 32000], my[r0:r0 + 32000], cv2.INTER_LINEAR,
+                                       borderMode=border, borderValue=value)
+    return out.ravel()[:n].reshape(shape)
+
+
+def _sample_cells(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice, dot_fraction: float) -> _Cells:
+    """Presence scores of the cells whose centres lie inside ``rows x cols`` of the region."""
+    Q = _frame(fit)
+    kappa = fit.kappa
+    period = 2 * math.pi / kappa
+    xi_x, xi_y = prep.xi
+    x0, y0 = xi_x[0], xi_y[0]
+    xs = np.array([xi_x[cols.start], xi_x[cols.stop - 1]])
+    ys = np.array([xi_y[rows.start], xi_y[rows.stop - 1]])
+    corners = np.array([[x, y] for x in xs for y in ys])
+    m_corner = (kappa * corners @ Q.T + fit.phi) / (2 * math.pi)
+    m1 = np.arange(math.floor(m_corner[:, 0].min()), math.ceil(m_corner[:, 0].max()) + 1)
+    m2 = np.arange(math.floor(m_corner[:, 1].min()), math.ceil(m_corner[:, 1].max()) + 1)
+    M1, M2 = np.meshgrid(m1, m2)
+    # cell centre: psi = 2 pi m  =>  xi = Q^T (2 pi m - phi) / kappa
+    cen = (np.stack([2 * math.pi * M1 - fit.phi[0], 2 * math.pi * M2 - fit.phi[1]], axis=-1) / kappa) @ Q
+    col = cen[..., 0] - x0
+    row = cen[..., 1] - y0
+    margin = 0.5 * period + 1.0
+    inside = ((col >= cols.start + margin) & (col <= cols.stop - 1 - margin)
+              & (row >= rows.start + margin) & (row <= rows.stop - 1 - margin))
+    # samples: 3x3 inside the dot (at +-1/4 of its side) and the four cell corners
+    q = 0.25 * dot_fraction * period
+    offs_in = [(a, b) for a in (-q, 0.0, q) for b in (-q, 0.0, q)]
+    h = 0.5 * period
+    offs_bg = [(-h, -h), (-h, h), (h, -h), (h, h)]
+    offs = np.array(offs_in + offs_bg) @ Q  # pattern-frame offsets -> pixel offsets
+    mx = (col.ravel()[:, None] + offs[None, :, 0]).astype(np.float32)
+    my = (row.ravel()[:, None] + offs[None, :, 1]).astype(np.float32)
+    vals = _sample(prep.img, mx, my, cv2.BORDER_REPLICATE)
+    centre = vals[:, : len(offs_in)].mean(axis=1)
+    back = vals[:, len(offs_in):].mean(axis=1)
+    contrast = (centre - back).reshape(M1.shape).astype(float)
+    ok = inside
+    if prep.weights is not None:
+        wv = _sample(prep.weights, mx, my, cv2.BORDER_CONSTANT, 0.0)
+        ok = ok & (wv.min(axis=1).reshape(M1.shape) > 0.999)
+    contrast[~ok] = np.nan
+    if not np.isfinite(contrast).any():
+        raise DecodingError("no lattice cell could be read in the field of view")
+    # Local level of present dots: the maximum over 7x7 cells (every such window of the
+    # target holds present dots) of the 3x3-median-filtered contrast (isolated bright specks
+    # removed); only a first guess, refined once the super-cell is known (_renormalise).
+    filled = np.where(np.isfinite(contrast), contrast, np.nanmedian(contrast))
+    level = maximum_filter(median_filter(filled, size=3, mode="nearest"), size=7, mode="nearest")
+    ref = np.nanmedian(level[ok]) if ok.any() else 0.0
+    score = np.where(ok & (level > 0.2 * ref) & (level > 0), contrast / np.where(level > 0, level, 1.0), np.nan)
+    return _Cells(m1, m2, score, contrast)
+
+
+def _class_table(cells: _Cells) -> np.ndarray:
+    """Mean presence score per residue class (m1 mod 3, m2 mod 3)."""
+    T = np.full((3, 3), np.nan)
+    for a in range(3):
+        for b in range(3):
+            v = cells.score[np.ix_(cells.m2 % 3 == b, cells.m1 % 3 == a)]
+            if np.isfinite(v).any():
+                T[a, b] = np.nanmean(v)
+    return T
+
+
+def _orientation(cells: _Cells):
+    """Residues ``r`` and index directions ``d`` per axis from the super-cell pattern.
+
+    Pattern class of fit index ``m`` along an axis: ``((m - r) d) mod 3``; class 0 lines
+    hold the always-missing dots, class 1 lines the bits. Expected mean presence:
+    (0,0) -> 0; classes in {0,2}^2 otherwise -> 1; (1, {0,2}) -> p1; ({0,2}, 1) -> p2;
+    (1,1) -> p1 p2, with p the share of 1-bits in view.
+    """
+    T = _class_table(cells)
+    if not np.isfinite(T).all():
+        raise DecodingError("too few lattice cells in view to see the 3x3 super-cell of the code")
+    fits = []
+    for r1 in range(3):
+        for r2 in range(3):
+            for d1 in (1, -1):
+                for d2 in (1, -1):
+                    c1 = ((np.arange(3) - r1) * d1) % 3
+                    c2 = ((np.arange(3) - r2) * d2) % 3
+                    C1, C2 = np.meshgrid(c1, c2, indexing="ij")  # class of table entry [a, b]
+                    sel1 = (C1 == 1) & (C2 != 1)
+                    sel2 = (C2 == 1) & (C1 != 1)
+                    p1 = float(np.clip(T[sel1].mean(), 0, 1))
+                    p2 = float(np.clip(T[sel2].mean(), 0, 1))
+                    E = np.ones((3, 3))
+                    E[(C1 == 0) & (C2 == 0)] = 0.0
+                    E[sel1] = p1
+                    E[sel2] = p2
+                    E[(C1 == 1) & (C2 == 1)] = p1 * p2
+                    fits.append((float(np.sum((T - E) ** 2)), r1, r2, d1, d2, p1, p2))
+    fits.sort(key=lambda f: f[0])
+    best, second = fits[0], fits[1]
+    rms = math.sqrt(best[0] / 9)
+    if rms > 0.2:
+        raise DecodingError(
+            f"the dots do not follow the Megarena 3x3 super-cell (misfit {rms:.2f}); inverted contrast, "
+            "a different target or too much blur"
+        )
+    if second[0] - best[0] < 0.05:
+        raise DecodingError(
+            "the orientation of the code is ambiguous in this view (too few coding lines with both bit "
+            f"values; misfit {rms:.2f} vs {math.sqrt(second[0] / 9):.2f}); use a larger field of view"
+        )
+    return best[1:5]
+
+
+def _line_bits(cells: _Cells, axis: int, r_a: int, d_a: int, r_b: int, d_b: int):
+    """Bits of the coding lines along ``axis`` (0: lines of constant m1), in index order.
+
+    Returns (fit indices of the lines, bits (0/1), valid mask, scores).
+    """
+    m_a, m_b = (cells.m1, cells.m2) if axis == 0 else (cells.m2, cells.m1)
+    score = cells.score if axis == 0 else cells.score.T  # rows: m_b, cols: m_a
+    coding = m_a[((m_a - r_a) * d_a) % 3 == 1]
+    cross = ((m_b - r_b) * d_b) % 3 == 2  # always-present crossings
+    lines = np.sort(coding * d_a) * d_a  # ascending pattern index
+    bits, valid, vals = [], [], []
+    for m in lines:
+        col = score[cross, np.searchsorted(m_a, m)]
+        col = col[np.isfinite(col)]
+        s = float(np.mean(col)) if col.size else math.nan
+        ok = col.size >= _MIN_LINE_CELLS and (s >= _BIT_HIGH or s <= _BIT_LOW)
+        bits.append(1 if s >= 0.5 else 0)
+        valid.append(ok)
+        vals.append(s)
+    return lines, np.array(bits, dtype=np.uint8), np.array(valid, dtype=bool), np.array(vals)
+
+
+@dataclass
+class _AxisDecode:
+    index0: int  # pattern index of the fit cell m = 0 along this axis
+    visible: int
+    errors: int
+    margin: int
+
+
+def _decode_axis(code: np.ndarray, lines, bits, valid, d_a, n: int, guard: int, max_errors, name: str):
+    n_valid = int(valid.sum())
+    if n_valid < n:
+        raise DecodingError(
+            f"only {n_valid} readable bits along the {name} axis, {n} needed for a {n}-bit code; "
+            "use a larger field of view (at least 3(n+1) periods), focus, or clean the target"
+        )
+    # trim erased lines at both ends: the window is the span of readable bits
+    idx = np.flatnonzero(valid)
+    lo, hi = idx[0], idx[-1] + 1
+    lines, bits, valid = lines[lo:hi], bits[lo:hi], valid[lo:hi]
+    L = bits.size
+    K = code.size
+    if L > K:
+        raise DecodingError(f"{L} coding lines along the {name} axis exceed the {K} of the target")
+    windows = sliding_window_view(code, L)  # (K - L + 1, L)
+    mism = ((windows != bits[None, :]) & valid[None, :]).sum(axis=1)
+    k_best = int(np.argmin(mism))
+    e_best = int(mism[k_best])
+    others = np.delete(mism, k_best)
+    e_second = int(others.min()) if others.size else L
+    d_local = ((windows != windows[k_best][None, :]) & valid[None, :]).sum(axis=1)
+    d_local = int(np.delete(d_local, k_best).min()) if K - L + 1 > 1 else L
+    cap = max(1, n_valid // 6) if max_errors is None else int(max_errors)
+    log.debug("%s axis: %d bits (%d readable), offset %d, errors %d, next %d, d_local %d",
+              name, L, n_valid, k_best, e_best, e_second, d_local)
+    if e_best > cap or d_local - e_best < guard:
+        raise DecodingError(
+            f"the code along the {name} axis cannot be vouched for: {n_valid} readable bits, best offset "
+            f"with {e_best} bit errors, next-best with {e_second} (margin {e_second - e_best}); another "
+            f"position would need only {d_local - e_best} more bit errors (guard {guard}), at most {cap} "
+            "errors tolerated; use a larger field of view or a cleaner image"
+        )
+    # coding line t = 0 (at fit index lines[0]) has pattern index 3 k + 1
+    index0 = 3 * k_best + 1 - d_a * int(lines[0])
+    return _AxisDecode(index0=index0, visible=n_valid, errors=e_best, margin=e_second - e_best)
+
+
+def _missing_dot_weights(prep: Prepared, fit: LatticeFit, m1, m2, present: np.ndarray) -> np.ndarray:
+    """0/1 pixel weights over the region: 0 on the cells of missing dots (and prior masks)."""
+    H, W = prep.img.shape
+    kappa = fit.kappa
+    c, s = math.cos(fit.theta), math.sin(fit.theta)
+    x0, y0 = prep.xi[0][0], prep.xi[1][0]
+    k = kappa / (2 * math.pi)
+    A = np.array([[k * c, k * s, (kappa * (c * x0 + s * y0) + fit.phi[0]) / (2 * math.pi) - m1[0]],
+                  [-k * s, k * c, (kappa * (-s * x0 + c * y0) + fit.phi[1]) / (2 * math.pi) - m2[0]]])
+    src = present.astype(np.uint8)  # [m2 - m2[0], m1 - m1[0]]
+    # nearest cell centre (cv2 rounds to nearest); outside the sampled cells: keep
+    w = cv2.warpAffine(src, A, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=1).astype(np.float32)
+    if prep.weights is not None:
+        w *= prep.weights
+    return w
+
+
+def _dot_fraction(pattern: MegarenaPattern) -> float:
+    return pattern.dot_size_um / pattern.period_um
+
+
+def measure_megarena(
+    image,
+    pattern: MegarenaPattern,
+    *,
+    roi=None,
+    mask=None,
+    period_range_px=(3.0, 50.0),
+    harmonics: bool = True,
+    false_alarm: float = 1e-6,
+    min_snr: float = 8.0,
+    weighting: str = "auto",
+    guard_bits: int = DEFAULT_GUARD_BITS,
+    max_bit_errors: int | None = None,
+) -> Measurement:
+    """Absolute pose of a Megarena target (called by :func:`phasepose.measure`).
+
+    ``guard_bits``: extra bit errors a wrong position would need (default 3).
+    ``max_bit_errors``: most bit errors tolerated per axis (default ``max(1, bits // 6)``).
+    """
+    if weighting not in ("auto", "uniform"):
+        raise ValueError(f"weighting must be 'auto' or 'uniform' (got {weighting!r})")
+    if int(guard_bits) < 1:
+        raise ValueError(f"guard_bits must be >= 1 (got {guard_bits})")
+    prep = prepare_image(image, roi, mask)
+    carriers = find_carriers(prep.img, prep.weights, period_range_px=period_range_px, false_alarm=false_alarm)
+    frac = _dot_fraction(pattern)
+
+    # 1. crop fit (biased by the missing dots), gauge, polarity
+    crop = fit_crop(prep, carriers.kappa, carriers.theta, harmonics=harmonics, weighting=weighting)
+    fit = crop.fit
+    check_fit(fit, min_snr)
+    bright_dot_gauge(fit)
+    _check_polarity(fit)
+    rs, cs = crop.window
+
+    # 2. mask the missing dots of the crop and refit it
+    cells = _sample_cells(prep, fit, rs, cs, frac)
+    present = ~(cells.score < 0.5)  # NaN (unread) counts as present: not masked
+    w = _missing_dot_weights(prep, fit, cells.m1, cells.m2, present)
+    crop = fit_crop(prep, fit.kappa, fit.theta, harmonics=harmonics, weighting=weighting,
+                    phi=fit.phi, weights=w, window=crop.window)
+    fit = crop.fit
+    check_fit(fit, min_snr)
+    bright_dot_gauge(fit)
+
+    # 3-5. read the whole field and decode
+    H, W = prep.img.shape
+    cells = _sample_cells(prep, fit, slice(0, H), slice(0, W), frac)
+    r1, r2, d1, d2 = _orientation(cells)
+    cells = _renormalise(cells, r1, d1, r2, d2)
+    code = pattern.bits
+    n = pattern.code_depth
+    lines1, bits1, valid1, _ = _line_bits(cells, 0, r1, d1, r2, d2)
+    lines2, bits2, valid2, _ = _line_bits(cells, 1, r2, d2, r1, d1)
+    ax1 = _decode_axis(code, lines1, bits1, valid1, d1, n, guard_bits, max_bit_errors, "first")
+    ax2 = _decode_axis(code, lines2, bits2, valid2, d2, n, guard_bits, max_bit_errors, "second")
+
+    # axis index I_a(m) = index0 + d_a m; which axis carries columns j depends on the quadrant
+    quadrant = {(1, 1): 0, (-1, 1): 1, (-1, -1): 2, (1, -1): 3}[(d1, d2)]
+    j_axis = 0 if quadrant in (0, 2) else 1
+
+    # 6. fine fit of the whole field with the missing dots masked
+    M1, M2 = np.meshgrid(cells.m1, cells.m2)
+    I1 = ax1.index0 + d1 * M1
+    I2 = ax2.index0 + d2 * M2
+    jj, ii = (I1, I2) if j_axis == 0 else (I2, I1)
+    present = pattern.dot_present(ii, jj)
+    w = _missing_dot_weights(prep, fit, cells.m1, cells.m2, present)
+    fine = fit_field(prep, crop, weighting=weighting, weights=w)
+    check_fit(fine, min_snr)
+    bright_dot_gauge(fine)
+    # the fine fit must stay on the cells it was decoded on (phase change below a quarter cell)
+    dphi = (fine.phi - fit.phi + math.pi) % (2 * math.pi) - math.pi
+    if np.max(np.abs(dphi)) > math.pi / 2:
+        raise DecodingError("the fine fit moved by more than a quarter period from the decoded cells")
+    fine.phi = fit.phi + dphi
+    return _absolute_measurement(fine, pattern, (ax1, ax2), (d1, d2), quadrant, j_axis)
+
+
+def _check_polarity(fit: LatticeFit) -> None:
+    """Bright dots make the (1,1) harmonic positive in the bright-dot gauge; dark dots negative."""
+    rows = [k for k, o in enumerate(fit.orders.tolist()) if o in ([1, 1], [1, -1])]
+    if not rows:
+        return
+    a = fit.amps[rows]
+    z = a / fit.sigma_amps[rows]
+    if np.all(z < -5):
+        raise DecodingError(
+            "the image shows dark dots on a bright background (inverted contrast): the code cannot be "
+            "read as bright dots; check the illumination (bright field vs dark field) or invert the image"
+        )
+
+
+def _absolute_measurement(fit: LatticeFit, pattern, axes, dirs, quadrant: int, j_axis: int) -> Measurement:
+    P = pattern.period_um
+    phi = fit.phi
+    # continuous pattern index of the image centre along each fit axis: I_a(phi_a / 2 pi)
+    Ic = [axes[a].index0 + dirs[a] * phi[a] / (2 * math.pi) for a in (0, 1)]
+    i_axis = 1 - j_axis
+    c = np.array([P * Ic[j_axis], P * Ic[i_axis]])  # pattern point at the image centre
+    theta = fit.theta + quadrant * math.pi / 2
+    theta = math.atan2(math.sin(theta), math.cos(theta))
+    if theta <= -math.pi:
+        theta += 2 * math.pi
+    R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+    t = -R @ c
+    # dc/dphi: c_u from the j axis, c_v from the i axis, each P d_a / 2 pi
+    A = np.zeros((2, 2))
+    A[0, j_axis] = P * dirs[j_axis] / (2 * math.pi)
+    A[1, i_axis] = P * dirs[i_axis] / (2 * math.pi)
+    cov = _pose_covariance_matrix(fit, theta, c, P, A)
+    sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    info = DecodingInfo(
+        row_index=int(round(Ic[i_axis])), col_index=int(round(Ic[j_axis])),
+        bits_visible=(axes[i_axis].visible, axes[j_axis].visible),
+        bit_errors=(axes[i_axis].errors, axes[j_axis].errors),
+        margin=(axes[i_axis].margin, axes[j_axis].margin),
+        quadrant=quadrant,
+    )
+    return Measurement(
+        x_um=float(t[0]), y_um=float(t[1]), theta_rad=float(theta), pixel_size_um=float(fit.kappa * P / (2 * math.pi)),
+        sigma_x_um=float(sig[0]), sigma_y_um=float(sig[1]), sigma_theta_rad=float(sig[2]),
+        sigma_pixel_size_um=float(sig[3]), absolute=True, period_px=2 * math.pi / fit.kappa,
+        snr=float(np.min(np.abs(fit.amps[:2]) / fit.sigma_amps[:2])), residual=fit.residual_rms,
+        n_periods=float(math.sqrt(fit.n_pixels)) * fit.kappa / (2 * math.pi), decoding=info,
+    )

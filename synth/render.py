@@ -1,0 +1,221 @@
+"""Image formation: pattern + pose + camera -> image.
+
+:func:`intensity` gives the optical image of the pattern, blurred by the PSF and averaged
+over each pixel's aperture (pattern intensity units, 0..1); :func:`expected_electrons`
+and :func:`render` add illumination and the sensor (:mod:`synth.sensor`).
+
+How the optical image is computed (every method's cost depends on the field of view only,
+never on the target's size or on where on the target the view is):
+
+* infinite periodic lattices (``PeriodicPattern`` without extent, or a view well inside
+  it): a finite sum of plane waves, exact (:mod:`synth._harmonic`); for square dots the
+  series is cut where the optics OTF is below 1e-16 (Gaussian) or at the cut-off (Airy);
+  when that needs more than ``HARMONIC_MAX_WAVES`` waves (Gaussian PSF sharp compared
+  with the period) the line-sum method below is used instead (same accuracy, faster);
+* square dots without a PSF: exact pixel-area integration (:mod:`synth._area`);
+* Megarena targets and lattices of finite extent (:mod:`synth._lines`): the field is a
+  difference of separable products of 1-D line sums in the pattern frame; with a Gaussian
+  PSF the 2-D transfer (OTF x pixel aperture) is expanded in a few separable terms
+  (rank 4-5, residual < 1e-10) and each filtered line sum is tabulated exactly from its
+  analytic spectrum; an Airy PSF is applied by FFT refiltering on a padded grid (error
+  ~4e-5 of full scale from the margin); the raised-cosine profile without PSF by
+  aperture quadrature.
+
+Measured accuracies (tests/test_render.py): cosine lattice against its closed form
+< 1e-13; square dots and Megarena against brute-force sums over dots ~3e-10;
+sharp dots against polygon clipping < 1e-12.
+
+Conventions (``conventions.md``): ``img[row, col]``, pixel ``(row, col)`` covers
+``[col - 1/2, col + 1/2] x [row - 1/2, row + 1/2]``, camera origin at the image centre,
+pose ``(x_um, y_um, theta_rad)`` puts pattern point ``p`` at ``X = R(theta) p + t``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from phasepose.patterns import MegarenaPattern, PeriodicPattern
+
+from . import _harmonic, sensor
+from .camera import Camera
+
+__all__ = ["render", "intensity", "expected_electrons", "check_pose"]
+
+log = logging.getLogger(__name__)
+
+#: Square dots with a Gaussian PSF are rendered by plane waves up to this per-axis order
+#: and this many waves, else by the line-sum method (both exact to ~1e-10).
+HARMONIC_MAX_ORDER = 200
+HARMONIC_MAX_WAVES = 600
+
+
+def check_pose(pose) -> tuple[float, float, float]:
+    """``pose`` as three finite floats ``(x_um, y_um, theta_rad)``.
+
+    Accepts a sequence of three numbers or an object with ``x_um``, ``y_um`` and
+    ``theta_rad`` attributes (e.g. a :class:`phasepose.Measurement`).
+    """
+    if all(hasattr(pose, a) for a in ("x_um", "y_um", "theta_rad")):
+        pose = (pose.x_um, pose.y_um, pose.theta_rad)
+    try:
+        vals = tuple(float(v) for v in pose)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"pose must be three numbers (x_um, y_um, theta_rad) (got {pose!r}); "
+            "e.g. pose=(0.0, 0.0, 0.0)"
+        ) from None
+    if len(vals) != 3:
+        raise ValueError(f"pose must have 3 elements (x_um, y_um, theta_rad) (got {len(vals)}: {pose!r})")
+    for name, v in zip(("x_um", "y_um", "theta_rad"), vals):
+        if not math.isfinite(v):
+            raise ValueError(f"pose {name} must be finite (got {v!r}); NaN or inf cannot be rendered")
+    if abs(vals[0]) > 1e9 or abs(vals[1]) > 1e9:
+        raise ValueError(f"pose x_um, y_um must be within +-1e9 um (got {vals[:2]})")
+    return vals
+
+
+def _check(pattern, camera):
+    if not isinstance(pattern, (PeriodicPattern, MegarenaPattern)):
+        raise ValueError(
+            "pattern must be a phasepose.PeriodicPattern or phasepose.MegarenaPattern "
+            f"(got {type(pattern).__name__}); build one or read it with phasepose.load_pattern(path)"
+        )
+    if not isinstance(camera, Camera):
+        raise ValueError(f"camera must be a synth.Camera (got {type(camera).__name__}); e.g. synth.Camera()")
+
+
+def _view_inside_extent(pattern, pose, camera, margin_um) -> bool:
+    """Whether the view plus ``margin_um`` lies inside a finite lattice's dot extent."""
+    if pattern.n_rows is None and pattern.n_cols is None:
+        return True
+    x, y, th = pose
+    h, w = camera.shape
+    hx = (w / 2.0) * camera.pixel_size_um + margin_um
+    hy = (h / 2.0) * camera.pixel_size_um + margin_um
+    corners = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]]) - [x, y]
+    c, s = math.cos(th), math.sin(th)
+    u = c * corners[:, 0] + s * corners[:, 1]
+    v = -s * corners[:, 0] + c * corners[:, 1]
+    p = pattern.period_um
+    ok = True
+    # The lattice holds dots 0..n-1; its field stays periodic up to half a period beyond.
+    if pattern.n_cols is not None:
+        ok &= u.min() >= 0.5 * p and u.max() <= (pattern.n_cols - 1.5) * p
+    if pattern.n_rows is not None:
+        ok &= v.min() >= 0.5 * p and v.max() <= (pattern.n_rows - 1.5) * p
+    return bool(ok)
+
+
+def _psf_margin_um(camera) -> float:
+    if camera.psf == "gaussian":
+        return 10.0 * camera.psf_sigma_um
+    if camera.psf == "airy":
+        return 40.0 * camera.wavelength_um / camera.numerical_aperture
+    return 0.0
+
+
+def intensity(pattern, pose, camera) -> np.ndarray:
+    """Optical image: the pattern intensity (0..1) blurred and averaged over each pixel.
+
+    Parameters
+    ----------
+    pattern : PeriodicPattern or MegarenaPattern
+    pose : (x_um, y_um, theta_rad)
+        Pattern point ``p`` appears at camera point ``R(theta) p + (x_um, y_um)``.
+    camera : Camera
+
+    Returns
+    -------
+    numpy.ndarray, float64, shape ``camera.shape``; the pixel mean of the PSF-blurred
+    pattern intensity over the pixel's aperture.
+
+    Examples
+    --------
+    >>> import phasepose, synth
+    >>> cam = synth.Camera(shape=(32, 48), pixel_size_um=1.0)
+    >>> img = synth.intensity(phasepose.PeriodicPattern(5.0, profile="cosine"), (0, 0, 0.1), cam)
+    >>> img.shape, bool(0 <= img.min() <= img.max() <= 1)
+    ((32, 48), True)
+    """
+    _check(pattern, camera)
+    pose = check_pose(pose)
+    sharp_square = pattern.profile == "square" and (
+        camera.psf == "none" or (camera.psf == "gaussian" and camera.psf_sigma_um == 0)
+    )
+    if sharp_square:
+        from . import _area
+
+        return _area.square_dots_intensity(pattern, pose, camera)
+    if isinstance(pattern, PeriodicPattern) and _view_inside_extent(pattern, pose, camera, _psf_margin_um(camera)):
+        m_max = _harmonic.harmonic_limit(pattern, camera)
+        # Plane waves cost ~ (number of waves) per pixel, the line-sum method ~ its rank
+        # (4-6 for a Gaussian PSF): beyond a few hundred waves (PSF sharp compared with the
+        # period) the latter is faster. The Airy PSF is band-limited: few waves, exact.
+        # The Airy path for coded targets is approximate (margin), so periodic lattices
+        # keep the exact series up to four times more waves.
+        max_waves = HARMONIC_MAX_WAVES if camera.psf == "gaussian" else 4 * HARMONIC_MAX_WAVES
+        if m_max <= HARMONIC_MAX_ORDER:
+            waves = _harmonic.plane_waves(pattern, pose, camera, m_max)
+            if waves[0].size <= max_waves:
+                return _harmonic.periodic_intensity(pattern, pose, camera, waves=waves)
+    from . import _lines
+
+    return _lines.lines_intensity(pattern, pose, camera)
+
+
+def expected_electrons(pattern, pose, camera, *, fixed_pattern: bool = True) -> np.ndarray:
+    """Mean electrons per pixel (float64), before saturation and digitisation.
+
+    ``eta * photons * PRNU + dark electrons + DSNU`` (:mod:`synth.sensor`); with
+    ``fixed_pattern=False`` the PRNU and DSNU maps are left out.
+    """
+    return sensor.expected_electrons(intensity(pattern, pose, camera), camera, fixed_pattern=fixed_pattern)
+
+
+def render(pattern, pose, camera=None, *, rng=None, noise: bool = True, return_expected: bool = False):
+    """Render one camera frame of ``pattern`` at ``pose``.
+
+    Parameters
+    ----------
+    pattern : PeriodicPattern or MegarenaPattern
+    pose : (x_um, y_um, theta_rad)
+        Pattern point ``p`` appears at camera point ``R(theta) p + (x_um, y_um)``
+        (``conventions.md``); any position on the target renders equally fast.
+    camera : Camera, optional
+        Default ``Camera()``.
+    rng : int or numpy.random.Generator, optional
+        Per-frame noise (shot, dark, read). The fixed-pattern noise comes from
+        ``camera.seed`` and is the same in every frame.
+    noise : bool
+        ``False``: the noise-free image of an ideal uniform sensor (no temporal and no
+        fixed-pattern noise), still saturated, offset and rounded to integers.
+    return_expected : bool
+        Also return the float64 expected electrons per pixel (the mean of the model used,
+        fixed-pattern maps included when ``noise=True``).
+
+    Returns
+    -------
+    image : numpy.ndarray of ``camera.dtype`` (uint8 or uint16), shape ``camera.shape``
+    expected : numpy.ndarray of float64, only with ``return_expected=True``
+
+    Examples
+    --------
+    >>> import phasepose, synth
+    >>> cam = synth.Camera(shape=(64, 64))
+    >>> img = synth.render(phasepose.PeriodicPattern(9.0), (1.0, -2.0, 0.05), cam, rng=0)
+    >>> img.dtype, img.shape
+    (dtype('uint16'), (64, 64))
+    """
+    if camera is None:
+        camera = Camera()
+    if not isinstance(noise, (bool, np.bool_)):
+        raise ValueError(f"noise must be True or False (got {noise!r})")
+    if noise:
+        gen = sensor.as_generator(rng)  # validate before the (costly) optics
+    else:
+        gen = None
+    img, expected = sensor.expose(intensity(pattern, pose, camera), camera, gen, noise=noise)
+    return (img, expected) if return_expected else img

@@ -1,0 +1,147 @@
+"""Absolute decoding of the Megarena target: correct or DecodingError, never a wrong index."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import phasepose
+import synth
+from phasepose import DecodingError, MeasurementError, MegarenaPattern
+from conftest import pose_looking_at
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def render_view(pattern, c_um, theta, *, shape=(384, 384), period_px=6.5, rng=0, **camera):
+    cam = synth.Camera(shape=shape, pixel_size_um=pattern.period_um / period_px, **camera)
+    return synth.render(pattern, pose_looking_at(c_um[0], c_um[1], theta), cam, rng=rng)
+
+
+def check_absolute(m, c_um, theta, pattern, tol_um):
+    assert m.absolute
+    dc = np.array(m.center_um) - np.asarray(c_um)
+    dth = (m.theta_rad - theta + math.pi) % (2 * math.pi) - math.pi
+    assert np.hypot(*dc) < tol_um, dc
+    assert abs(dth) < 1e-4, dth
+    assert -math.pi < m.theta_rad <= math.pi
+    # decoded lattice indices of the dot nearest the centre
+    assert m.decoding.col_index == round(c_um[0] / pattern.period_um)
+    assert m.decoding.row_index == round(c_um[1] / pattern.period_um)
+
+
+@pytest.mark.parametrize("theta", [0.1, 1.7, -2.9, -1.3, math.pi])
+def test_all_quadrants_12bit_far_on_the_target(theta):
+    pat = MegarenaPattern(period_um=9.0, code_depth=12)
+    c = (83_456.7, 27_001.3)  # um, far from the origin of the 110.9 mm target
+    img = render_view(pat, c, theta, shape=(448, 448), period_px=5.5, rng=1)
+    m = phasepose.measure(img, pat)
+    # shot + read noise: sigma of the centre ~ 1 nm here; 20 nm is a >10-sigma bound
+    check_absolute(m, c, theta, pat, tol_um=0.02)
+    assert m.decoding.quadrant == int(round(((theta + math.pi / 4) % (2 * math.pi)) // (math.pi / 2))) % 4
+
+
+@pytest.mark.parametrize("depth", [8, 10])
+def test_other_depths_and_pose_reporting(depth):
+    pat = MegarenaPattern(period_um=9.0, code_depth=depth)
+    rng = np.random.default_rng(depth)
+    c = tuple(rng.uniform(0.2, 0.8, 2) * pat.size_um)
+    theta = float(rng.uniform(-math.pi, math.pi))
+    img = render_view(pat, c, theta, rng=2)
+    m = phasepose.measure(img, pat)
+    check_absolute(m, c, theta, pat, tol_um=0.02)
+    # pose t is the camera position of the true origin: c = -R^T t
+    R = np.array([[math.cos(m.theta_rad), -math.sin(m.theta_rad)], [math.sin(m.theta_rad), math.cos(m.theta_rad)]])
+    np.testing.assert_allclose(-R.T @ [m.x_um, m.y_um], m.center_um, atol=1e-9)
+    assert m.decoding.bit_errors == (0, 0)
+    assert min(m.decoding.bits_visible) >= depth
+
+
+def test_noise_free_fine_position_is_exact():
+    # The missing dots are masked in the fine fit: no bias from them (square dots, 12 bits).
+    pat = MegarenaPattern(period_um=9.0, code_depth=12)
+    cam = synth.Camera(shape=(400, 400), pixel_size_um=9.0 / 6.7)
+    c, theta = (40_003.21, 61_110.87), 0.77
+    img = synth.render(pat, pose_looking_at(*c, theta), cam, noise=False, return_expected=True)[1]
+    m = phasepose.measure(img, pat)
+    dc = np.array(m.center_um) - c
+    # float image: only the truncation of the harmonic model remains (~1e-4 px measured)
+    assert np.hypot(*dc) < 1e-3 * cam.pixel_size_um * 10, dc
+    assert abs(m.theta_rad - theta) < 1e-6
+
+
+def test_too_few_periods_refused():
+    # 2n periods in view hold only ~2n/3 coding lines: fewer than n bits, must refuse.
+    pat = MegarenaPattern(period_um=9.0, code_depth=12)
+    img = render_view(pat, (50_000.0, 50_000.0), 0.3, shape=(24 * 6, 24 * 6), period_px=6.0)
+    with pytest.raises(DecodingError, match="bits"):
+        phasepose.measure(img, pat)
+
+
+def test_inverted_contrast_refused():
+    pat = MegarenaPattern(period_um=9.0, code_depth=10)
+    img = render_view(pat, (12_345.0, 6_789.0), -0.4, pattern_contrast=-0.8)
+    with pytest.raises(DecodingError):
+        phasepose.measure(img, pat)
+
+
+def test_wrong_code_depth_refused():
+    img = render_view(MegarenaPattern(9.0, 10), (12_345.0, 16_789.0), 0.2, shape=(448, 448))
+    with pytest.raises(DecodingError):
+        phasepose.measure(img, MegarenaPattern(9.0, 12))
+
+
+def test_heavy_blur_refused():
+    pat = MegarenaPattern(period_um=9.0, code_depth=12)
+    img = render_view(pat, (50_000.0, 40_000.0), 0.3, psf_sigma_um=3.5)  # sigma 2.5 px at 6.5 px/period
+    with pytest.raises(MeasurementError):
+        phasepose.measure(img, pat)
+
+
+def test_guard_bits_threshold_is_applied():
+    # A view just large enough to decode with guard 3 must refuse with an impossible guard.
+    pat = MegarenaPattern(period_um=9.0, code_depth=8)
+    img = render_view(pat, (2_000.0, 3_100.0), 0.5)
+    m = phasepose.measure(img, pat)
+    with pytest.raises(DecodingError, match="vouched"):
+        phasepose.measure(img, pat, guard_bits=min(m.decoding.margin) + 50)
+
+
+def test_dust_specks_do_not_produce_a_wrong_index():
+    pat = MegarenaPattern(period_um=9.0, code_depth=12)
+    rng = np.random.default_rng(5)
+    c, theta = (70_000.5, 20_000.25), -0.9
+    img = render_view(pat, c, theta, shape=(448, 448), period_px=5.5, rng=3).astype(float)
+    yy, xx = np.mgrid[:448, :448]
+    covered = np.zeros(img.shape, bool)
+    while covered.mean() < 0.04:  # dark specks covering 4 % of the field
+        y0, x0, r = rng.uniform(0, 448), rng.uniform(0, 448), rng.uniform(2, 8)
+        covered |= (yy - y0) ** 2 + (xx - x0) ** 2 < r * r
+    img[covered] *= 0.2
+    try:
+        m = phasepose.measure(img, pat)
+    except DecodingError:
+        return  # refusing is allowed; a wrong index is not
+    dc = np.array(m.center_um) - c
+    assert np.hypot(*dc) < 0.5, dc  # right cell (dust biases the fine fit a little)
+
+
+@pytest.mark.skipif(not (DATA / "megarena-12bit-9um.jpg").exists(), reason="shared/data is not present")
+def test_real_image_decodes_to_the_reference():
+    cv2 = pytest.importorskip("cv2")
+    img = cv2.imread(str(DATA / "megarena-12bit-9um.jpg"), cv2.IMREAD_UNCHANGED)
+    m = phasepose.measure(img, MegarenaPattern(period_um=9.0, code_depth=12))
+    # Reference (shared/data/README.md, Vernier library, converted to our conventions):
+    # decoded lines (3870, 2973), pattern point at the centre (34827.522, 26759.970) um.
+    assert (m.decoding.col_index, m.decoding.row_index) == (3870, 2973)
+    assert m.decoding.bit_errors == (0, 0)
+    dc = np.array(m.center_um) - (34827.522, 26759.970)
+    # This image has a strong field distortion (local period 14.66 px at the centre, 15.14 px
+    # in a corner) and 1.5 mrad of shear between the lattice axes, so estimators that weight
+    # the field differently disagree by a fraction of a pixel (0.6 um) at the centre. Measured
+    # here: (0.22, 0.16) um. The bound below is a third of a pixel: still 20x finer than the
+    # 9 um period that an indexing error would cost.
+    assert np.hypot(*dc) < 0.3, dc
+    assert abs(m.theta_rad - 2.998949) < 2e-3
+    assert abs(m.pixel_size_um / 0.611845 - 1) < 1e-2
