@@ -334,7 +334,8 @@ def measure_megarena(
     if int(guard_bits) < 1:
         raise ValueError(f"guard_bits must be >= 1 (got {guard_bits})")
     prep = prepare_image(image, roi, mask)
-    carriers = find_carriers(prep.img, prep.weights, period_range_px=period_range_px, false_alarm=false_alarm)
+    carriers = find_carriers(prep.img, prep.weights, period_range_px=period_range_px, false_alarm=false_alarm,
+                             superlattice=3, dot_fraction=_dot_fraction(pattern))
     frac = _dot_fraction(pattern)
 
     # 1. crop fit (biased by the missing dots), gauge, polarity

@@ -152,7 +152,8 @@ def _bases(omega: np.ndarray, grid: _Grid):
     """Row and column plane-wave factors for the component frequencies ``omega`` (M, 2)."""
     ex = np.exp(1j * np.outer(grid.xi_x, omega[:, 0]))  # (W, M)
     ey = np.exp(1j * np.outer(grid.xi_y, omega[:, 1]))  # (H, M)
-    return ex.real, ex.imag, ey.real, ey.imag
+    c = np.ascontiguousarray
+    return c(ex.real), c(ex.imag), c(ey.real), c(ey.imag)
 
 
 def _synthesise(a0, amps, Phi, bases, grid: _Grid) -> np.ndarray:

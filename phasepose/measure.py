@@ -29,9 +29,12 @@ _CANDIDATES = [(1, 1), (1, -1), (2, 0), (0, 2), (2, 1), (1, 2), (2, -1), (1, -2)
                (3, 0), (0, 3), (3, 1), (1, 3), (3, -1), (1, -3), (3, 2), (2, 3), (3, -2), (2, -3),
                (4, 0), (0, 4), (4, 1), (1, 4), (4, -1), (1, -4), (3, 3), (3, -3),
                (5, 0), (0, 5), (5, 1), (1, 5), (5, -1), (1, -5)]
-# Most components modelled (fundamentals included): beyond, the least informative are
-# dropped; the edge taper keeps what is left out from biasing the fit.
-_MAX_COMPONENTS = 20
+# Most components modelled (fundamentals included), and the smallest share of the position
+# information (~ a^2 |n|^2) a harmonic must carry: the least informative are dropped (the
+# edge taper keeps them from biasing the fit). On square dots (d = P/2) at 7 px/period the
+# 12 kept carry ~90 % of the information, at 60 % of the cost of all 20 candidates.
+_MAX_COMPONENTS = 12
+_MIN_INFO_SHARE = 0.01
 _MAX_SATURATED = 0.25
 
 
@@ -80,11 +83,12 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
             keep.append(m)
         else:
             complete = False
-    if len(keep) > _MAX_COMPONENTS:
+    info = amp[keep] ** 2 * np.sum(cand[keep] ** 2, axis=1)  # position information ~ a^2 |n|^2
+    rank = np.argsort(-info[2:]) + 2
+    chosen = [k for k in rank[: _MAX_COMPONENTS - 2] if info[k] >= _MIN_INFO_SHARE * info.sum()]
+    if len(chosen) < len(keep) - 2:
         complete = False
-        info = amp[keep] ** 2 * np.sum(cand[keep] ** 2, axis=1)  # position information ~ a^2 |n|^2
-        order = np.argsort(-info[2:]) + 2
-        keep = [0, 1] + sorted(np.array(keep)[order[: _MAX_COMPONENTS - 2]].tolist())
+    keep = [0, 1] + sorted(np.array(keep)[chosen].tolist())
     return cand[keep], amp[keep], complete
 
 

@@ -93,6 +93,8 @@ def find_carriers(
     min_periods: float = 6.0,
     max_crop: int = 512,
     false_alarm: float = DEFAULT_FALSE_ALARM,
+    superlattice: int = 1,
+    dot_fraction: float = 0.5,
 ) -> CarrierEstimate:
     """Locate the lattice's fundamental carriers.
 
@@ -110,6 +112,13 @@ def find_carriers(
         Largest side of the central crop searched (the fit then refines on the whole image).
     false_alarm : float
         Probability that white noise alone passes the peak test.
+    superlattice : int
+        Period ratio of a known super-lattice (3 for the Megarena code's 3x3 super-cell):
+        when the strongest peak is one of its harmonics ``k * m / superlattice``, the lattice
+        fundamental ``k`` (which must then be strong too) is taken instead.
+    dot_fraction : float
+        Dot side over period (square dots), to tell a super-cell harmonic from the dots'
+        own harmonic at ``superlattice`` times the peak frequency.
 
     Raises
     ------
@@ -217,6 +226,31 @@ def find_carriers(
     # optics only attenuate higher frequencies more. (Coded targets put broadband power at
     # sub-harmonic frequencies, so a search for "finer" lattices there is unsafe.)
     fx1, fy1 = f1x, f1y
+    if superlattice > 1:
+        # Try the super-cell harmonics m/s of the true fundamental: m = 1 .. s-1. The finest
+        # candidate that holds a strong 90-degree pair (10 % of the peak power) wins.
+        # If the peak is itself the dot fundamental, the power at s times its frequency is
+        # the dots' harmonic s: (sinc(s pi d/P) / sinc(pi d/P))^2 of it (1/9 for s = 3 and
+        # d = P/2, less after the optics), so the candidate must beat twice that (and 0.3).
+        pk = power[r, c]
+
+        def sinc(x):
+            return 1.0 if x == 0 else math.sin(x) / x
+
+        for m in range(1, superlattice):
+            scale = superlattice / m
+            cx, cy = f1x * scale, f1y * scale
+            if math.hypot(cx, cy) > 1.0 / pmin:
+                continue
+            need = 0.1
+            if m == 1:
+                own = (sinc(scale * math.pi * dot_fraction) / sinc(math.pi * dot_fraction)) ** 2
+                need = max(0.3, 2.0 * own)
+            pa, _, _ = power_at(cx, cy)
+            pb, _, _ = power_at(-cy, cx)
+            if pa > need * pk and pb > need * pk:
+                fx1, fy1 = cx, cy
+                break
     pw1, r1, c1 = power_at(fx1, fy1)
     pw2, r2, c2 = power_at(-fy1, fx1)
     noise = local_noise(math.hypot(fx1, fy1))
