@@ -1,0 +1,69 @@
+"""The planar parallel continuum robot of the paper: rods, kinematics, stress, precision.
+
+``PlanarPCR.paper()`` is the robot of "Nanometer Precision with a Planar Parallel
+Continuum Robot" (RA-L 2020) with the reconstructed straight-home geometry of
+``shared/pcr.md`` (the printed one cannot be assembled and is refused).
+
+Frames and units (see :mod:`synth.pcr.geometry`): base frame at the centre of the
+proximal clamps at ``q = 0``; the pose ``(x_um, y_um, theta_rad)`` places the platform
+frame (origin at the centre of the distal clamps) in it, ``(0, 0, 0)`` at the straight
+home; actuator positions ``q_um`` along the actuator axes; stress in MPa; precision in
+nm and urad (``std_l_nm``, ``std_a_urad``).
+
+Modules: :mod:`~synth.pcr.geometry` (validated geometry), :mod:`~synth.pcr.rod` (closed-form
+elastica, series near zero load, RK4 reference), :mod:`~synth.pcr.elliptic` (Jacobi functions
+for complex steps), :mod:`~synth.pcr.robot` (forward, inverse, Jacobian, stress),
+:mod:`~synth.pcr.stability` (second variation), :mod:`~synth.pcr.analysis` (workspace,
+orientation range, linear precision, Monte Carlo).
+
+Example
+-------
+>>> from synth.pcr import PlanarPCR
+>>> robot = PlanarPCR.paper()
+>>> x_um, y_um, theta_rad = robot.forward([100.0, 0.0, 0.0])
+>>> q_um = robot.inverse((x_um, y_um, theta_rad))
+"""
+
+from ._solver import ConvergenceError
+from .analysis import (
+    LinearPrecision,
+    MonteCarlo,
+    OrientationRange,
+    PosePrecision,
+    Workspace,
+    linear_precision,
+    monte_carlo,
+    orientation_range,
+    plot_stress_map,
+    pose_precision,
+    workspace,
+)
+from .geometry import PCRGeometry
+from .robot import Equilibrium, PlanarPCR
+from .rod import max_abs_curvature, rod_energy, rod_rk4, rod_state
+from .stability import Stability, clamped_rod_margin, stability_margin
+
+__all__ = [
+    "PlanarPCR",
+    "PCRGeometry",
+    "Equilibrium",
+    "ConvergenceError",
+    "rod_state",
+    "rod_rk4",
+    "rod_energy",
+    "max_abs_curvature",
+    "Stability",
+    "stability_margin",
+    "clamped_rod_margin",
+    "Workspace",
+    "workspace",
+    "OrientationRange",
+    "orientation_range",
+    "PosePrecision",
+    "pose_precision",
+    "LinearPrecision",
+    "linear_precision",
+    "MonteCarlo",
+    "monte_carlo",
+    "plot_stress_map",
+]
