@@ -25,6 +25,9 @@ from .errors import PatternNotFoundError
 
 __all__ = ["CarrierEstimate", "find_carriers", "DEFAULT_FALSE_ALARM"]
 
+#: Threads of the carrier-search FFT (-1: all cores); worker processes set 1.
+FFT_WORKERS = -1
+
 #: Default probability that pure white noise passes the peak test.
 DEFAULT_FALSE_ALARM = 1e-6
 # Smallest power of a partner or sub-harmonic peak relative to the strongest one.
@@ -151,7 +154,7 @@ def find_carriers(
         raise PatternNotFoundError("the image is constant: no lattice to measure")
     crop *= _hann(ch)[:, None]
     crop *= _hann(cw)[None, :]
-    spec = sfft.rfft2(crop, workers=-1)
+    spec = sfft.rfft2(crop, workers=FFT_WORKERS)
     power = (spec.real**2 + spec.imag**2).astype(np.float64)
     fy, fx, fr, order, fr_sorted = _frequency_grid(ch, cw)
     power_sorted = power.ravel()[order]

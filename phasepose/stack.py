@@ -242,6 +242,9 @@ def _init_worker(token, source, ref_shape, pattern, opts, measure_fn):
     # Ctrl-C goes to the whole process group: the parent decides, the workers carry on
     # until they are shut down, so no half-written state is left behind.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from . import spectrum
+
+    spectrum.FFT_WORKERS = 1
     _WORKER.update(token=token, source=source, ref_shape=ref_shape, pattern=pattern, opts=opts,
                    measure_fn=measure_fn)
 
@@ -266,7 +269,25 @@ def _run_serial(ctx, todo):
         yield _measure_frame(src, i, ctx["ref_shape"], ctx["pattern"], ctx["opts"], ctx["measure_fn"])
 
 
+# One thread per worker process for BLAS and FFT: N processes x 2 threads on 2 cores would
+# oversubscribe them (busy-waiting BLAS threads make small products ~10x slower).
+_SINGLE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
 def _run_processes(ctx, todo, workers, chunk_size):
+    saved = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
+    os.environ.update(_SINGLE_THREAD_ENV)  # inherited by the spawned workers
+    try:
+        yield from _run_processes_inner(ctx, todo, workers, chunk_size)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _run_processes_inner(ctx, todo, workers, chunk_size):
     mp = multiprocessing.get_context("spawn")
     pending_max = 2 * workers
     chunks = _chunks(todo, chunk_size)
