@@ -34,7 +34,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 from scipy.ndimage import maximum_filter, median_filter, uniform_filter
 
 from .errors import DecodingError, PatternNotFoundError
-from .lattice_fit import LatticeFit
+from .lattice_fit import LatticeFit, carrier_snr
 from .measure import (
     Prepared,
     _pose_covariance_matrix,
@@ -434,6 +434,6 @@ def _absolute_measurement(fit: LatticeFit, pattern, axes, dirs, quadrant: int, j
         x_um=float(t[0]), y_um=float(t[1]), theta_rad=float(theta), pixel_size_um=float(fit.kappa * P / (2 * math.pi)),
         sigma_x_um=float(sig[0]), sigma_y_um=float(sig[1]), sigma_theta_rad=float(sig[2]),
         sigma_pixel_size_um=float(sig[3]), absolute=True, period_px=2 * math.pi / fit.kappa,
-        snr=float(np.min(np.abs(fit.amps[:2]) / fit.sigma_amps[:2])), residual=fit.residual_rms,
+        snr=carrier_snr(fit), residual=fit.residual_rms,
         n_periods=float(math.sqrt(fit.n_pixels)) * fit.kappa / (2 * math.pi), decoding=info,
     )

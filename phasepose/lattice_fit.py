@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["LatticeFit", "fit_lattice", "component_frequencies"]
+__all__ = ["LatticeFit", "fit_lattice", "component_frequencies", "carrier_snr", "edge_taper"]
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +76,13 @@ class LatticeFit:
     converged: bool
     variance: tuple[float, float, float] | None = None
     weighted: bool = False
+
+
+def carrier_snr(fit: "LatticeFit") -> float:
+    """Amplitude signal-to-noise ratio of the weaker fundamental (inf for a noise-free image)."""
+    a = np.abs(fit.amps[:2])
+    s = fit.sigma_amps[:2]
+    return float(np.min(np.where(s > 0, a / np.where(s > 0, s, 1.0), np.inf)))
 
 
 def component_frequencies(orders: np.ndarray, kappa: float, theta: float) -> np.ndarray:
@@ -255,37 +262,61 @@ def _pose_gradient(amps, orders, omega, kappa, S, Sx, Sy) -> np.ndarray:
     return g
 
 
-def _variance_model_from(D, mu, weights, grid, a0, amps, Phi, bases, ss):
-    """Least-squares line ``E[r^2] = alpha + beta mu`` through the squared residuals ``D^2``.
+def _noise_sample(D, mu, grid: "_Grid", p, n_bins: int = 64, target: int = 400_000):
+    """The residual ``D`` without its lattice-periodic part, on a subsample of pixels.
+
+    A deterministic misfit of the model (harmonics left out) is a periodic function of the
+    lattice phases; pixel noise is not. Subtracting the mean residual per phase bin
+    (``n_bins`` x ``n_bins`` over one cell) leaves the noise, whose variance then sets the
+    uncertainty honestly even where the model is incomplete.
+
+    Returns (residual, model, weights) on the subsample (flat) and the degrees of freedom
+    left after the bin means.
+    """
+    H, W = D.shape
+    step = max(1, int(math.ceil(math.sqrt(H * W / target))))
+    Ds = D[::step, ::step].astype(float).ravel()
+    mus = mu[::step, ::step].astype(float).ravel()
+    ws = np.ones_like(Ds) if grid.weights is None else grid.weights[::step, ::step].astype(float).ravel()
+    xs, ys = grid.xi_x[::step], grid.xi_y[::step]
+    c, s = math.cos(p[2]), math.sin(p[2])
+    two_pi = 2 * math.pi
+    p1 = (p[3] * (c * xs[None, :] + s * ys[:, None]) + p[0]) % two_pi
+    p2 = (p[3] * (-s * xs[None, :] + c * ys[:, None]) + p[1]) % two_pi
+    idx = (np.minimum((p1 * (n_bins / two_pi)).astype(int), n_bins - 1) * n_bins
+           + np.minimum((p2 * (n_bins / two_pi)).astype(int), n_bins - 1)).ravel()
+    cnt = np.bincount(idx, weights=ws, minlength=n_bins * n_bins)
+    tot = np.bincount(idx, weights=Ds * ws, minlength=n_bins * n_bins)
+    mean = np.divide(tot, cnt, out=np.zeros_like(tot), where=cnt > 0)
+    r = (Ds - mean[idx]) * ws
+    n_eff = float(ws.sum() - np.count_nonzero(cnt > 0))
+    # per-pixel noise rates are then sum(r^2) / n_eff: scale to the whole field
+    return r, mus, ws, n_eff
+
+
+def _variance_model_from(r, mu, w, n_eff, a0, amps):
+    """Least-squares line ``E[r^2] = alpha + beta mu`` through the squared noise residuals.
 
     Returns ``(alpha, beta, floor)``, or None when the noise is consistent with a uniform
     variance (beta not positive, or the variance varying by less than 20 % over the
     pattern's range, where weighting gains under 1 % of efficiency) or is at rounding level.
     """
-    n = grid.n
-    if ss <= 1e-10 * n * max(float(np.sum(amps**2)), 1e-300):
+    n = float(w.sum())
+    if n_eff <= 0 or n <= 0:
+        return None
+    r2 = r * r * (n / n_eff)  # undo the variance taken by the bin means
+    s_r2 = float(r2.sum())
+    if s_r2 <= 1e-10 * n * max(float(np.sum(amps**2)), 1e-300):
         return None  # noise-free: nothing to weight
-    r2 = D * D
-    s_mr2 = float(np.vdot(r2.ravel(), mu.ravel()))
-    del r2
-    if weights is None:
-        # sums of mu and mu^2 from the model's low-rank form, without a pass over the pixels
-        cx, sx, cy, sy = bases
-        L = np.concatenate([(cy * np.cos(Phi) - sy * np.sin(Phi)) * amps,
-                            -(sy * np.cos(Phi) + cy * np.sin(Phi)) * amps], axis=1)
-        R = np.concatenate([cx, sx], axis=1)
-        lsum, rsum = L.sum(axis=0), R.sum(axis=0)
-        s_mu = float(lsum @ rsum) + a0 * n
-        s_mu2 = float(np.sum((L.T @ L) * (R.T @ R))) + 2 * a0 * float(lsum @ rsum) + a0 * a0 * n
-    else:
-        mu_w = mu * weights
-        s_mu = float(mu_w.sum())
-        s_mu2 = float(np.vdot(mu_w.ravel(), mu.ravel()))
+    mw = mu * w
+    s_mu = float(mw.sum())
+    s_mu2 = float(mw @ mu)
+    s_mr2 = float(r2 @ mu)
     den = n * s_mu2 - s_mu**2
     if den <= 0:
         return None
-    beta = (n * s_mr2 - s_mu * ss) / den
-    alpha = (ss - beta * s_mu) / n
+    beta = (n * s_mr2 - s_mu * s_r2) / den
+    alpha = (s_r2 - beta * s_mu) / n
     spread = 2.0 * float(np.abs(amps).sum())
     v_mean = alpha + beta * a0
     if v_mean <= 0 or beta <= 0 or beta * spread < 0.2 * v_mean:
@@ -490,8 +521,11 @@ def fit_lattice(
                 D *= weights
             flat = D.ravel()
             ss = float(np.vdot(flat, flat))
+            # The noise alone: the residual minus its lattice-periodic part (what the
+            # harmonics left unmodelled), on a pixel subsample.
+            r_n, mu_n, w_n, n_eff = _noise_sample(D, mu, grid, p)
             if variance is None and weighting != "none":
-                variance = _variance_model_from(D, mu, weights, grid, a0, amps, Phi, bases, ss)
+                variance = _variance_model_from(r_n, mu_n, w_n, n_eff, a0, amps)
             use_weights = weighting == "auto" and variance is not None
             if use_weights:
                 one_step = not weighted
@@ -504,11 +538,11 @@ def fit_lattice(
                 var += np.float32(variance[0])
                 np.maximum(var, np.float32(variance[2]), out=var)
                 D /= var
-                chi2 = float(np.vdot(D.ravel(), (D * var).ravel()))
+                chi2_rate = float(np.sum(r_n**2 / _variance_of(mu_n, variance))) / max(n_eff, 1.0)
             else:
-                chi2 = ss
+                chi2_rate = float(np.sum(r_n**2)) / max(n_eff, 1.0)
             del mu
-            scale = chi2 / dof
+            scale = chi2_rate * grid.n / dof
             if grid.taper is not None:
                 D *= w2d
             S, Sx, Sy, Ssum = _reduce_rows((D @ _columns(bases, grid).astype(np.float32)).astype(float),

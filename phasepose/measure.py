@@ -10,7 +10,7 @@ import numpy as np
 
 from ._validate import as_grey_image, region_weights, saturation_level
 from .errors import PatternNotFoundError
-from .lattice_fit import LatticeFit, component_frequencies, edge_taper, fit_lattice
+from .lattice_fit import LatticeFit, carrier_snr, component_frequencies, edge_taper, fit_lattice
 from .measurement import Measurement
 from .patterns import MegarenaPattern, PeriodicPattern
 from .spectrum import DEFAULT_FALSE_ALARM, find_carriers
@@ -233,7 +233,7 @@ def check_fit(fit: LatticeFit, min_snr: float) -> None:
     """Raise PatternNotFoundError unless the fit converged with significant carriers."""
     if not fit.converged:
         raise PatternNotFoundError(f"the lattice fit did not converge in {fit.iterations} iterations")
-    snr = float(np.min(np.abs(fit.amps[:2]) / fit.sigma_amps[:2]))
+    snr = carrier_snr(fit)
     if not snr >= min_snr:
         raise PatternNotFoundError(
             f"the lattice carriers are not significant (amplitude SNR {snr:.1f} < {min_snr}); "
@@ -402,6 +402,6 @@ def periodic_measurement(fit: LatticeFit, period_um: float) -> Measurement:
         x_um=float(t[0]), y_um=float(t[1]), theta_rad=float(theta), pixel_size_um=float(pixel),
         sigma_x_um=float(sig[0]), sigma_y_um=float(sig[1]), sigma_theta_rad=float(sig[2]),
         sigma_pixel_size_um=float(sig[3]), absolute=False, period_px=2 * math.pi / fit.kappa,
-        snr=float(np.min(np.abs(fit.amps[:2]) / fit.sigma_amps[:2])),
+        snr=carrier_snr(fit),
         residual=fit.residual_rms, n_periods=float(math.sqrt(fit.n_pixels)) * fit.kappa / (2 * math.pi),
     )
