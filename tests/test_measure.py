@@ -114,8 +114,8 @@ def test_noise_free_bias_sweep(size):
     w=st.integers(96, 200),
 )
 def test_property_random_poses_noise_free(period, theta, tx, ty, h, w):
-    if min(h, w) < 6 * period:
-        h = w = int(6 * period) + 1
+    if min(h, w) < 8 * period:  # the documented minimum: about 8 periods per side
+        h = w = int(8 * period) + 1
     img = cosine_lattice((h, w), period, theta, (tx, ty))
     m = phasepose.measure(img, PeriodicPattern(period_um=period, profile="cosine"))
     e, a = lattice_error_px(m, period, theta, (tx, ty), 1.0)
