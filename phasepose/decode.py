@@ -348,7 +348,7 @@ def measure_megarena(
 
     # 2. mask the missing dots of the crop and refit it
     cells = _sample_cells(prep, fit, rs, cs, frac)
-    present = ~(cells.score < 0.5)  # NaN (unread) counts as present: not masked
+    present = cells.score >= 0.5  # unread (NaN) cells are masked too: they may be missing dots
     w = _missing_dot_weights(prep, fit, cells.m1, cells.m2, present)
     crop = fit_crop(prep, fit.kappa, fit.theta, harmonics=harmonics, weighting=weighting,
                     phi=fit.phi, weights=w, window=crop.window)
@@ -423,6 +423,7 @@ def _absolute_measurement(fit: LatticeFit, pattern, axes, dirs, quadrant: int, j
     A[1, i_axis] = P * dirs[i_axis] / (2 * math.pi)
     cov = _pose_covariance_matrix(fit, theta, c, P, A)
     sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    sig_c = np.sqrt(np.maximum(np.diag(A @ fit.cov[:2, :2] @ A.T), 0.0))
     info = DecodingInfo(
         row_index=int(round(Ic[i_axis])), col_index=int(round(Ic[j_axis])),
         bits_visible=(axes[i_axis].visible, axes[j_axis].visible),
@@ -436,4 +437,5 @@ def _absolute_measurement(fit: LatticeFit, pattern, axes, dirs, quadrant: int, j
         sigma_pixel_size_um=float(sig[3]), absolute=True, period_px=2 * math.pi / fit.kappa,
         snr=carrier_snr(fit), residual=fit.residual_rms,
         n_periods=float(math.sqrt(fit.n_pixels)) * fit.kappa / (2 * math.pi), decoding=info,
+        sigma_center_u_um=float(sig_c[0]), sigma_center_v_um=float(sig_c[1]),
     )

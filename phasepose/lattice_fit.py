@@ -76,6 +76,7 @@ class LatticeFit:
     converged: bool
     variance: tuple[float, float, float] | None = None
     weighted: bool = False
+    noise_rms: float = math.nan  # RMS of the residual's noise part (lattice-periodic misfit removed)
 
 
 def carrier_snr(fit: "LatticeFit") -> float:
@@ -507,6 +508,7 @@ def fit_lattice(
     one_step = False
     scale = noise_var
     ss = math.nan
+    noise_rms = math.nan
     converged = False
     prev_step = math.inf
     it = 0
@@ -541,6 +543,7 @@ def fit_lattice(
                 chi2_rate = float(np.sum(r_n**2 / _variance_of(mu_n, variance))) / max(n_eff, 1.0)
             else:
                 chi2_rate = float(np.sum(r_n**2)) / max(n_eff, 1.0)
+            noise_rms = math.sqrt(float(np.sum(r_n**2)) / max(n_eff, 1.0))
             del mu
             scale = chi2_rate * grid.n / dof
             if grid.taper is not None:
@@ -595,4 +598,5 @@ def fit_lattice(
         phi=p[:2].copy(), theta=float(p[2]), kappa=float(p[3]), a0=float(a0), orders=orders,
         amps=amps, cov=cov, sigma_amps=sigma_amps, residual_rms=float(np.sqrt(ss / grid.n)) if ss == ss else math.nan,
         n_pixels=grid.n, iterations=it, converged=converged, variance=variance, weighted=weighted,
+        noise_rms=noise_rms,
     )

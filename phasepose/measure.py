@@ -63,10 +63,12 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
     # up to leakage of order 1/periods from the others, enough to judge significance.
     S, _, _, _ = _project(image, cand @ fit.phi, _bases(omega, grid), grid)
     amp = S.real / (0.5 * grid.n)
-    sigma = fit.residual_rms / math.sqrt(0.5 * grid.n)
+    # the noise alone: a large misfit from the harmonics not yet modelled must not hide them
+    noise = fit.noise_rms if math.isfinite(fit.noise_rms) else fit.residual_rms
+    sigma = noise / math.sqrt(0.5 * grid.n)
     keep = [0, 1]
     complete = True
-    min_sep = 2 * np.pi * 3.0 / n_side  # three bins of the fitted field
+    min_sep = 2 * np.pi * 0.5 / n_side  # half a bin: closer aliases cannot be told apart
     wrapped = _wrap_freq(omega)
     a_ref = float(np.max(np.abs(amp[:2])))
     for m in range(2, len(cand)):
@@ -212,7 +214,8 @@ def fit_field(prep: Prepared, crop: CropFit, *, weighting: str, weights=None) ->
         return fit
     return fit_lattice(img, prep.xi, w_all, kappa=fit.kappa, theta=fit.theta,
                        phi=fit.phi, orders=crop.orders, amps=fit.amps if same else crop.amps,
-                       a0=fit.a0, noise_var=fit.residual_rms**2, variance=fit.variance,
+                       a0=fit.a0, noise_var=(fit.noise_rms if math.isfinite(fit.noise_rms) else fit.residual_rms) ** 2,
+                       variance=fit.variance,
                        weighting=weighting,
                        taper=None if crop.complete else (edge_taper(W, crop.taper_px), edge_taper(H, crop.taper_px)))
 
@@ -397,12 +400,15 @@ def periodic_measurement(fit: LatticeFit, period_um: float) -> Measurement:
     c = c - period_um * np.round(c / period_um)
     R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
     t = -R @ c
-    cov = _pose_covariance_matrix(fit, theta, c, period_um, flip * period_um / (2 * math.pi))
+    A = flip * period_um / (2 * math.pi)
+    cov = _pose_covariance_matrix(fit, theta, c, period_um, A)
     sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    sig_c = np.sqrt(np.maximum(np.diag(A @ fit.cov[:2, :2] @ A.T), 0.0))
     return Measurement(
         x_um=float(t[0]), y_um=float(t[1]), theta_rad=float(theta), pixel_size_um=float(pixel),
         sigma_x_um=float(sig[0]), sigma_y_um=float(sig[1]), sigma_theta_rad=float(sig[2]),
         sigma_pixel_size_um=float(sig[3]), absolute=False, period_px=2 * math.pi / fit.kappa,
         snr=carrier_snr(fit),
         residual=fit.residual_rms, n_periods=float(math.sqrt(fit.n_pixels)) * fit.kappa / (2 * math.pi),
+        sigma_center_u_um=float(sig_c[0]), sigma_center_v_um=float(sig_c[1]),
     )

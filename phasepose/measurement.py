@@ -57,11 +57,15 @@ class Measurement:
     snr : float
         Carrier signal-to-noise ratio (amplitude over noise per carrier, weakest carrier).
     residual : float
-        RMS phase-fit residual, radians.
+        RMS of the lattice-fit residual, in the image's grey levels.
     n_periods : float
         Lattice periods inside the fitted region (geometric mean of both axes).
     decoding : DecodingInfo or None
         Details of the decoding for a coded target.
+    sigma_center_u_um, sigma_center_v_um : float
+        Standard uncertainty of :attr:`center_um`, the pattern point at the image centre
+        (for a coded target far better known than the origin ``t``, whose uncertainty
+        includes ``|c| sigma_theta``).
     """
 
     x_um: float
@@ -78,6 +82,8 @@ class Measurement:
     residual: float = math.nan
     n_periods: float = math.nan
     decoding: DecodingInfo | None = field(default=None)
+    sigma_center_u_um: float = math.nan
+    sigma_center_v_um: float = math.nan
 
     @property
     def center_um(self) -> tuple[float, float]:

@@ -134,7 +134,7 @@ def test_measurement_fields_all_have_columns():
         if isinstance(v, tuple):
             assert (row[k + "_row"], row[k + "_col"]) == v
         else:
-            assert row[k] == v
+            assert row[k] == v or (v != v and row[k] != row[k])  # NaN stays NaN
 
 
 def test_corrupt_frame_in_the_middle_gets_a_row_and_the_run_goes_on(tmp_path):
