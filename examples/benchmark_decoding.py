@@ -1,0 +1,501 @@
+"""Figures of the coded-target (Megarena) issue, measured in one run on this machine.
+
+1. Robustness: random renders anywhere on 8-, 10- and 12-bit targets (rotation over the
+   full turn, 5-25 px per period, three light levels, dark dust specks covering 0-5 % of the
+   field, part of them optionally passed as ``mask=``, views of 2n to 6n periods). Every
+   trial must either decode to the right lattice index (decoded row/col index equal to
+   ``round(c / P)`` of the truth and centre error below ``P/2``) or raise ``DecodingError``
+   (``PatternNotFoundError`` counted apart). Any wrong absolute position is printed with
+   its parameters and a reproduction snippet, and the script exits with status 1.
+   Failure rate per condition (depth x field-of-view bin x dust bin x light level) and the
+   smallest field of view that decodes reliably (>= 99 %) per depth.
+2. Fine precision: noisy trials at a fixed pose on the coded target and on the plain
+   lattice (same camera, same pose): empirical variance of the pattern point at the image
+   centre and of theta against the Cramer-Rao bound of :func:`phasepose.precision.crlb`
+   (amplitudes from a periodic fit of the noise-free expected electrons of the plain
+   lattice; for the coded target the pixels of the missing-dot cells are masked).
+3. Speed: ``measure`` of a coded target against the periodic ``measure`` of the same
+   2048 x 2048 render (medians, same run); cProfile of the coded call if the ratio is > 2.
+
+Image sizes: a view of ``F`` periods at ``p`` px per period is ``F p`` px wide; the side
+is capped at ``--max-side`` (1024 px) by drawing ``p`` in ``[5, min(25, max_side / F)]``.
+BLAS runs single-threaded and trials run in ``--workers`` processes (2 cores). Each trial is
+drawn from ``(seed, index)`` alone, so the figures do not depend on the number of workers.
+
+Usage::
+
+    python examples/benchmark_decoding.py            # the issue's figures (~25 min on 2 shared cores)
+    python examples/benchmark_decoding.py --quick    # smoke run, under a minute
+"""
+
+from __future__ import annotations
+
+import os
+
+# One BLAS thread per process: the renderer's small SVDs thrash with several threads on a
+# shared 2-core machine (measured 2x slower); parallelism comes from worker processes.
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import cProfile  # noqa: E402
+import io  # noqa: E402
+import math  # noqa: E402
+import pstats  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from collections import defaultdict  # noqa: E402
+from multiprocessing import get_context  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+import phasepose  # noqa: E402
+import synth  # noqa: E402
+from phasepose import DecodingError, MegarenaPattern, PatternNotFoundError, PeriodicPattern  # noqa: E402
+from phasepose.measure import fit_periodic  # noqa: E402
+from phasepose.precision import crlb  # noqa: E402
+from synth import sensor  # noqa: E402
+
+P_UM = 9.0  # period of the real targets, um
+DEPTHS = (8, 10, 12)
+#: light levels: photons of a fully bright pixel (default camera: 15000 ~ 70 % full well)
+LIGHT = {"high": 15000.0, "mid": 2000.0, "low": 400.0}
+FOV_EDGES = (2.0, 3.0, 4.0, 5.0, 6.0)  # field-of-view bins, in units of n periods
+DUST_EDGES = (0.0, 0.001, 0.025, 0.05)  # dust cover bins: none, <= 2.5 %, <= 5 %
+RELIABLE = 0.99
+
+
+def say(*a):
+    print(*a, flush=True)
+
+
+def pose_looking_at(cu_um, cv_um, theta_rad):
+    """Pose that puts pattern point (cu, cv) at the image centre: ``t = -R c``."""
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    return (-(c * cu_um - s * cv_um), -(s * cu_um + c * cv_um), float(theta_rad))
+
+
+def progress(it, total, desc):
+    try:
+        from tqdm import tqdm
+
+        return tqdm(it, total=total, desc=desc, mininterval=5.0, file=sys.stdout)
+    except ImportError:  # pragma: no cover - tqdm is in the venv
+        return it
+
+
+# ----------------------------------------------------------------------------- 1. robustness
+
+def draw_trial(seed, k, args):
+    """Parameters of trial ``k`` (a pure function of the seed and the index)."""
+    rng = np.random.default_rng([seed, 1, k])
+    depth = int(DEPTHS[k % len(DEPTHS)])
+    n = depth
+    fov = float(rng.uniform(*args.fov_range)) * n  # image side, periods
+    p_hi = min(args.period_max, args.max_side / fov)
+    ppx = float(rng.uniform(args.period_min, max(args.period_min, p_hi)))
+    side = max(16, int(round(fov * ppx)))
+    pat = MegarenaPattern(P_UM, depth)
+    half_diag_um = side * (P_UM / ppx) / math.sqrt(2) + 3 * P_UM
+    cu, cv = rng.uniform(half_diag_um, pat.size_um - half_diag_um, 2)
+    theta = float(rng.uniform(-math.pi, math.pi))
+    light = list(LIGHT)[int(rng.integers(len(LIGHT)))]
+    dust_target = 0.0 if rng.random() < 0.25 else float(rng.uniform(0.0, DUST_EDGES[-1]))
+    use_mask = bool(rng.random() < 0.5) and dust_target > 0
+    return dict(k=k, depth=depth, fov_periods=fov, period_px=ppx, side=side, cu=float(cu), cv=float(cv),
+                theta=theta, light=light, dust_target=dust_target, use_mask=use_mask,
+                render_seed=int(rng.integers(2**31)), dust_seed=int(rng.integers(2**31)))
+
+
+def add_dust(img, cover, period_px, rng, mask_share=0.5):
+    """Dark specks (random discs, transmission 0-0.5) multiplied into the image until
+    ``cover`` of the field is covered. Returns (image, covered fraction, mask of a random
+    ``mask_share`` of the discs)."""
+    H, W = img.shape
+    if cover <= 0:
+        return img, 0.0, np.zeros(img.shape, bool)
+    yy, xx = np.mgrid[:H, :W]
+    trans = np.ones(img.shape)
+    mask = np.zeros(img.shape, bool)
+    covered = np.zeros(img.shape, bool)
+    while covered.mean() < cover:
+        y0, x0 = rng.uniform(0, H), rng.uniform(0, W)
+        r = rng.uniform(0.2, 1.5) * period_px  # specks from a fifth of a dot to three periods wide
+        disc = (yy - y0) ** 2 + (xx - x0) ** 2 < r * r
+        trans[disc] = np.minimum(trans[disc], rng.uniform(0.0, 0.5))
+        covered |= disc
+        if rng.random() < mask_share:
+            mask |= disc
+    out = np.rint(img.astype(float) * trans).astype(img.dtype)
+    return out, float(covered.mean()), mask
+
+
+def run_trial(spec):
+    """Render, dust, measure and classify one trial."""
+    t0 = time.perf_counter()
+    pat = MegarenaPattern(P_UM, spec["depth"])
+    cam = synth.Camera(shape=(spec["side"], spec["side"]), pixel_size_um=P_UM / spec["period_px"],
+                       illumination_photons=LIGHT[spec["light"]])
+    img = synth.render(pat, pose_looking_at(spec["cu"], spec["cv"], spec["theta"]), cam, rng=spec["render_seed"])
+    img, cover, mask = add_dust(img, spec["dust_target"], spec["period_px"], np.random.default_rng(spec["dust_seed"]))
+    t1 = time.perf_counter()
+    out = dict(spec, cover=cover, masked=float(mask.mean()) if spec["use_mask"] else 0.0)
+    try:
+        m = phasepose.measure(img, pat, mask=mask if spec["use_mask"] else None,
+                              guard_bits=3, max_bit_errors=None)
+    except DecodingError as e:
+        out.update(outcome="decoding_error", message=str(e)[:160])
+    except PatternNotFoundError as e:
+        out.update(outcome="not_found", message=str(e)[:160])
+    except Exception as e:  # anything else is a bug of its own: report it
+        out.update(outcome="other_error", message=f"{type(e).__name__}: {e}"[:300])
+    else:
+        dc = np.array(m.center_um) - (spec["cu"], spec["cv"])
+        err = float(np.hypot(*dc))
+        dth = (m.theta_rad - spec["theta"] + math.pi) % (2 * math.pi) - math.pi
+        want = (round(spec["cv"] / P_UM), round(spec["cu"] / P_UM))
+        got = (m.decoding.row_index, m.decoding.col_index)
+        # a truth within 1 % of a period of a half-integer index may round either way
+        tie = any(abs(abs(v / P_UM - round(v / P_UM)) - 0.5) < 0.01 for v in (spec["cu"], spec["cv"]))
+        index_ok = got == want or (tie and err < 0.01 * P_UM)
+        ok = index_ok and err < P_UM / 2 and abs(dth) < 0.1 and -math.pi < m.theta_rad <= math.pi
+        out.update(outcome="ok" if ok else "WRONG", err_um=err, dtheta_rad=float(dth), got=got, want=want,
+                   bit_errors=m.decoding.bit_errors, margin=m.decoding.margin)
+    out.update(t_render=t1 - t0, t_measure=time.perf_counter() - t1)
+    return out
+
+
+def fov_bin(r):
+    x = r["fov_periods"] / r["depth"]
+    for a, b in zip(FOV_EDGES[:-1], FOV_EDGES[1:]):
+        if x < b:
+            return f"{a:.0f}-{b:.0f}n"
+    return f"{FOV_EDGES[-2]:.0f}-{FOV_EDGES[-1]:.0f}n"
+
+
+def dust_bin(r):
+    c = r["cover"]
+    if c <= DUST_EDGES[1]:
+        return "0%"
+    return "0-2.5%" if c <= DUST_EDGES[2] else "2.5-5%"
+
+
+def reproduction(r):
+    return (
+        "import math, numpy as np, phasepose, synth\n"
+        f"pat = phasepose.MegarenaPattern({P_UM}, {r['depth']})\n"
+        f"cam = synth.Camera(shape=({r['side']}, {r['side']}), pixel_size_um={P_UM}/{r['period_px']!r}, "
+        f"illumination_photons={LIGHT[r['light']]!r})\n"
+        f"cu, cv, th = {r['cu']!r}, {r['cv']!r}, {r['theta']!r}\n"
+        "pose = (-(math.cos(th)*cu - math.sin(th)*cv), -(math.sin(th)*cu + math.cos(th)*cv), th)\n"
+        f"img = synth.render(pat, pose, cam, rng={r['render_seed']})\n"
+        f"# then dust: examples/benchmark_decoding.add_dust(img, {r['dust_target']!r}, {r['period_px']!r}, "
+        f"np.random.default_rng({r['dust_seed']})), mask passed: {r['use_mask']}\n"
+        "m = phasepose.measure(img, pat)  # (with the dusted image / mask as above)\n"
+    )
+
+
+def robustness(args, pool):
+    say(f"\n== 1. Robustness: {args.trials} renders, depths {DEPTHS}, views {args.fov_range[0]:g}n-{args.fov_range[1]:g}n periods, "
+        f"{args.period_min:g}-{args.period_max:g} px/period (side <= {args.max_side} px)")
+    specs = [draw_trial(args.seed, k, args) for k in range(args.trials)]
+    t0 = time.perf_counter()
+    it = pool.imap_unordered(run_trial, specs, chunksize=2) if pool else map(run_trial, specs)
+    res = list(progress(it, len(specs), "renders"))
+    res.sort(key=lambda r: r["k"])
+    wall = time.perf_counter() - t0
+    say(f"wall time {wall:.0f} s; per trial: render {np.mean([r['t_render'] for r in res]):.2f} s, "
+        f"measure {np.mean([r['t_measure'] for r in res]):.2f} s (mean); image sides "
+        f"{min(r['side'] for r in res)}-{max(r['side'] for r in res)} px; dust cover "
+        f"{min(r['cover'] for r in res) * 100:.1f}-{max(r['cover'] for r in res) * 100:.1f} %; "
+        f"{sum(r['use_mask'] for r in res)} trials passed part of the dust as mask=")
+    counts = defaultdict(int)
+    for r in res:
+        counts[r["outcome"]] += 1
+    say("outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    oks = [r for r in res if r["outcome"] == "ok"]
+    if oks:
+        e = np.array([r["err_um"] for r in oks])
+        dth = np.abs([r["dtheta_rad"] for r in oks])
+        say(f"decoded trials: centre error median {np.median(e) * 1e3:.2f} nm, max {e.max() * 1e3:.1f} nm "
+            f"(P/2 = {P_UM / 2 * 1e3:.0f} nm); |theta error| max {dth.max():.2e} rad")
+        worst = max(oks, key=lambda r: r["err_um"])
+        say(f"  largest centre error: trial {worst['k']} (depth {worst['depth']}, dust {worst['cover'] * 100:.1f} %, "
+            f"{worst['light']} light, {worst['period_px']:.1f} px/period)")
+
+    say("\nrefusals by reason (first words of the message) per depth:")
+    reasons = defaultdict(int)
+    for r in res:
+        if r["outcome"] in ("decoding_error", "not_found"):
+            msg = r["message"]
+            key = ("vouched for" if "vouched" in msg else "too few readable bits" if "readable bits along" in msg
+                   else "super-cell not seen" if "super-cell" in msg else "orientation ambiguous" if "ambiguous" in msg
+                   else msg[:60])
+            reasons[(r["depth"], key)] += 1
+    for (d, key), v in sorted(reasons.items()):
+        say(f"  {d:>2}-bit: {v:>4}  {key}")
+    say("\nfailure rate per condition (decoding_error + not_found) / trials  [not_found in brackets]")
+    say(f"{'depth':>5} {'fov':>6} {'dust':>7} {'light':>5} {'trials':>6} {'fail %':>7} {'[nf]':>5}")
+    groups = defaultdict(list)
+    for r in res:
+        groups[(r["depth"], fov_bin(r), dust_bin(r), r["light"])].append(r)
+    order_l = {k: i for i, k in enumerate(LIGHT)}
+    order_d = {"0%": 0, "0-2.5%": 1, "2.5-5%": 2}
+    for key in sorted(groups, key=lambda g: (g[0], g[1], order_d[g[2]], order_l[g[3]])):
+        rs = groups[key]
+        nf = sum(r["outcome"] == "not_found" for r in rs)
+        fail = sum(r["outcome"] in ("decoding_error", "not_found") for r in rs)
+        say(f"{key[0]:>5} {key[1]:>6} {key[2]:>7} {key[3]:>5} {len(rs):>6} {100 * fail / len(rs):>7.1f} {nf:>5}")
+
+    say("\nsuccess rate per depth and field of view (all dust and light levels; and clean: no dust, high light)")
+    fine_edges = np.arange(2.0, 6.01, 0.5)
+    for depth in DEPTHS:
+        rd = [r for r in res if r["depth"] == depth]
+        line, line_clean = [], []
+        rel, rel_clean = None, None
+        for a, b in zip(fine_edges[:-1], fine_edges[1:]):
+            sel = [r for r in rd if a <= r["fov_periods"] / depth < b + (1e-9 if b == fine_edges[-1] else 0)]
+            selc = [r for r in sel if r["cover"] <= DUST_EDGES[1] and r["light"] == "high"]
+            s = sum(r["outcome"] == "ok" for r in sel) / len(sel) if sel else math.nan
+            sc = sum(r["outcome"] == "ok" for r in selc) / len(selc) if selc else math.nan
+            line.append(f"{a:.1f}n:{100 * s:.0f}%/{len(sel)}")
+            line_clean.append(f"{a:.1f}n:{100 * sc:.0f}%/{len(selc)}")
+        # smallest field of view from which every larger trial of this depth succeeds >= 99 %
+        for f0 in sorted({r["fov_periods"] for r in rd}):
+            above = [r for r in rd if r["fov_periods"] >= f0]
+            if above and sum(r["outcome"] == "ok" for r in above) / len(above) >= RELIABLE and rel is None:
+                rel = (f0, len(above))
+            abovec = [r for r in above if r["cover"] <= DUST_EDGES[1] and r["light"] == "high"]
+            if abovec and rel_clean is None and sum(r["outcome"] == "ok" for r in abovec) / len(abovec) >= RELIABLE:
+                rel_clean = (f0, len(abovec))
+        say(f"  {depth:>2}-bit all  : " + "  ".join(line))
+        say(f"  {depth:>2}-bit clean: " + "  ".join(line_clean))
+
+        def fmt(x):
+            return "never" if x is None else f"{x[0]:.1f} periods = {x[0] / depth:.2f} n ({x[1]} trials at or above)"
+
+        say(f"  {depth:>2}-bit: min field of view with >= {RELIABLE:.0%} success over all larger views: "
+            f"all conditions {fmt(rel)}; clean {fmt(rel_clean)}")
+        small = [r for r in rd if r["fov_periods"] < 2.5 * depth]
+        if small:
+            say(f"  {depth:>2}-bit: views below 2.5n periods: {sum(r['outcome'] == 'ok' for r in small)} of "
+                f"{len(small)} decoded (the rest refused)")
+
+    bad = [r for r in res if r["outcome"] in ("WRONG", "other_error")]
+    for r in bad:
+        say(f"\n!!! {r['outcome']} trial {r['k']}: {r}")
+        say(reproduction(r))
+    if not bad:
+        say("\nZERO wrong absolute positions and no unexpected exceptions in "
+            f"{len(res)} trials ({counts['ok']} decoded, {counts['decoding_error']} DecodingError, "
+            f"{counts['not_found']} PatternNotFoundError)")
+    return res, bad
+
+
+# ----------------------------------------------------------------------------- 2. precision
+
+def missing_dot_mask(pat, pose, cam):
+    """True on pixels whose nearest lattice cell holds a missing dot (the truth)."""
+    H, W = cam.shape
+    x = cam.pixel_x_um()[None, :] - pose[0]
+    y = cam.pixel_y_um()[:, None] - pose[1]
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    u = c * x + s * y  # p = R^T (X - t)
+    v = -s * x + c * y
+    return ~pat.dot_present(np.rint(v / pat.period_um).astype(np.int64), np.rint(u / pat.period_um).astype(np.int64))
+
+
+def crlb_centre(cam, pose, mask):
+    """CRLB of the pattern point at the centre (per fit axis, um) and theta (rad), electrons."""
+    per = PeriodicPattern(P_UM)
+    mean = synth.expected_electrons(per, pose, cam, fixed_pattern=False)
+    fit, _, _ = fit_periodic(mean)
+    amps = {tuple(int(v) for v in o): float(a) for o, a in zip(fit.orders, fit.amps)}
+    # the fit's a0 is the level left after the image mean is taken out: add that mean back
+    k_dn = cam.gain_dn_per_e
+    read = math.sqrt(cam.read_noise_e**2 + 1.0 / (12.0 * k_dn**2))  # read noise + ADC quantisation, e-
+    b = crlb(cam.shape, period_px=2 * math.pi / fit.kappa, theta_rad=fit.theta, amplitudes=amps,
+             background=float(mean.mean()) + fit.a0, read_noise=read, gain=1.0, period_um=P_UM,
+             phases_rad=tuple(fit.phi), mask=mask)
+    # undo the map (phi, theta, kappa) -> (x, y, theta, pixel) of crlb to get the phases'
+    k = P_UM / (2 * math.pi)
+    cth, sth = math.cos(fit.theta), math.sin(fit.theta)
+    R = np.array([[cth, -sth], [sth, cth]])
+    dR = np.array([[-sth, -cth], [cth, -sth]])
+    J = np.zeros((4, 4))
+    J[:2, :2] = -R * k
+    J[:2, 2] = -dR @ (np.asarray(fit.phi) * k)
+    J[2, 2] = 1.0
+    J[3, 3] = k
+    Ji = np.linalg.inv(J)
+    cov_p = Ji @ b.cov @ Ji.T
+    var_c = k**2 * np.diag(cov_p)[:2]  # pattern point at the centre along the two lattice axes
+    return var_c, float(b.cov[2, 2]), len(fit.amps)
+
+
+def precision_config(cfg, trials, seed):
+    depth, side, ppx, theta, photons = cfg
+    pat = MegarenaPattern(P_UM, depth)
+    per = PeriodicPattern(P_UM)
+    cam = synth.Camera(shape=(side, side), pixel_size_um=P_UM / ppx, illumination_photons=photons,
+                       prnu=0.0, dsnu_e=0.0)  # no fixed-pattern noise: the bound's noise model is exact
+    c = (0.37 * pat.size_um + 0.123, 0.61 * pat.size_um + 0.456)
+    pose = pose_looking_at(*c, theta)
+    mask = missing_dot_mask(pat, pose, cam)
+    out = {}
+    for name, p, msk in (("coded", pat, mask), ("plain", per, None)):
+        inten = synth.intensity(p, pose, cam)  # one optical image; frames differ by sensor noise only
+        rng = np.random.default_rng([seed, 2, depth, side])
+        cs, ths = [], []
+        fails = 0
+        for _ in range(trials):
+            img, _ = sensor.expose(inten, cam, rng)
+            try:
+                m = phasepose.measure(img, p)
+            except phasepose.MeasurementError:
+                fails += 1
+                continue
+            if name == "coded":
+                cc = np.array(m.center_um) - c
+                dth = m.theta_rad - theta
+            else:  # pattern point at the centre modulo the lattice and its quarter turns
+                q = round((theta - m.theta_rad) / (math.pi / 2))
+                th_full = m.theta_rad + q * math.pi / 2
+                Rf = np.array([[math.cos(th_full), -math.sin(th_full)], [math.sin(th_full), math.cos(th_full)]])
+                cc = -Rf.T @ np.array([m.x_um, m.y_um]) - c
+                cc -= P_UM * np.round(cc / P_UM)
+                dth = th_full - theta
+            cs.append(cc)
+            ths.append((dth + math.pi) % (2 * math.pi) - math.pi)
+        cs, ths = np.array(cs).reshape(-1, 2), np.array(ths)
+        if len(ths) < 3:
+            raise RuntimeError(f"{name} pattern, configuration {cfg}: only {len(ths)} of {trials} frames measured")
+        var_c, var_th, n_harm = crlb_centre(cam, pose, msk)
+        emp_c = np.var(cs, axis=0, ddof=1)
+        out[name] = dict(n=len(ths), fails=fails, std_c_nm=np.sqrt(emp_c) * 1e3, std_th_urad=float(np.std(ths, ddof=1) * 1e6),
+                         bias_nm=np.mean(cs, axis=0) * 1e3, ratio_c=float(emp_c.sum() / var_c.sum()),
+                         ratio_th=float(np.var(ths, ddof=1) / var_th), crlb_c_nm=np.sqrt(var_c) * 1e3,
+                         crlb_th_urad=math.sqrt(var_th) * 1e6, masked=float(mask.mean()) if msk is not None else 0.0,
+                         n_harm=n_harm)
+    return cfg, out
+
+
+def precision(args, pool):
+    # (depth, side px, px/period, theta rad, photons): views of 5.3n-6.8n periods, which decode
+    cfgs = [(8, 256, 6.0, 0.3, 15000.0), (12, 448, 5.5, 0.3, 15000.0), (12, 512, 8.0, -2.2, 15000.0),
+            (10, 384, 6.5, 1.9, 2000.0)]
+    if args.quick:
+        cfgs = cfgs[:1]
+    say(f"\n== 2. Fine precision: {args.prec_trials} noisy frames per configuration and pattern "
+        "(fixed pose, Poisson + read noise + 12-bit ADC, no fixed-pattern noise)")
+    say("ratio = empirical variance / CRLB (position: sum of the two axes' variances of the pattern point at "
+        "the image centre; CRLB of the coded target with the missing-dot cells masked)")
+    jobs = [(c, args.prec_trials, args.seed) for c in cfgs]
+    it = pool.starmap(precision_config, jobs) if pool else [precision_config(*j) for j in jobs]
+    for cfg, out in it:
+        depth, side, ppx, theta, photons = cfg
+        say(f"\n{depth}-bit, {side}x{side} px, {ppx:g} px/period, theta {theta:g} rad, {photons:g} photons:")
+        for name in ("coded", "plain"):
+            o = out[name]
+            say(f"  {name:5}: n={o['n']} (fail {o['fails']}), masked {o['masked'] * 100:.1f} % of pixels, "
+                f"{o['n_harm']} harmonics in the bound; std centre (u, v) = ({o['std_c_nm'][0]:.3f}, "
+                f"{o['std_c_nm'][1]:.3f}) nm [CRLB per fit axis ({o['crlb_c_nm'][0]:.3f}, {o['crlb_c_nm'][1]:.3f})], "
+                f"mean error ({o['bias_nm'][0]:.3f}, {o['bias_nm'][1]:.3f}) nm; std theta {o['std_th_urad']:.3f} urad "
+                f"[CRLB {o['crlb_th_urad']:.3f}]; variance/CRLB: position {o['ratio_c']:.3f}, theta {o['ratio_th']:.3f}")
+        cr, pl = out["coded"], out["plain"]
+        say(f"  coded vs plain std ratio: position {math.sqrt(cr['std_c_nm'] @ cr['std_c_nm'] / (pl['std_c_nm'] @ pl['std_c_nm'])):.3f}, "
+            f"theta {cr['std_th_urad'] / pl['std_th_urad']:.3f}")
+
+
+# ----------------------------------------------------------------------------- 3. speed
+
+def speed(args):
+    side = args.speed_side
+    say(f"\n== 3. Speed: measure on the same {side}x{side} render, coded vs periodic, median of {args.reps} "
+        "(after one warm-up each, interleaved; single-threaded BLAS)")
+    pat = MegarenaPattern(P_UM, 12)
+    cam = synth.Camera(shape=(side, side), pixel_size_um=P_UM / 8.0)  # 256 periods across at 2048 px
+    t0 = time.perf_counter()
+    img = synth.render(pat, pose_looking_at(0.42 * pat.size_um, 0.58 * pat.size_um, 0.9), cam, rng=args.seed)
+    say(f"render {time.perf_counter() - t0:.1f} s, dtype {img.dtype}")
+    per = PeriodicPattern(P_UM)
+    phasepose.measure(img, pat)
+    phasepose.measure(img, per)
+    tc, tp = [], []
+    for _ in range(args.reps):
+        t = time.perf_counter()
+        m = phasepose.measure(img, pat)
+        tc.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        phasepose.measure(img, per)
+        tp.append(time.perf_counter() - t)
+    mc, mp = float(np.median(tc)), float(np.median(tp))
+    say(f"coded {mc * 1e3:.0f} ms (min {min(tc) * 1e3:.0f}), periodic {mp * 1e3:.0f} ms (min {min(tp) * 1e3:.0f}); "
+        f"ratio {mc / mp:.2f} (target <= 2); decoded index ({m.decoding.row_index}, {m.decoding.col_index})")
+    if mc / mp > 2 or args.profile:
+        for name, p in (("coded", pat), ("periodic", per)):
+            pr = cProfile.Profile()
+            pr.enable()
+            phasepose.measure(img, p)
+            pr.disable()
+            s = io.StringIO()
+            pstats.Stats(pr, stream=s).sort_stats("cumulative").print_stats(r"phasepose|cv2|scipy|numpy", 22)
+            say(f"\ncProfile of measure ({name}), cumulative:")
+            say("\n".join(ln for ln in s.getvalue().splitlines() if ln.strip())[:6000])
+    return mc / mp
+
+
+# ----------------------------------------------------------------------------- main
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="smoke run: few, small trials (< 1 min)")
+    ap.add_argument("--trials", type=int, default=2001, help="robustness renders (default 2001: 667 per depth)")
+    ap.add_argument("--max-side", type=int, default=1024, help="largest image side, px")
+    ap.add_argument("--period-min", type=float, default=5.0)
+    ap.add_argument("--period-max", type=float, default=25.0)
+    ap.add_argument("--prec-trials", type=int, default=120)
+    ap.add_argument("--speed-side", type=int, default=2048)
+    ap.add_argument("--reps", type=int, default=7)
+    ap.add_argument("--fov-range", type=float, nargs=2, default=(2.0, 6.0), metavar=("LO", "HI"),
+                    help="image side in units of n periods (default 2 6)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--profile", action="store_true", help="profile the speed test even when the ratio is met")
+    ap.add_argument("--save", default="", help="write one JSON line per robustness trial to this file "
+                    "(keep it outside the repository)")
+    ap.add_argument("--skip", default="", help="comma-separated sections to skip: robustness,precision,speed")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.trials, args.max_side, args.prec_trials = min(args.trials, 12), min(args.max_side, 320), min(args.prec_trials, 8)
+        args.speed_side, args.reps = min(args.speed_side, 512), min(args.reps, 3)
+    skip = {s for s in args.skip.split(",") if s}
+    say(f"phasepose {phasepose.__version__}, numpy {np.__version__}, seed {args.seed}, workers {args.workers}")
+    bad = []
+    pool = get_context("fork").Pool(args.workers) if args.workers > 1 else None
+    try:
+        if "robustness" not in skip:
+            res, bad = robustness(args, pool)
+            if args.save:
+                import json
+
+                with open(args.save, "w") as fh:
+                    for r in res:
+                        fh.write(json.dumps(r, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)) + "\n")
+                say(f"per-trial results written to {args.save}")
+        if "precision" not in skip:
+            precision(args, pool)
+    finally:
+        if pool:
+            pool.close()
+            pool.join()
+    if "speed" not in skip:
+        speed(args)
+    if bad:
+        say(f"\nCRITICAL: {len(bad)} wrong or unexpected results (see above)")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

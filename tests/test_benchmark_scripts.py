@@ -1,0 +1,30 @@
+"""Smoke tests of the benchmark scripts in examples/: they run end to end on tiny sizes.
+
+The figures themselves are not checked here (performance is measured by the scripts, not
+by timed unit tests); a broken import, API change or sign-check failure makes the script
+exit non-zero, which these tests catch.
+"""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+@pytest.mark.slow
+def test_benchmark_estimator_quick():
+    # --quick: 128 px images, a 2x2x2 bias grid, few trials and repetitions (~5-10 s on an
+    # idle 2-core machine). A subprocess keeps the script's own warnings policy and state.
+    proc = subprocess.run(
+        [sys.executable, str(EXAMPLES / "benchmark_estimator.py"), "--quick", "--trials", "6", "--reps", "2"],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    out = proc.stdout
+    # every section ran and the README table was printed
+    for marker in ("== 1. Noise-free bias", "== 2-3. Precision", "== 4. Speed", "== 5. Peers",
+                   "| method | bias px"):
+        assert marker in out, marker
