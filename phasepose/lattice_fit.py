@@ -125,7 +125,6 @@ class _Grid:
         self.n = float(H * W) if weights is None else float(weights.sum())
         self.moments = self._moments(tx, ty)
         self.moments2 = self._moments(tx**2, ty**2) if taper is not None else self.moments
-        self._w2d = None
 
     def _moments(self, tx, ty) -> np.ndarray:
         px = [tx, tx * self.xi_x, tx * self.xi_x**2]
@@ -144,16 +143,6 @@ class _Grid:
                          [s(1, 0), s(2, 0), s(1, 1)],
                          [s(0, 1), s(1, 1), s(0, 2)]])
 
-    @property
-    def w2d(self) -> np.ndarray | None:
-        """The pixel weights ``mask * taper`` as float32, or None when all are 1."""
-        if self._w2d is None and (self.taper is not None or self.weights is not None):
-            w = np.ones((self.xi_y.size, self.xi_x.size), np.float32) if self.taper is None else \
-                np.outer(self.ty, self.tx).astype(np.float32)
-            if self.weights is not None:
-                w *= self.weights
-            self._w2d = w
-        return self._w2d
 
 
 def _bases(omega: np.ndarray, grid: _Grid):
@@ -184,14 +173,25 @@ def _columns(bases, grid: _Grid) -> np.ndarray:
     return np.concatenate([cx, sx, xx * cx, xx * sx, np.ones_like(xx)], axis=1)
 
 
-def _model_rows(a0, amps, Phi, bases, cols: np.ndarray, grid: "_Grid") -> np.ndarray:
-    """Row projections ``(t mu) @ cols`` of the tapered model, from its low-rank form."""
+def _tapered_columns(bases, grid: _Grid) -> np.ndarray:
+    """Column factors times the column taper: ``(D * ty tx^T) @ cols = ty * (D @ (tx cols))``,
+    so the separable taper never costs a pass over the pixels."""
+    cols = _columns(bases, grid)
+    return cols if grid.taper is None else cols * grid.tx[:, None]
+
+
+def _tapered_rows(Z: np.ndarray, grid: _Grid) -> np.ndarray:
+    return Z if grid.taper is None else Z * grid.ty[:, None]
+
+
+def _model_rows(a0, amps, Phi, bases, cols_t: np.ndarray, grid: "_Grid") -> np.ndarray:
+    """Row projections ``mu @ cols_t`` of the model, from its low-rank form (no pixel pass)."""
     cx, sx, cy, sy = bases
     ey_re = cy * np.cos(Phi) - sy * np.sin(Phi)
     ey_im = sy * np.cos(Phi) + cy * np.sin(Phi)
-    left = np.concatenate([ey_re * amps, -ey_im * amps], axis=1) * grid.ty[:, None]  # (H, 2M)
-    right = np.concatenate([cx, sx], axis=1) * grid.tx[:, None]  # (W, 2M)
-    return left @ (right.T @ cols) + a0 * np.outer(grid.ty, grid.tx @ cols)
+    left = np.concatenate([ey_re * amps, -ey_im * amps], axis=1)  # (H, 2M)
+    right = np.concatenate([cx, sx], axis=1)  # (W, 2M)
+    return left @ (right.T @ cols_t) + a0 * cols_t.sum(axis=0)[None, :]
 
 
 def _reduce_rows(Z: np.ndarray, Phi, bases, grid: _Grid):
@@ -211,25 +211,25 @@ def _reduce_rows(Z: np.ndarray, Phi, bases, grid: _Grid):
 
 
 def _project(D: np.ndarray, Phi, bases, grid: _Grid):
-    """Projections of an image ``D`` on the components (one matrix product over the pixels)."""
-    cols = _columns(bases, grid).astype(np.float32)
-    return _reduce_rows((D @ cols).astype(float), Phi, bases, grid)
+    """Projections of an image ``D`` (tapered) on the components: one matrix product."""
+    cols_t = _tapered_columns(bases, grid).astype(np.float32)
+    return _reduce_rows(_tapered_rows((D @ cols_t).astype(float), grid), Phi, bases, grid)
 
 
-def _residual_projection(image, data_w, a0, amps, Phi, bases, grid: _Grid):
+def _residual_projection(image, a0, amps, Phi, bases, grid: _Grid):
     """Projections of the weighted residual ``w (image - mu)``, ``w = mask * taper``.
 
-    Unmasked: the weighted image ``data_w`` is projected and the model's projection, known
-    in closed form from its low-rank structure (the taper is separable), is subtracted in
-    float64. Masked: the model is synthesised and the residual projected.
+    ``image`` is already masked. Unmasked: the image is projected and the model's
+    projection, known in closed form from its low-rank structure, is subtracted in float64.
+    Masked: the model is synthesised and the residual projected.
     """
-    cols = _columns(bases, grid)
+    cols_t = _tapered_columns(bases, grid)
     if grid.weights is None:
-        Z = (data_w @ cols.astype(np.float32)).astype(float) - _model_rows(a0, amps, Phi, bases, cols, grid)
-        return _reduce_rows(Z, Phi, bases, grid)
+        Z = (image @ cols_t.astype(np.float32)).astype(float) - _model_rows(a0, amps, Phi, bases, cols_t, grid)
+        return _reduce_rows(_tapered_rows(Z, grid), Phi, bases, grid)
     D = image - _synthesise(a0, amps, Phi, bases, grid)
-    D *= grid.w2d
-    return _reduce_rows((D @ cols.astype(np.float32)).astype(float), Phi, bases, grid)
+    D *= grid.weights
+    return _reduce_rows(_tapered_rows((D @ cols_t.astype(np.float32)).astype(float), grid), Phi, bases, grid)
 
 
 def _residual_sum_squares(image, weights, a0, amps, Phi, bases, grid: _Grid) -> float:
@@ -263,7 +263,7 @@ def _pose_gradient(amps, orders, omega, kappa, S, Sx, Sy) -> np.ndarray:
     return g
 
 
-def _noise_sample(D, mu, grid: "_Grid", p, n_bins: int = 64, target: int = 400_000):
+def _noise_sample(D, mu, grid: "_Grid", p, n_bins: int = 64, target: int = 150_000):
     """The residual ``D`` without its lattice-periodic part, on a subsample of pixels.
 
     A deterministic misfit of the model (harmonics left out) is a periodic function of the
@@ -282,10 +282,11 @@ def _noise_sample(D, mu, grid: "_Grid", p, n_bins: int = 64, target: int = 400_0
     xs, ys = grid.xi_x[::step], grid.xi_y[::step]
     c, s = math.cos(p[2]), math.sin(p[2])
     two_pi = 2 * math.pi
-    p1 = (p[3] * (c * xs[None, :] + s * ys[:, None]) + p[0]) % two_pi
-    p2 = (p[3] * (-s * xs[None, :] + c * ys[:, None]) + p[1]) % two_pi
-    idx = (np.minimum((p1 * (n_bins / two_pi)).astype(int), n_bins - 1) * n_bins
-           + np.minimum((p2 * (n_bins / two_pi)).astype(int), n_bins - 1)).ravel()
+    # bin index of each sample's lattice phase (outer sums of the row and column parts)
+    f = n_bins / two_pi
+    b1 = ((p[3] * c * xs + p[0]) * f)[None, :] + (p[3] * s * ys * f)[:, None]
+    b2 = ((-p[3] * s * xs + p[1]) * f)[None, :] + (p[3] * c * ys * f)[:, None]
+    idx = ((np.floor(b1).astype(np.int64) % n_bins) * n_bins + (np.floor(b2).astype(np.int64) % n_bins)).ravel()
     cnt = np.bincount(idx, weights=ws, minlength=n_bins * n_bins)
     tot = np.bincount(idx, weights=Ds * ws, minlength=n_bins * n_bins)
     mean = np.divide(tot, cnt, out=np.zeros_like(tot), where=cnt > 0)
@@ -369,6 +370,10 @@ def _cell_averages(a0, amps, orders, variance, occupancy=None, n: int = _CELL_BI
     Hessian without a pass over the pixels. Exact for trigonometric polynomials of degree
     below ``n``. ``occupancy`` (mean 1) weights the cell by the share of unmasked pixels.
     """
+    M = len(amps)
+    if variance is None and occupancy is None:
+        # W = 1: distinct orders are orthogonal over the cell
+        return 0.5 * np.eye(M), 0.5 * np.eye(M), np.zeros(M), 1.0
     t = 2 * np.pi * (np.arange(n) + 0.5) / n
     p1, p2 = np.meshgrid(t, t, indexing="ij")
     arg = orders[:, 0, None, None] * p1 + orders[:, 1, None, None] * p2  # (M, n, n)
@@ -479,11 +484,11 @@ def fit_lattice(
         [phi[0], phi[1], float(theta), float(kappa)])
     omega = component_frequencies(orders, p[3], p[2])
     bases = _bases(omega, grid)
-    w2d = grid.w2d
-    data_w = image if w2d is None else image * w2d  # weighted image, projected by cheap steps
+    # ``image`` comes masked (zero where the weights are): the taper is applied on the
+    # column and row factors of every projection.
     n_w = grid.moments[0, 0]
     if phi is None or amps is None or a0 is None:
-        S0, _, _, total = _project(data_w, np.zeros(M), bases, grid)
+        S0, _, _, total = _project(image, np.zeros(M), bases, grid)
         if phi is None:
             # D ~ (a/2) N e^{i(Phi - phi_true)}: phi_true = -arg S at Phi = 0
             p[0] = -np.angle(S0[0])
@@ -515,7 +520,7 @@ def fit_lattice(
     while it < max_iter:
         it += 1
         if not final:
-            S, Sx, Sy, Ssum = _residual_projection(image, data_w, a0, amps, Phi, bases, grid)
+            S, Sx, Sy, Ssum = _residual_projection(image, a0, amps, Phi, bases, grid)
         else:
             mu = _synthesise(a0, amps, Phi, bases, grid)
             D = image - mu
@@ -546,10 +551,8 @@ def fit_lattice(
             noise_rms = math.sqrt(float(np.sum(r_n**2)) / max(n_eff, 1.0))
             del mu
             scale = chi2_rate * grid.n / dof
-            if grid.taper is not None:
-                D *= w2d
-            S, Sx, Sy, Ssum = _reduce_rows((D @ _columns(bases, grid).astype(np.float32)).astype(float),
-                                           Phi, bases, grid)
+            cols_t = _tapered_columns(bases, grid).astype(np.float32)
+            S, Sx, Sy, Ssum = _reduce_rows(_tapered_rows((D @ cols_t).astype(float), grid), Phi, bases, grid)
             del D
         g = _pose_gradient(amps, orders, omega, p[3], S, Sx, Sy)
         G = _pose_design(orders, omega, p[3])

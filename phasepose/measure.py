@@ -81,7 +81,9 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
             continue
         if np.max(np.abs(cand[m])) >= 4:
             complete = False  # significant high orders: still higher ones may matter
-        clash = any(np.hypot(*_wrap_freq(w - sgn * wrapped[k])) < min_sep for k in keep for sgn in (1, -1))
+        kept = wrapped[keep]
+        dist = np.minimum(np.hypot(*_wrap_freq(w[None, :] - kept).T), np.hypot(*_wrap_freq(w[None, :] + kept).T))
+        clash = bool(np.any(dist < min_sep))
         if not clash:
             keep.append(m)
         else:
