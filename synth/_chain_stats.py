@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .sensor import as_generator
+
 from .render import expected_electrons
 
 __all__ = ["MeasurementBound", "measurement_bound", "ExpectedStatistics", "expected_statistics",
@@ -32,14 +34,6 @@ def rotation(theta):
 def drotation(theta):
     """``dR/dtheta = R(theta + pi/2)``."""
     return rotation(np.asarray(theta) + math.pi / 2)
-
-
-def _as_rng(rng):
-    if isinstance(rng, np.random.Generator):
-        return rng
-    if rng is None or isinstance(rng, (int, np.integer)):
-        return np.random.default_rng(rng)
-    raise ValueError(f"rng must be an int seed or a numpy.random.Generator (got {type(rng).__name__})")
 
 
 @dataclass(frozen=True)
@@ -198,7 +192,7 @@ def expected_statistics(cov, n: int, *, rng=0, n_rep: int = 20000) -> ExpectedSt
     n_rep = int(n_rep)
     if n_rep < 100:
         raise ValueError(f"n_rep must be >= 100 (got {n_rep})")
-    g = _as_rng(rng)
+    g = as_generator(rng)
     wp, V = np.linalg.eigh(C[:2, :2])
     A = V * np.sqrt(np.clip(wp, 0.0, None))
     z = g.standard_normal((n_rep, n, 2)) @ A.T

@@ -54,6 +54,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .sensor import as_generator
+
 from ._chain_stats import (
     ExpectedStatistics,
     MeasurementBound,
@@ -77,14 +79,6 @@ log = logging.getLogger(__name__)
 #: A camera whose 448 x 448 pixels of 1.4 um see 70 periods of a 9 um target: enough to
 #: decode the 12-bit Megarena code (60 periods are not), 6.4 pixels per period.
 DEFAULT_CAMERA = dict(shape=(448, 448), pixel_size_um=1.4)
-
-
-def _rng(rng):
-    if isinstance(rng, np.random.Generator):
-        return rng
-    if rng is None or isinstance(rng, (int, np.integer)):
-        return np.random.default_rng(rng)
-    raise ValueError(f"rng must be an int seed or a numpy.random.Generator (got {type(rng).__name__})")
 
 
 def _finite(name, v, unit):
@@ -373,7 +367,7 @@ class Scenario:
 
         The same ``rng`` (an int) always gives the same truth and the same frames.
         """
-        g = _rng(rng)
+        g = as_generator(rng)
         tr = self.trajectory
         m, k = tr.n_visits, tr.frames_per_visit
         dq = np.zeros((m, 3))

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..sensor import as_generator
+
 from .robot import PlanarPCR
 
 __all__ = [
@@ -40,14 +42,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-
-def _rng(rng):
-    if isinstance(rng, np.random.Generator):
-        return rng
-    if rng is None or isinstance(rng, (int, np.integer)):
-        return np.random.default_rng(rng)
-    raise ValueError(f"rng must be an int seed or a numpy.random.Generator (got {type(rng).__name__})")
 
 
 def _positive(name, v, unit, fix=""):
@@ -216,7 +210,7 @@ def linear_precision(robot: PlanarPCR, q_um, sigma_q_nm: float = 18.02, *, actua
     c4 = math.exp(math.lgamma(n / 2) - math.lgamma((n - 1) / 2)) * math.sqrt(2.0 / (n - 1))
     qa = np.sqrt(chi2.ppf([0.05, 0.95], n - 1) / (n - 1))
     # eq. 7 at finite n, from the Gaussian position distribution.
-    g = _rng(rng)
+    g = as_generator(rng)
     w, V = np.linalg.eigh(C[:2, :2])
     A = V * np.sqrt(np.clip(w, 0.0, None))
     z = g.standard_normal((n_rep, n, 2)) @ A.T
@@ -290,7 +284,7 @@ def monte_carlo(robot: PlanarPCR, q_um, sigma_q_nm: float = 18.02, n: int = 30, 
     n = int(n)
     if n < 2:
         raise ValueError(f"n must be >= 2 samples (got {n})")
-    g = _rng(rng)
+    g = as_generator(rng)
     q = np.asarray(q_um, float)
     if q.shape != (3,):
         raise ValueError(f"q_um must have shape (3,) in um (got {q.shape})")
