@@ -99,11 +99,7 @@ def main(argv=None):
     for name in names:
         rows, bound = one(name, ENVIRONMENTS[name], robot, pattern, args.visits, args.seed, bound)
         allrows += [(name, r) for r in rows]
-    print("\nagreement (5-95 % interval):")
-    for name, r in allrows:
-        print(f"  {name:<10} {r.label:<38} std_l {'agrees' if r.agree_l else 'DISAGREES'} "
-              f"(pct {r.std_l_percentile:.1f}), std_a {'agrees' if r.agree_a else 'DISAGREES'} "
-              f"(pct {r.std_a_percentile:.1f})")
+    print("\n" + chain.format_agreement(allrows))
 
 
 if __name__ == "__main__":

@@ -68,6 +68,7 @@ from .camera import Camera
 from .render import render
 
 __all__ = [
+    "format_agreement",
     "Mounting", "Trajectory", "Environment", "Scenario", "Truth", "Frame", "ChainResult", "Prediction",
     "run", "predict", "measurement_bound", "expected_statistics", "MeasurementBound", "ExpectedStatistics",
     "demo_scenario", "DEFAULT_CAMERA", "Comparison", "compare", "format_table", "detrend",
@@ -673,6 +674,16 @@ def compare(label: str, poses, stats: ExpectedStatistics) -> Comparison:
     return Comparison(label=label, n=int(p.shape[0]), std_l_nm=sl, std_a_urad=sa, stats=stats,
                       std_l_percentile=stats.std_l_percentile(sl), std_a_percentile=stats.std_a_percentile(sa),
                       agree_l=al, agree_a=aa)
+
+
+def format_agreement(named_rows) -> str:
+    """One line per ``(environment, Comparison)``: does each statistic fall in its interval?"""
+    out = ["agreement (5-95 % interval):"]
+    for name, r in named_rows:
+        out.append(f"  {name:<16} {r.label:<40} std_l {'agrees' if r.agree_l else 'DISAGREES'} "
+                   f"(pct {r.std_l_percentile:.1f}), std_a {'agrees' if r.agree_a else 'DISAGREES'} "
+                   f"(pct {r.std_a_percentile:.1f})")
+    return "\n".join(out)
 
 
 def format_table(rows) -> str:

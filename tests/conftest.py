@@ -6,6 +6,26 @@ import numpy as np
 import pytest
 
 
+def write_tiff(path, frames, compression=None):
+    """A multi-page TIFF of ``frames``, one page each (``compression`` as tifffile takes it)."""
+    import tifffile
+
+    with tifffile.TiffWriter(path) as w:
+        for f in frames:
+            w.write(f, compression=compression, contiguous=False)
+
+
+def corrupt_tiff_page(path, page):
+    """Overwrite the middle of a compressed page's data with garbage."""
+    import tifffile
+
+    with tifffile.TiffFile(path) as t:
+        off, cnt = t.pages[page].dataoffsets[0], t.pages[page].databytecounts[0]
+    with open(path, "r+b") as f:
+        f.seek(off + 2)
+        f.write(b"\xff\x00\x13\x37" * max(1, (cnt - 4) // 4))
+
+
 @pytest.fixture
 def rng():
     """A fresh, seeded random generator (tests stay reproducible)."""

@@ -10,6 +10,7 @@ import pickle
 import cv2
 import numpy as np
 import pytest
+from conftest import corrupt_tiff_page, write_tiff
 
 from phasepose.readers import (
     ArrayFrames,
@@ -27,21 +28,6 @@ tifffile = pytest.importorskip("tifffile")
 def _stack(n, shape=(24, 32), dtype=np.uint16, maxval=4095, seed=0):
     rng = np.random.default_rng(seed)
     return rng.integers(0, maxval + 1, size=(n,) + shape).astype(dtype)
-
-
-def write_tiff(path, frames, compression=None):
-    with tifffile.TiffWriter(path) as w:
-        for f in frames:
-            w.write(f, compression=compression, contiguous=False)
-
-
-def corrupt_tiff_page(path, page):
-    """Overwrite the middle of a compressed page's data with garbage."""
-    with tifffile.TiffFile(path) as t:
-        off, cnt = t.pages[page].dataoffsets[0], t.pages[page].databytecounts[0]
-    with open(path, "r+b") as f:
-        f.seek(off + 2)
-        f.write(b"\xff\x00\x13\x37" * max(1, (cnt - 4) // 4))
 
 
 @pytest.mark.parametrize("dtype,maxval", [(np.uint8, 255), (np.uint16, 4095), (np.uint16, 65535)])

@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import corrupt_tiff_page, write_tiff
 
 import phasepose
 from phasepose import output as O
@@ -62,20 +63,6 @@ def frames_with_poses(poses, shape=(16, 16)):
 def random_poses(n, seed=0):
     rng = np.random.default_rng(seed)
     return np.column_stack([rng.uniform(-4, 4, n), rng.uniform(-4, 4, n), rng.uniform(-0.7, 0.7, n)])
-
-
-def write_tiff(path, frames, compression="zlib"):
-    with tifffile.TiffWriter(path) as w:
-        for f in frames:
-            w.write(f, compression=compression, contiguous=False)
-
-
-def corrupt_tiff_page(path, page):
-    with tifffile.TiffFile(path) as t:
-        off, cnt = t.pages[page].dataoffsets[0], t.pages[page].databytecounts[0]
-    with open(path, "r+b") as f:
-        f.seek(off + 2)
-        f.write(b"\xff\x00\x13\x37" * max(1, (cnt - 4) // 4))
 
 
 def assert_rows_match(table, poses, frames=None):
@@ -143,7 +130,7 @@ def test_corrupt_frame_in_the_middle_gets_a_row_and_the_run_goes_on(tmp_path):
     fr[4, 0, 3] = -1.0  # no pattern in frame 4
     fr[8, 0, 3] = 2e6  # code unreadable in frame 8
     p = tmp_path / "s.tif"
-    write_tiff(p, fr)
+    write_tiff(p, fr, compression="zlib")
     corrupt_tiff_page(p, 6)
     res = measure_stack(p, PAT, output=tmp_path / "poses.csv", _measure=fake_measure)
     t = res.table
@@ -439,7 +426,7 @@ def test_processes_backend_matches_serial(tmp_path):
     p = tmp_path / "s.tif"
     fr = frames_with_poses(poses)
     fr[9, 0, 3] = -1
-    write_tiff(p, fr)
+    write_tiff(p, fr, compression="zlib")
     corrupt_tiff_page(p, 15)
     ser = measure_stack(p, PAT, output=tmp_path / "a.csv", _measure=fake_measure)
     par = measure_stack(p, PAT, output=tmp_path / "b.csv", workers=2, chunk_size=3, _measure=fake_measure)
@@ -453,7 +440,7 @@ def test_dask_local_cluster_matches_serial(tmp_path):
     distributed = pytest.importorskip("distributed")
     poses = random_poses(15, seed=6)
     p = tmp_path / "s.tif"
-    write_tiff(p, frames_with_poses(poses))
+    write_tiff(p, frames_with_poses(poses), compression="zlib")
     ser = measure_stack(p, PAT, _measure=fake_measure)
     with distributed.LocalCluster(n_workers=2, processes=False, threads_per_worker=1,
                                   dashboard_address=None) as cluster, distributed.Client(cluster) as client:
@@ -469,7 +456,7 @@ def test_dask_scheduler_address_with_worker_processes(tmp_path):
     distributed = pytest.importorskip("distributed")
     poses = random_poses(8, seed=7)
     p = tmp_path / "s.tif"
-    write_tiff(p, frames_with_poses(poses))
+    write_tiff(p, frames_with_poses(poses), compression="zlib")
     with distributed.LocalCluster(n_workers=1, processes=True, threads_per_worker=1,
                                   dashboard_address=None) as cluster:
         res = measure_stack(p, PAT, scheduler=cluster.scheduler_address, _measure=fake_measure)
