@@ -21,6 +21,7 @@ only affects the convergence rate, never the fixed point.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -77,6 +78,7 @@ class LatticeFit:
     variance: tuple[float, float, float] | None = None
     weighted: bool = False
     noise_rms: float = math.nan  # RMS of the residual's noise part (lattice-periodic misfit removed)
+    contraction: float = math.nan  # largest ratio of successive cheap steps seen (nan: none)
 
 
 def carrier_snr(fit: "LatticeFit") -> float:
@@ -145,12 +147,32 @@ class _Grid:
 
 
 
-def _bases(omega: np.ndarray, grid: _Grid):
-    """Row and column plane-wave factors for the component frequencies ``omega`` (M, 2)."""
-    ex = np.exp(1j * np.outer(grid.xi_x, omega[:, 0]))  # (W, M)
-    ey = np.exp(1j * np.outer(grid.xi_y, omega[:, 1]))  # (H, M)
-    c = np.ascontiguousarray
-    return c(ex.real), c(ex.imag), c(ey.real), c(ey.imag)
+def _bases(orders: np.ndarray, kappa: float, theta: float, grid: _Grid):
+    """Row and column plane-wave factors (cos, sin) of the components of ``orders`` (M, 2).
+
+    A component's wave is ``e1^n1 e2^n2`` with ``e1``, ``e2`` the fundamentals' waves, so
+    two complex exponentials per axis and a few products replace M of them (several
+    times cheaper; the products lose only a few ulp).
+    """
+    c, s = math.cos(theta), math.sin(theta)
+    w1 = (kappa * c, kappa * s)  # frequency of order (1, 0), rad/px
+    w2 = (-kappa * s, kappa * c)  # order (0, 1)
+    orders = np.asarray(orders)
+    n_max = int(np.abs(orders).max())
+
+    def factors(coord, f1, f2):
+        e = np.exp(1j * np.outer(np.array([f1, f2]), coord))  # (2, N)
+        powers = np.empty((2, 2 * n_max + 1, coord.size), dtype=complex)
+        powers[:, n_max] = 1.0
+        for n in range(1, n_max + 1):
+            powers[:, n_max + n] = powers[:, n_max + n - 1] * e
+        powers[:, :n_max] = np.conj(powers[:, :n_max:-1])  # e^-n, for n = n_max .. 1
+        wave = (powers[0, orders[:, 0] + n_max] * powers[1, orders[:, 1] + n_max]).T  # (N, M)
+        return np.ascontiguousarray(wave.real), np.ascontiguousarray(wave.imag)
+
+    cx, sx = factors(grid.xi_x, w1[0], w2[0])
+    cy, sy = factors(grid.xi_y, w1[1], w2[1])
+    return cx, sx, cy, sy
 
 
 def _synthesise(a0, amps, Phi, bases, grid: _Grid) -> np.ndarray:
@@ -159,11 +181,11 @@ def _synthesise(a0, amps, Phi, bases, grid: _Grid) -> np.ndarray:
     # cos(wx x + wy y + Phi) = Re[(e^{i(wy y + Phi)}) e^{i wx x}]
     ey_re = cy * np.cos(Phi) - sy * np.sin(Phi)
     ey_im = sy * np.cos(Phi) + cy * np.sin(Phi)
-    left = np.concatenate([ey_re * amps, -ey_im * amps], axis=1).astype(np.float32)  # (H, 2M)
-    right = np.concatenate([cx, sx], axis=1).astype(np.float32)  # (W, 2M)
-    mu = left @ right.T
-    mu += np.float32(a0)
-    return mu
+    H, W = cy.shape[0], cx.shape[0]
+    # the mean level as one more rank-one term: no separate pass over the pixels
+    left = np.concatenate([ey_re * amps, -ey_im * amps, np.full((H, 1), a0)], axis=1).astype(np.float32)
+    right = np.concatenate([cx, sx, np.ones((W, 1))], axis=1).astype(np.float32)  # (W, 2M+1)
+    return left @ right.T
 
 
 def _columns(bases, grid: _Grid) -> np.ndarray:
@@ -232,14 +254,6 @@ def _residual_projection(image, a0, amps, Phi, bases, grid: _Grid):
     return _reduce_rows(_tapered_rows((D @ cols_t.astype(np.float32)).astype(float), grid), Phi, bases, grid)
 
 
-def _residual_sum_squares(image, weights, a0, amps, Phi, bases, grid: _Grid) -> float:
-    D = image - _synthesise(a0, amps, Phi, bases, grid)
-    if weights is not None:
-        D *= weights
-    flat = D.ravel()
-    return float(np.dot(flat, flat))
-
-
 def _pose_design(orders, omega, kappa):
     """Per component, the 4x3 matrix G with dPsi/d(phi1, phi2, theta, kappa) = G @ (1, xi_x, xi_y)."""
     M = orders.shape[0]
@@ -263,7 +277,7 @@ def _pose_gradient(amps, orders, omega, kappa, S, Sx, Sy) -> np.ndarray:
     return g
 
 
-def _noise_sample(D, mu, grid: "_Grid", p, n_bins: int = 64, target: int = 150_000):
+def _noise_sample(D, mu, grid: "_Grid", p, n_bins: int = 64, target: int = 60_000):
     """The residual ``D`` without its lattice-periodic part, on a subsample of pixels.
 
     A deterministic misfit of the model (harmonics left out) is a periodic function of the
@@ -271,29 +285,71 @@ def _noise_sample(D, mu, grid: "_Grid", p, n_bins: int = 64, target: int = 150_0
     (``n_bins`` x ``n_bins`` over one cell) leaves the noise, whose variance then sets the
     uncertainty honestly even where the model is incomplete.
 
-    Returns (residual, model, weights) on the subsample (flat) and the degrees of freedom
-    left after the bin means.
+    The subsample is a regular grid of about ``target`` pixels: 60,000 fix the noise level
+    to 0.3 % (one standard deviation), far below what the stated uncertainty needs.
+
+    Returns (residual, model, weights) on the subsample (flat), the degrees of freedom
+    left after the bin means, and the mean square of the residual itself.
     """
     H, W = D.shape
     step = max(1, int(math.ceil(math.sqrt(H * W / target))))
     Ds = D[::step, ::step].astype(float).ravel()
     mus = mu[::step, ::step].astype(float).ravel()
-    ws = np.ones_like(Ds) if grid.weights is None else grid.weights[::step, ::step].astype(float).ravel()
     xs, ys = grid.xi_x[::step], grid.xi_y[::step]
     c, s = math.cos(p[2]), math.sin(p[2])
-    two_pi = 2 * math.pi
-    # bin index of each sample's lattice phase (outer sums of the row and column parts)
-    f = n_bins / two_pi
-    b1 = ((p[3] * c * xs + p[0]) * f)[None, :] + (p[3] * s * ys * f)[:, None]
-    b2 = ((-p[3] * s * xs + p[1]) * f)[None, :] + (p[3] * c * ys * f)[:, None]
-    idx = ((np.floor(b1).astype(np.int64) % n_bins) * n_bins + (np.floor(b2).astype(np.int64) % n_bins)).ravel()
-    cnt = np.bincount(idx, weights=ws, minlength=n_bins * n_bins)
-    tot = np.bincount(idx, weights=Ds * ws, minlength=n_bins * n_bins)
+    # bin index of each sample's lattice phase: the outer sum of a column and a row part,
+    # both offset by a whole number of cells so that truncation is the floor, and the
+    # index taken modulo n_bins (a power of two) by a mask
+    f = n_bins / (2 * math.pi)
+
+    def bins(col_part, row_part):
+        shift = n_bins * math.ceil(1.0 + (np.abs(col_part).max() + np.abs(row_part).max()) / n_bins)
+        b = ((col_part + shift)[None, :] + row_part[:, None]).astype(np.int64)
+        b &= n_bins - 1
+        return b
+
+    b1 = bins((p[3] * c * xs + p[0]) * f, p[3] * s * ys * f)
+    b2 = bins((-p[3] * s * xs + p[1]) * f, p[3] * c * ys * f)
+    b1 *= n_bins
+    b1 += b2
+    idx = b1.ravel()
+    if grid.weights is None:
+        ws = None
+        cnt = np.bincount(idx, minlength=n_bins * n_bins).astype(float)
+        tot = np.bincount(idx, weights=Ds, minlength=n_bins * n_bins)
+    else:
+        ws = grid.weights[::step, ::step].astype(float).ravel()
+        cnt = np.bincount(idx, weights=ws, minlength=n_bins * n_bins)
+        tot = np.bincount(idx, weights=Ds * ws, minlength=n_bins * n_bins)
     mean = np.divide(tot, cnt, out=np.zeros_like(tot), where=cnt > 0)
-    r = (Ds - mean[idx]) * ws
-    n_eff = float(ws.sum() - np.count_nonzero(cnt > 0))
+    r = Ds - mean[idx]
+    if ws is None:
+        ws = np.ones_like(Ds)
+    else:
+        r *= ws
+    n_w = float(ws.sum())
+    n_eff = n_w - np.count_nonzero(cnt > 0)
     # per-pixel noise rates are then sum(r^2) / n_eff: scale to the whole field
-    return r, mus, ws, n_eff
+    ss_rate = float(np.dot(Ds, Ds * ws)) / max(n_w, 1.0)
+    return r, mus, ws, float(n_eff), ss_rate
+
+
+def _divide_by_variance(D, mu, variance, mu_min: float) -> float:
+    """``D /= max(alpha + beta mu, floor) / beta`` in place; ``mu`` is overwritten.
+
+    ``alpha + beta mu = beta (mu + alpha / beta)``: one pass forms the variance up to the
+    scalar ``beta``, one divides. Returns the factor ``1 / beta`` that the caller applies to
+    the (small) projections of ``D`` instead of a third pass. The floor binds only where
+    the model dips below ``mu_min`` (a lower bound of ``mu``).
+    """
+    alpha, beta, floor = variance
+    if beta <= 0:
+        return 1.0 / max(alpha, floor)
+    mu += np.float32(alpha / beta)
+    if alpha + beta * mu_min < floor:
+        np.maximum(mu, np.float32(floor / beta), out=mu)
+    D /= mu
+    return 1.0 / beta
 
 
 def _variance_model_from(r, mu, w, n_eff, a0, amps):
@@ -327,6 +383,9 @@ def _variance_model_from(r, mu, w, n_eff, a0, amps):
 
 
 _CELL_BINS = 48
+# Smallest contraction (ratio of successive steps) assumed when predicting the next step: the
+# large-field Hessian is exact only to about the inverse number of periods.
+_MIN_CONTRACTION = 1e-3
 # Steps (rad) below which a stalled iteration has reached the float32 rounding floor of the
 # synthesised model: 1e-6 rad of phase is ~1e-7 period.
 _ROUNDING_FLOOR = 1e-6
@@ -374,21 +433,29 @@ def _cell_averages(a0, amps, orders, variance, occupancy=None, n: int = _CELL_BI
     if variance is None and occupancy is None:
         # W = 1: distinct orders are orthogonal over the cell
         return 0.5 * np.eye(M), 0.5 * np.eye(M), np.zeros(M), 1.0
-    t = 2 * np.pi * (np.arange(n) + 0.5) / n
-    p1, p2 = np.meshgrid(t, t, indexing="ij")
-    arg = orders[:, 0, None, None] * p1 + orders[:, 1, None, None] * p2  # (M, n, n)
-    C, S = np.cos(arg), np.sin(arg)
+    Cf, Sf = _cell_trig(np.asarray(orders, dtype=np.int64).tobytes(), n)
     if variance is None:
-        w = np.ones((n, n))
+        wf = np.ones(n * n)
     else:
-        mu = a0 + np.tensordot(amps, C, axes=1)
-        w = 1.0 / _variance_of(mu, variance)
+        wf = 1.0 / _variance_of(a0 + amps @ Cf, variance)
     if occupancy is not None:
-        w = w * occupancy
-    M = len(amps)
-    Cf, Sf, wf = C.reshape(M, -1), S.reshape(M, -1), w.ravel()
+        wf = wf * occupancy.ravel()
     k = wf.size
     return (Sf * wf) @ Sf.T / k, (Cf * wf) @ Cf.T / k, Cf @ wf / k, wf.mean()
+
+
+@functools.lru_cache(maxsize=32)
+def _cell_trig(orders_key: bytes, n: int):
+    """cos and sin of every component over an ``n`` x ``n`` grid of one cell, (M, n*n) each
+    (cached: a fit evaluates them at every iteration for the same orders)."""
+    orders = np.frombuffer(orders_key, dtype=np.int64).reshape(-1, 2)
+    t = 2 * np.pi * (np.arange(n) + 0.5) / n
+    p1, p2 = np.meshgrid(t, t, indexing="ij")
+    arg = (orders[:, 0, None, None] * p1 + orders[:, 1, None, None] * p2).reshape(len(orders), -1)
+    C, S = np.cos(arg), np.sin(arg)
+    C.setflags(write=False)
+    S.setflags(write=False)
+    return C, S
 
 
 def _variance_of(mu, variance):
@@ -399,8 +466,12 @@ def _variance_of(mu, variance):
 def _hessians(amps, G, moments, cells):
     """Pose Hessian (4x4) and amplitude Hessian ((1+M)x(1+M), order a0, a_1..a_M)."""
     ss, cc, c1, w = cells
-    # sum W dmu/dp dmu/dq = sum_{m,n} a_m a_n <W sin_m sin_n> G_m Mo G_n^T
-    Hp = np.einsum("m,n,mn,mpi,ij,nqj->pq", amps, amps, ss, G, moments, G)
+    # sum W dmu/dp dmu/dq = sum_{m,n} a_m a_n <W sin_m sin_n> G_m Mo G_n^T, as two products
+    M = len(amps)
+    A = amps[:, None] * ss * amps[None, :]  # (M, M)
+    GM = G @ moments  # (M, 4, 3)
+    AG = (A @ G.reshape(M, 12)).reshape(M, 4, 3)  # sum_n A_mn G_n
+    Hp = GM.transpose(1, 0, 2).reshape(4, 3 * M) @ AG.transpose(1, 0, 2).reshape(4, 3 * M).T
     n = moments[0, 0]  # sum of the spatial weights
     M = len(amps)
     Ha = np.empty((M + 1, M + 1))
@@ -428,6 +499,7 @@ def fit_lattice(
     max_iter: int = 40,
     tol: float = 1e-8,
     noise_tol: float = 0.01,
+    contraction: float | None = None,
 ) -> LatticeFit:
     """Gauss-Newton fit of the lattice model to ``image`` (float32, mean-subtracted preferred).
 
@@ -472,6 +544,11 @@ def fit_lattice(
     noise_tol : float
         Also stop when the step is below this fraction of the phases' standard uncertainty:
         what is left is then negligible beside the noise.
+    contraction : float or None
+        Expected ratio of successive Gauss-Newton steps (the ``contraction`` of a previous
+        fit of the same image, e.g. its central crop). With it, the final (synthesising)
+        iterations start as soon as the next step is predicted to be below half the
+        phases' standard uncertainty, saving the cheap iteration that would only confirm it.
 
     Returns
     -------
@@ -483,7 +560,7 @@ def fit_lattice(
     p = np.array([0.0, 0.0, float(theta), float(kappa)]) if phi is None else np.array(
         [phi[0], phi[1], float(theta), float(kappa)])
     omega = component_frequencies(orders, p[3], p[2])
-    bases = _bases(omega, grid)
+    bases = _bases(orders, p[3], p[2], grid)
     # ``image`` comes masked (zero where the weights are): the taper is applied on the
     # column and row factors of every projection.
     n_w = grid.moments[0, 0]
@@ -516,9 +593,13 @@ def fit_lattice(
     noise_rms = math.nan
     converged = False
     prev_step = math.inf
+    rho = None if contraction is None else max(float(contraction), _MIN_CONTRACTION)
+    observed = []
     it = 0
     while it < max_iter:
         it += 1
+        if bases is None:
+            bases = _bases(orders, p[3], p[2], grid)
         if not final:
             S, Sx, Sy, Ssum = _residual_projection(image, a0, amps, Phi, bases, grid)
         else:
@@ -526,11 +607,11 @@ def fit_lattice(
             D = image - mu
             if weights is not None:
                 D *= weights
-            flat = D.ravel()
-            ss = float(np.vdot(flat, flat))
             # The noise alone: the residual minus its lattice-periodic part (what the
-            # harmonics left unmodelled), on a pixel subsample.
-            r_n, mu_n, w_n, n_eff = _noise_sample(D, mu, grid, p)
+            # harmonics left unmodelled), on a pixel subsample; the residual's mean square
+            # from the same subsample (a quality figure: 0.4 % precision is plenty).
+            r_n, mu_n, w_n, n_eff, ss_rate = _noise_sample(D, mu, grid, p)
+            ss = ss_rate * grid.n
             if variance is None and weighting != "none":
                 variance = _variance_model_from(r_n, mu_n, w_n, n_eff, a0, amps)
             use_weights = weighting == "auto" and variance is not None
@@ -540,20 +621,18 @@ def fit_lattice(
                 # Inverse-variance weighting with the variance of this model (IRLS): from the
                 # uniform-weight optimum, the first weighted Newton step is already an
                 # efficient one-step estimator (Le Cam).
-                var = mu  # reuse the buffer: var = max(alpha + beta mu, floor)
-                var *= np.float32(variance[1])
-                var += np.float32(variance[0])
-                np.maximum(var, np.float32(variance[2]), out=var)
-                D /= var
+                factor = _divide_by_variance(D, mu, variance, a0 - float(np.abs(amps).sum()))
                 chi2_rate = float(np.sum(r_n**2 / _variance_of(mu_n, variance))) / max(n_eff, 1.0)
             else:
+                factor = 1.0
                 chi2_rate = float(np.sum(r_n**2)) / max(n_eff, 1.0)
             noise_rms = math.sqrt(float(np.sum(r_n**2)) / max(n_eff, 1.0))
             del mu
             scale = chi2_rate * grid.n / dof
             cols_t = _tapered_columns(bases, grid).astype(np.float32)
-            S, Sx, Sy, Ssum = _reduce_rows(_tapered_rows((D @ cols_t).astype(float), grid), Phi, bases, grid)
+            Z = (D @ cols_t).astype(float)
             del D
+            S, Sx, Sy, Ssum = _reduce_rows(_tapered_rows(Z * factor, grid), Phi, bases, grid)
         g = _pose_gradient(amps, orders, omega, p[3], S, Sx, Sy)
         G = _pose_design(orders, omega, p[3])
         cells = _cell_averages(a0, amps, orders, variance if weighted else None, occupancy)
@@ -565,7 +644,7 @@ def fit_lattice(
         a0 += da[0]
         amps += da[1:]
         omega = component_frequencies(orders, p[3], p[2])
-        bases = _bases(omega, grid)
+        bases = None  # the factors at the new parameters, made when the next pass needs them
         Phi = orders @ p[:2]
         step = max(abs(dp[0]), abs(dp[1]), abs(dp[2]) * np.abs(grid.xi_x).max(), abs(dp[3] / p[3]))
         sigma_phi = math.sqrt(scale * min(Hinv[0, 0], Hinv[1, 1])) if scale is not None else 0.0
@@ -579,9 +658,17 @@ def fit_lattice(
                 converged = True
                 break
             one_step = False
-        elif step < tol or (scale is not None and step < sigma_phi) or (scale is None and step < 1e-4):
-            # close: the next Newton step lands within ~1 % of sigma; make it the final one
-            final = True
+        else:
+            if prev_step < math.inf and prev_step > 0:
+                observed.append(step / prev_step)
+                rho = max(observed[-1], _MIN_CONTRACTION)
+            if step < tol or (scale is not None and step < sigma_phi) or (scale is None and step < 1e-4):
+                # close: the next Newton step lands within ~1 % of sigma; make it the final one
+                final = True
+            elif scale is not None and rho is not None and rho * step < 0.5 * sigma_phi:
+                # the next step is predicted to be small beside the noise: the final step
+                # takes it along (what it leaves is rho times smaller again)
+                final = True
         prev_step = step
 
     scale = scale if scale is not None else 0.0
@@ -601,5 +688,5 @@ def fit_lattice(
         phi=p[:2].copy(), theta=float(p[2]), kappa=float(p[3]), a0=float(a0), orders=orders,
         amps=amps, cov=cov, sigma_amps=sigma_amps, residual_rms=float(np.sqrt(ss / grid.n)) if ss == ss else math.nan,
         n_pixels=grid.n, iterations=it, converged=converged, variance=variance, weighted=weighted,
-        noise_rms=noise_rms,
+        noise_rms=noise_rms, contraction=max(observed) if observed else math.nan,
     )

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._threads import limited_blas
 from ._validate import as_grey_image, region_weights, saturation_level
 from .errors import PatternNotFoundError
 from .lattice_fit import LatticeFit, carrier_snr, component_frequencies, edge_taper, fit_lattice
@@ -61,7 +62,7 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
     grid = _Grid(xi[0], xi[1], weights)
     # image is mean-subtracted (and weighted): the projection is the amplitude of each order,
     # up to leakage of order 1/periods from the others, enough to judge significance.
-    S, _, _, _ = _project(image, cand @ fit.phi, _bases(omega, grid), grid)
+    S, _, _, _ = _project(image, cand @ fit.phi, _bases(cand, fit.kappa, fit.theta, grid), grid)
     amp = S.real / (0.5 * grid.n)
     # the noise alone: a large misfit from the harmonics not yet modelled must not hide them
     noise = fit.noise_rms if math.isfinite(fit.noise_rms) else fit.residual_rms
@@ -71,23 +72,24 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
     min_sep = 2 * np.pi * 0.5 / n_side  # half a bin: closer aliases cannot be told apart
     wrapped = _wrap_freq(omega)
     a_ref = float(np.max(np.abs(amp[:2])))
-    for m in range(2, len(cand)):
-        # significant against the noise, and not numerically nil (noise-free images)
-        if abs(amp[m]) < 4.0 * sigma or abs(amp[m]) < 1e-4 * a_ref:
+    # significant against the noise, and not numerically nil (noise-free images)
+    significant = (np.abs(amp) >= 4.0 * sigma) & (np.abs(amp) >= 1e-4 * a_ref)
+    # near DC or aliased onto its own conjugate (Nyquist): phase not identifiable
+    identifiable = (np.hypot(*wrapped.T) >= min_sep) & (np.hypot(*_wrap_freq(2 * wrapped).T) >= min_sep)
+    # pairwise distances of the wrapped frequencies, and of one to the other's conjugate
+    diff = np.hypot(*_wrap_freq(wrapped[:, None, :] - wrapped[None, :, :]).transpose(2, 0, 1))
+    summ = np.hypot(*_wrap_freq(wrapped[:, None, :] + wrapped[None, :, :]).transpose(2, 0, 1))
+    near = np.minimum(diff, summ) < min_sep
+    high = np.max(np.abs(cand), axis=1) >= 4
+    for m in np.flatnonzero(significant & identifiable):
+        if m < 2:
             continue
-        w = wrapped[m]
-        # near DC or aliased onto its own conjugate (Nyquist): phase not identifiable
-        if np.hypot(*w) < min_sep or np.hypot(*_wrap_freq(2 * w)) < min_sep:
-            continue
-        if np.max(np.abs(cand[m])) >= 4:
+        if high[m]:
             complete = False  # significant high orders: still higher ones may matter
-        kept = wrapped[keep]
-        dist = np.minimum(np.hypot(*_wrap_freq(w[None, :] - kept).T), np.hypot(*_wrap_freq(w[None, :] + kept).T))
-        clash = bool(np.any(dist < min_sep))
-        if not clash:
-            keep.append(m)
-        else:
+        if near[m, keep].any():
             complete = False
+        else:
+            keep.append(int(m))
     info = amp[keep] ** 2 * np.sum(cand[keep] ** 2, axis=1)  # position information ~ a^2 |n|^2
     rank = np.argsort(-info[2:]) + 2
     chosen = [k for k in rank[: _MAX_COMPONENTS - 2] if info[k] >= _MIN_INFO_SHARE * info.sum()]
@@ -125,27 +127,38 @@ def prepare_image(image, roi=None, mask=None) -> Prepared:
     """Validate an image, apply ``roi``/``mask``, ignore saturated pixels, subtract the mean."""
     arr = as_grey_image(image)
     (rows, cols), weights = region_weights(arr.shape, roi, mask)
-    img = np.array(arr[rows, cols], dtype=np.float32)
+    region = arr[rows, cols]
     sat = saturation_level(arr)
-    if sat is not None and arr[rows, cols].max() >= sat:
-        saturated = img >= sat
+    lo, hi = (region.min(), region.max()) if np.issubdtype(arr.dtype, np.integer) else (None, None)
+    if sat is not None and hi >= sat:
+        saturated = region >= sat
         n_sat = int(saturated.sum())
-        if n_sat:
-            if n_sat > _MAX_SATURATED * img.size:
-                raise PatternNotFoundError(
-                    f"{100 * n_sat / img.size:.0f} % of the pixels are saturated (at {sat:g}); "
-                    "reduce the exposure or the illumination"
-                )
-            w_sat = (~saturated).astype(np.float32)
-            weights = w_sat if weights is None else weights * w_sat
-    n_used = img.size if weights is None else float(weights.sum())
-    if n_used < 0.1 * img.size:
+        if n_sat > _MAX_SATURATED * region.size:
+            raise PatternNotFoundError(
+                f"{100 * n_sat / region.size:.0f} % of the pixels are saturated (at {sat:g}); "
+                "reduce the exposure or the illumination"
+            )
+        w_sat = (~saturated).astype(np.float32)
+        weights = w_sat if weights is None else weights * w_sat
+    n_used = region.size if weights is None else float(weights.sum())
+    if n_used < 0.1 * region.size:
         raise PatternNotFoundError("fewer than 10 % of the pixels are left after masking")
-    mean = float((img if weights is None else img * weights).sum(dtype=np.float64)) / n_used
-    img -= np.float32(mean)
-    if weights is not None:
+    if weights is None:
+        if lo is not None and lo == hi:
+            raise PatternNotFoundError("the image is constant: no lattice to measure")
+        # integer images: an exact integer sum; the mean only centres the data (a0 is fitted)
+        if lo is None:
+            total = region.sum(dtype=np.float64)
+        else:  # a 32-bit accumulator is twice as fast where it cannot overflow
+            wide = lo < 0 or float(hi) * region.size >= 2.0**32
+            total = region.sum(dtype=np.int64 if wide else np.uint32)
+        img = np.subtract(region, np.float32(float(total) / n_used), dtype=np.float32)
+    else:
+        img = np.array(region, dtype=np.float32)
+        mean = float((img * weights).sum(dtype=np.float64)) / n_used
+        img -= np.float32(mean)
         img *= weights
-    if not np.any(img):
+    if (lo is None or weights is not None) and not np.any(img):
         raise PatternNotFoundError("the image is constant: no lattice to measure")
     return Prepared(arr.shape, rows, cols, img, weights, _coords(arr.shape, rows, cols))
 
@@ -219,6 +232,7 @@ def fit_field(prep: Prepared, crop: CropFit, *, weighting: str, weights=None) ->
                        a0=fit.a0, noise_var=(fit.noise_rms if math.isfinite(fit.noise_rms) else fit.residual_rms) ** 2,
                        variance=fit.variance,
                        weighting=weighting,
+                       contraction=fit.contraction if math.isfinite(fit.contraction) else None,
                        taper=None if crop.complete else (edge_taper(W, crop.taper_px), edge_taper(H, crop.taper_px)))
 
 
@@ -247,6 +261,7 @@ def check_fit(fit: LatticeFit, min_snr: float) -> None:
         )
 
 
+@limited_blas
 def fit_periodic(
     image,
     *,
@@ -273,6 +288,7 @@ def fit_periodic(
     return fit, prep.xi, prep.shape
 
 
+@limited_blas
 def measure(
     image,
     pattern,
