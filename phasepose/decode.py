@@ -7,7 +7,8 @@ Steps (``megarena.md``, "What decoding has to find"):
    bilinear interpolation) normalised by the local level of present dots says whether the
    dot is there.
 2. The crop is refitted with the missing dots masked (they would bias it), and the cells of
-   the whole field are read with that fit.
+   the field (a central square of at most 10 n periods, n the code depth) are read with
+   that fit.
 3. The 3x3 super-cell (always-missing dots ``(3k, 3l)``, coding lines ``3k+1``) fixes, per
    lattice axis, the residue of the lines and the direction in which the index grows, hence
    the orientation over the full turn (right-handed, never mirrored).
@@ -31,7 +32,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
-from scipy.ndimage import maximum_filter, median_filter, uniform_filter
 
 from .errors import DecodingError, PatternNotFoundError
 from .lattice_fit import LatticeFit, carrier_snr
@@ -58,6 +58,10 @@ DEFAULT_GUARD_BITS = 3
 _BIT_HIGH, _BIT_LOW = 0.7, 0.3
 # Cells needed on a coding line (its always-present crossings) to read its bit.
 _MIN_LINE_CELLS = 3
+# The code is read on a central square of 10 n periods (3.3 n bits per axis, beside the
+# n + guard that a vouched decoding needs; the benchmark's views reach 6 n): beyond, more
+# bits add margin nobody needs and cost time on large fields.
+_READ_PERIODS_PER_BIT = 10.0
 
 
 @dataclass
@@ -82,8 +86,10 @@ def _renormalise(cells: _Cells, r1, d1, r2, d2, size: int = 7) -> _Cells:
     c2 = ((cells.m2 - r2) * d2) % 3
     C1, C2 = np.meshgrid(c1, c2)
     always = (C1 != 1) & (C2 != 1) & ~((C1 == 0) & (C2 == 0)) & np.isfinite(cells.contrast)
-    num = uniform_filter(np.where(always, cells.contrast, 0.0), size, mode="constant")
-    den = uniform_filter(always.astype(float), size, mode="constant")
+    # local means over size x size cells, zero outside (OpenCV's box filter: much faster)
+    box = dict(ksize=(size, size), normalize=True, borderType=cv2.BORDER_CONSTANT)
+    num = cv2.boxFilter(np.where(always, cells.contrast, 0.0), -1, **box)
+    den = cv2.boxFilter(always.astype(float), -1, **box)
     level = np.divide(num, den, out=np.zeros_like(num), where=den > 0.5 / size**2)
     ref = np.median(level[always]) if always.any() else 0.0
     ok = np.isfinite(cells.contrast) & (level > 0.2 * ref)
@@ -97,21 +103,47 @@ def _frame(fit: LatticeFit):
 
 
 def _sample(img: np.ndarray, x: np.ndarray, y: np.ndarray, border: int, value: float = 0.0) -> np.ndarray:
-    """Bilinear samples of ``img`` at float pixel positions (any shape; cv2.remap per block)."""
+    """Bilinear samples of ``img`` at float pixel positions ``x``, ``y`` (any shape).
+
+    ``cv2.remap`` is several times faster on wide maps than on maps of a few columns, and
+    takes maps below 32767 rows and columns: the positions are laid out in rows of 4096.
+    """
     shape = x.shape
-    xf = x.astype(np.float32).ravel()
-    yf = y.astype(np.float32).ravel()
-    width = 4096  # cv2.remap takes maps below 32767 rows and columns
-    n = xf.size
+    n = x.size
+    width = 4096
     rows = -(-n // width)
-    pad = rows * width - n
-    mx = np.concatenate([xf, np.zeros(pad, np.float32)]).reshape(rows, width)
-    my = np.concatenate([yf, np.zeros(pad, np.float32)]).reshape(rows, width)
+    maps = np.zeros((2, rows * width), np.float32)
+    maps[0, :n] = x.ravel()
+    maps[1, :n] = y.ravel()
+    mx, my = maps[0].reshape(rows, width), maps[1].reshape(rows, width)
     out = np.empty((rows, width), np.float32)
     for r0 in range(0, rows, 32000):
         out[r0:r0 + 32000] = cv2.remap(img, mx[r0:r0 + 32000], my[r0:r0 + 32000], cv2.INTER_LINEAR,
                                        borderMode=border, borderValue=value)
     return out.ravel()[:n].reshape(shape)
+
+
+def _cell_indices(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice):
+    """Fit-frame indices (m1, m2) of every lattice cell that meets ``rows x cols`` of the region."""
+    Q = _frame(fit)
+    xi_x, xi_y = prep.xi
+    xs = np.array([xi_x[cols.start], xi_x[cols.stop - 1]])
+    ys = np.array([xi_y[rows.start], xi_y[rows.stop - 1]])
+    corners = np.array([[x, y] for x in xs for y in ys])
+    m_corner = (fit.kappa * corners @ Q.T + fit.phi) / (2 * math.pi)
+    m1 = np.arange(math.floor(m_corner[:, 0].min()), math.ceil(m_corner[:, 0].max()) + 1)
+    m2 = np.arange(math.floor(m_corner[:, 1].min()), math.ceil(m_corner[:, 1].max()) + 1)
+    return m1, m2
+
+
+def _read_window(shape, period: float, code_depth: int) -> tuple[slice, slice]:
+    """Central square of the region in which the code is read: ``_READ_PERIODS_PER_BIT``
+    periods per code bit (or the whole region if smaller)."""
+    side = int(math.ceil(_READ_PERIODS_PER_BIT * code_depth * period))
+    H, W = shape
+    h, w = min(H, side), min(W, side)
+    r0, c0 = (H - h) // 2, (W - w) // 2
+    return slice(r0, r0 + h), slice(c0, c0 + w)
 
 
 def _sample_cells(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice, dot_fraction: float) -> _Cells:
@@ -121,12 +153,7 @@ def _sample_cells(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice, dot
     period = 2 * math.pi / kappa
     xi_x, xi_y = prep.xi
     x0, y0 = xi_x[0], xi_y[0]
-    xs = np.array([xi_x[cols.start], xi_x[cols.stop - 1]])
-    ys = np.array([xi_y[rows.start], xi_y[rows.stop - 1]])
-    corners = np.array([[x, y] for x in xs for y in ys])
-    m_corner = (kappa * corners @ Q.T + fit.phi) / (2 * math.pi)
-    m1 = np.arange(math.floor(m_corner[:, 0].min()), math.ceil(m_corner[:, 0].max()) + 1)
-    m2 = np.arange(math.floor(m_corner[:, 1].min()), math.ceil(m_corner[:, 1].max()) + 1)
+    m1, m2 = _cell_indices(prep, fit, rows, cols)
     M1, M2 = np.meshgrid(m1, m2)
     # cell centre: psi = 2 pi m  =>  xi = Q^T (2 pi m - phi) / kappa
     cen = (np.stack([2 * math.pi * M1 - fit.phi[0], 2 * math.pi * M2 - fit.phi[1]], axis=-1) / kappa) @ Q
@@ -140,13 +167,13 @@ def _sample_cells(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice, dot
     offs_in = [(a, b) for a in (-q, 0.0, q) for b in (-q, 0.0, q)]
     h = 0.5 * period
     offs_bg = [(-h, -h), (-h, h), (h, -h), (h, h)]
-    offs = np.array(offs_in + offs_bg) @ Q  # pattern-frame offsets -> pixel offsets
-    mx = (col.ravel()[:, None] + offs[None, :, 0]).astype(np.float32)
-    my = (row.ravel()[:, None] + offs[None, :, 1]).astype(np.float32)
+    offs = (np.array(offs_in + offs_bg) @ Q).astype(np.float32)  # pattern-frame offsets -> pixel offsets
+    mx = col.astype(np.float32).ravel()[:, None] + offs[None, :, 0]
+    my = row.astype(np.float32).ravel()[:, None] + offs[None, :, 1]
     vals = _sample(prep.img, mx, my, cv2.BORDER_REPLICATE)
-    centre = vals[:, : len(offs_in)].mean(axis=1)
-    back = vals[:, len(offs_in):].mean(axis=1)
-    contrast = (centre - back).reshape(M1.shape).astype(float)
+    # mean of the dot samples minus mean of the corners, as one product
+    diff = np.concatenate([np.full(len(offs_in), 1.0 / len(offs_in)), np.full(len(offs_bg), -1.0 / len(offs_bg))])
+    contrast = (vals @ diff.astype(np.float32)).reshape(M1.shape).astype(float)
     ok = inside
     if prep.weights is not None:
         wv = _sample(prep.weights, mx, my, cv2.BORDER_CONSTANT, 0.0)
@@ -157,22 +184,25 @@ def _sample_cells(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice, dot
     # Local level of present dots: the maximum over 7x7 cells (every such window of the
     # target holds present dots) of the 3x3-median-filtered contrast (isolated bright specks
     # removed); only a first guess, refined once the super-cell is known (_renormalise).
-    filled = np.where(np.isfinite(contrast), contrast, np.nanmedian(contrast))
-    level = maximum_filter(median_filter(filled, size=3, mode="nearest"), size=7, mode="nearest")
+    filled = np.where(np.isfinite(contrast), contrast, np.nanmedian(contrast)).astype(np.float32)
+    # (OpenCV's 3x3 median and 7x7 dilation replicate the border, as mode="nearest" would)
+    level = cv2.dilate(cv2.medianBlur(filled, 3), np.ones((7, 7), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    level = level.astype(float)
     ref = np.nanmedian(level[ok]) if ok.any() else 0.0
     score = np.where(ok & (level > 0.2 * ref) & (level > 0), contrast / np.where(level > 0, level, 1.0), np.nan)
     return _Cells(m1, m2, score, contrast)
 
 
 def _class_table(cells: _Cells) -> np.ndarray:
-    """Mean presence score per residue class (m1 mod 3, m2 mod 3)."""
-    T = np.full((3, 3), np.nan)
-    for a in range(3):
-        for b in range(3):
-            v = cells.score[np.ix_(cells.m2 % 3 == b, cells.m1 % 3 == a)]
-            if np.isfinite(v).any():
-                T[a, b] = np.nanmean(v)
-    return T
+    """Mean presence score per residue class (m1 mod 3, m2 mod 3); NaN for a class unread."""
+    k = ((cells.m1 % 3)[None, :] * 3 + (cells.m2 % 3)[:, None]).ravel()
+    v = cells.score.ravel()
+    ok = np.isfinite(v)
+    n = np.bincount(k[ok], minlength=9).astype(float)
+    tot = np.bincount(k[ok], weights=v[ok], minlength=9)
+    T = np.full(9, np.nan)
+    np.divide(tot, n, out=T, where=n > 0)
+    return T.reshape(3, 3)
 
 
 def _orientation(cells: _Cells):
@@ -358,7 +388,8 @@ def measure_megarena(
 
     # 3-5. read the whole field and decode
     H, W = prep.img.shape
-    cells = _sample_cells(prep, fit, slice(0, H), slice(0, W), frac)
+    read_rows, read_cols = _read_window((H, W), 2 * math.pi / fit.kappa, pattern.code_depth)
+    cells = _sample_cells(prep, fit, read_rows, read_cols, frac)
     r1, r2, d1, d2 = _orientation(cells)
     cells = _renormalise(cells, r1, d1, r2, d2)
     code = pattern.bits
@@ -373,13 +404,17 @@ def measure_megarena(
     j_axis = 0 if quadrant in (0, 2) else 1
 
     # 6. fine fit of the whole field with the missing dots masked
-    M1, M2 = np.meshgrid(cells.m1, cells.m2)
+    m1, m2 = _cell_indices(prep, fit, slice(0, H), slice(0, W))  # every cell of the field
+    M1, M2 = np.meshgrid(m1, m2)
     I1 = ax1.index0 + d1 * M1
     I2 = ax2.index0 + d2 * M2
     jj, ii = (I1, I2) if j_axis == 0 else (I2, I1)
     present = pattern.dot_present(ii, jj)
-    w = _missing_dot_weights(prep, fit, cells.m1, cells.m2, present)
-    fine = fit_field(prep, crop, weighting=weighting, weights=w)
+    w = _missing_dot_weights(prep, fit, m1, m2, present)
+    # the prepared image is not needed any more: mask it in place (saves a copy of the field)
+    masked = prep.img
+    masked *= w
+    fine = fit_field(prep, crop, weighting=weighting, weights=w, masked_image=masked)
     check_fit(fine, min_snr)
     bright_dot_gauge(fine)
     # the fine fit must stay on the cells it was decoded on (phase change below a quarter cell)

@@ -395,13 +395,13 @@ def _phase_occupancy(grid: "_Grid", kappa, theta, phi, n: int = _CELL_BINS) -> n
     """Fraction of unmasked pixels per lattice-phase bin, normalised to mean 1 (None: no mask).
 
     A mask that follows the pattern (saturated dot tops) changes the cell averages of the
-    Hessian; this histogram, taken on at most ~250k pixels, carries that into them.
+    Hessian; this histogram, taken on about 100k pixels (some 40 per bin), carries that into them.
     """
     w = grid.weights
     if w is None:
         return None
     H, W = w.shape
-    step = max(1, int(math.ceil(math.sqrt(H * W / 250_000))))
+    step = max(1, int(math.ceil(math.sqrt(H * W / 100_000))))
     xs, ys = grid.xi_x[::step], grid.xi_y[::step]
     c, s = math.cos(theta), math.sin(theta)
     two_pi = 2 * math.pi

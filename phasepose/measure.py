@@ -217,11 +217,18 @@ def fit_crop(prep: Prepared, kappa: float, theta: float, *, harmonics: bool, wei
     return CropFit(fit, (rs, cs), orders, amps, complete, taper_px)
 
 
-def fit_field(prep: Prepared, crop: CropFit, *, weighting: str, weights=None) -> LatticeFit:
-    """Stage 2: the whole prepared region, from the crop fit."""
+def fit_field(prep: Prepared, crop: CropFit, *, weighting: str, weights=None, masked_image=None) -> LatticeFit:
+    """Stage 2: the whole prepared region, from the crop fit.
+
+    ``weights`` replaces the prepared weights; ``masked_image``, when given, is
+    ``prep.img * weights`` already (the caller may have formed it in place).
+    """
     fit = crop.fit
     w_all = prep.weights if weights is None else weights
-    img = prep.img if w_all is None or w_all is prep.weights else prep.img * w_all
+    if masked_image is not None:
+        img = masked_image
+    else:
+        img = prep.img if w_all is None or w_all is prep.weights else prep.img * w_all
     H, W = prep.img.shape
     orders1 = fit.orders
     same = len(crop.orders) == len(orders1) and np.array_equal(crop.orders, orders1)
