@@ -34,6 +34,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from .errors import DecodingError, PatternNotFoundError
+from .affine_fit import fit_affine_carriers
 from .lattice_fit import LatticeFit, carrier_snr
 from .measure import (
     Prepared,
@@ -353,14 +354,19 @@ def measure_megarena(
     weighting: str = "auto",
     guard_bits: int = DEFAULT_GUARD_BITS,
     max_bit_errors: int | None = None,
+    estimator: str = "phasepose",
 ) -> Measurement:
     """Absolute pose of a Megarena target (called by :func:`phasepose.measure`).
 
     ``guard_bits``: extra bit errors a wrong position would need (default 3).
     ``max_bit_errors``: most bit errors tolerated per axis (default ``max(1, bits // 6)``).
+    ``estimator``: ``"phasepose"`` (default) or ``"vernier"`` (the fine pose by the
+    reference library's definition, :func:`_vernier_measurement`).
     """
     if weighting not in ("auto", "uniform"):
         raise ValueError(f"weighting must be 'auto' or 'uniform' (got {weighting!r})")
+    if estimator not in ("phasepose", "vernier"):
+        raise ValueError(f"estimator must be 'phasepose' or 'vernier' (got {estimator!r})")
     if int(guard_bits) < 1:
         raise ValueError(f"guard_bits must be >= 1 (got {guard_bits})")
     prep = prepare_image(image, roi, mask)
@@ -411,6 +417,8 @@ def measure_megarena(
     jj, ii = (I1, I2) if j_axis == 0 else (I2, I1)
     present = pattern.dot_present(ii, jj)
     w = _missing_dot_weights(prep, fit, m1, m2, present)
+    if estimator == "vernier":
+        return _vernier_measurement(prep, fit, w, pattern, (ax1, ax2), (d1, d2), quadrant, j_axis)
     # the prepared image is not needed any more: mask it in place (saves a copy of the field)
     masked = prep.img
     masked *= w
@@ -473,4 +481,66 @@ def _absolute_measurement(fit: LatticeFit, pattern, axes, dirs, quadrant: int, j
         snr=carrier_snr(fit), residual=fit.residual_rms,
         n_periods=float(math.sqrt(fit.n_pixels)) * fit.kappa / (2 * math.pi), decoding=info,
         sigma_center_u_um=float(sig_c[0]), sigma_center_v_um=float(sig_c[1]),
+    )
+
+
+def _vernier_measurement(prep: Prepared, fit: LatticeFit, weights, pattern, axes, dirs, quadrant: int,
+                         j_axis: int) -> Measurement:
+    """The decoded pose by the reference library's definition of its figures.
+
+    A Hann-weighted fit of the two fundamental carriers, each with its own vector
+    (:mod:`phasepose.affine_fit`), with the missing dots masked (``weights``: their
+    pattern follows the code, which biases an unmasked fit by ~3e-5 in pixel size on
+    synthetic renders); ``theta`` is the angle of the pattern's first axis (its
+    columns ``j``), the pixel size comes from the period of its second axis (rows ``i``),
+    and ``c`` from the phases at the image centre. On an image without distortion or shear
+    this agrees with the default estimator within the noise; on a distorted one it
+    reproduces the reference's centre-weighted figures (``../shared/data/README.md``).
+    """
+    P = pattern.period_um
+    Q = _frame(fit)
+    noise = fit.noise_rms if math.isfinite(fit.noise_rms) else fit.residual_rms
+    af = fit_affine_carriers(prep.img, prep.xi, k=fit.kappa * Q, phi=fit.phi, noise_var=noise**2, mask=weights)
+    if not af.converged:
+        raise PatternNotFoundError(f"the two-carrier fit did not converge in {af.iterations} iterations")
+    dphi = (af.phi - fit.phi + math.pi) % (2 * math.pi) - math.pi
+    if np.max(np.abs(dphi)) > math.pi / 2:
+        raise DecodingError("the two-carrier fit moved by more than a quarter period from the decoded cells")
+    phi = fit.phi + dphi
+    j, i = j_axis, 1 - j_axis
+    Ic = [axes[a].index0 + dirs[a] * phi[a] / (2 * math.pi) for a in (0, 1)]
+    c = np.array([P * Ic[j], P * Ic[i]])
+    row_u = P * dirs[j] * af.k[j] / (2 * math.pi)  # d(pattern u)/d(pixel), um/px
+    row_v = P * dirs[i] * af.k[i] / (2 * math.pi)
+    theta = math.atan2(row_u[1], row_u[0])
+    pixel = float(np.hypot(*row_v))
+    R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+    dR = np.array([[-math.sin(theta), -math.cos(theta)], [math.cos(theta), -math.sin(theta)]])
+    t = -R @ c
+    # Jacobian of (x, y, theta, pixel) on (phi1, phi2, k1x, k1y, k2x, k2y)
+    A = np.zeros((2, 2))
+    A[0, j] = P * dirs[j] / (2 * math.pi)
+    A[1, i] = P * dirs[i] / (2 * math.pi)
+    kj, ki = af.k[j], af.k[i]
+    T = np.zeros((4, 6))
+    T[:2, :2] = -R @ A
+    dtheta = np.zeros(6)
+    dtheta[2 + 2 * j: 4 + 2 * j] = np.array([-kj[1], kj[0]]) / float(kj @ kj)
+    T[:2] += np.outer(-dR @ c, dtheta)
+    T[2] = dtheta
+    T[3, 2 + 2 * i: 4 + 2 * i] = P * ki / (2 * math.pi * float(np.hypot(*ki)))
+    cov = T @ af.cov @ T.T
+    sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    sig_c = np.sqrt(np.maximum(np.diag(A @ af.cov[:2, :2] @ A.T), 0.0))
+    info = DecodingInfo(
+        row_index=int(round(Ic[i])), col_index=int(round(Ic[j])),
+        bits_visible=(axes[i].visible, axes[j].visible), bit_errors=(axes[i].errors, axes[j].errors),
+        margin=(axes[i].margin, axes[j].margin), quadrant=quadrant,
+    )
+    return Measurement(
+        x_um=float(t[0]), y_um=float(t[1]), theta_rad=float(theta), pixel_size_um=pixel,
+        sigma_x_um=float(sig[0]), sigma_y_um=float(sig[1]), sigma_theta_rad=float(sig[2]),
+        sigma_pixel_size_um=float(sig[3]), absolute=True, period_px=P / pixel, snr=carrier_snr(fit),
+        residual=fit.residual_rms, n_periods=float(math.sqrt(prep.img.size)) * fit.kappa / (2 * math.pi),
+        decoding=info, sigma_center_u_um=float(sig_c[0]), sigma_center_v_um=float(sig_c[1]),
     )

@@ -309,6 +309,7 @@ def measure(
     weighting: str = "auto",
     guard_bits: int = 3,
     max_bit_errors: int | None = None,
+    estimator: str = "phasepose",
 ) -> Measurement:
     """Measure the pose of a lattice pattern in one image.
 
@@ -338,6 +339,18 @@ def measure(
         ``"auto"``: when the residual variance grows with the signal (shot noise), refit
         with inverse-variance weights (maximum likelihood; the noise model ``alpha + beta
         mu`` is estimated from the image itself). ``"uniform"``: plain least squares.
+    guard_bits : int
+        Coded targets: extra bit errors that any other position would need beyond those of
+        the decoded one (default 3); below, :class:`DecodingError`.
+    max_bit_errors : int or None
+        Coded targets: most bit errors tolerated per axis (default ``max(1, bits // 6)``).
+    estimator : {"phasepose", "vernier"}
+        Coded targets: ``"phasepose"`` (default) fits the whole field (the efficient,
+        bias-free estimator); ``"vernier"`` reports the fine pose by the reference C++
+        library's definition, for comparisons with its results: a Hann-weighted fit of
+        the two carriers independently, ``theta`` from the first pattern axis, the pixel
+        size from the second. The two agree on undistorted images; on a distorted or
+        sheared one they are different averages over the field (see the README).
 
     Returns
     -------
@@ -373,7 +386,13 @@ def measure(
 
         return measure_megarena(image, pattern, roi=roi, mask=mask, period_range_px=period_range_px,
                                 harmonics=harmonics, false_alarm=false_alarm, min_snr=min_snr,
-                                weighting=weighting, guard_bits=guard_bits, max_bit_errors=max_bit_errors)
+                                weighting=weighting, guard_bits=guard_bits, max_bit_errors=max_bit_errors,
+                                estimator=estimator)
+    if estimator != "phasepose":
+        raise ValueError(
+            f"estimator={estimator!r} is for coded targets (MegarenaPattern); a PeriodicPattern is measured "
+            "by the default estimator='phasepose'"
+        )
     if not isinstance(pattern, PeriodicPattern):
         raise ValueError(
             f"pattern must be a phasepose.PeriodicPattern or MegarenaPattern (got {type(pattern).__name__}); "

@@ -145,3 +145,46 @@ def test_real_image_decodes_to_the_reference():
     assert np.hypot(*dc) < 0.3, dc
     assert abs(m.theta_rad - 2.998949) < 2e-3
     assert abs(m.pixel_size_um / 0.611845 - 1) < 1e-2
+
+
+@pytest.mark.skipif(not (DATA / "megarena-12bit-9um.jpg").exists(), reason="shared/data is not present")
+def test_real_image_vernier_estimator_matches_the_reference_figures():
+    cv2 = pytest.importorskip("cv2")
+    img = cv2.imread(str(DATA / "megarena-12bit-9um.jpg"), cv2.IMREAD_UNCHANGED)
+    m = phasepose.measure(img, MegarenaPattern(period_um=9.0, code_depth=12), estimator="vernier")
+    # The tolerances against the reference of shared/data/README.md. The reference's
+    # theta is its first pattern axis' carrier angle and its pixel size the second axis'
+    # period, both of a centre-weighted (Hann) fit; estimator="vernier" computes the same
+    # quantities (measured: 0.053 um, 3.0e-6 rad, 1.1e-5).
+    assert (m.decoding.col_index, m.decoding.row_index) == (3870, 2973)
+    dc = np.array(m.center_um) - (34827.522, 26759.970)
+    assert np.hypot(*dc) < 0.2, dc
+    assert abs(m.theta_rad - 2.998949) < 2e-4
+    assert abs(m.pixel_size_um / 0.611845 - 1) < 1e-4
+
+
+def test_vernier_estimator_agrees_with_the_default_on_an_undistorted_render():
+    # No distortion, no shear: the two estimators measure the same pose; they differ by
+    # their noise (the windowed fundamentals-only fit has a few times the variance).
+    pat = MegarenaPattern(period_um=9.0, code_depth=8)
+    c = (0.37 * pat.size_um, 0.61 * pat.size_um)
+    img = render_view(pat, c, 0.8, shape=(420, 400), period_px=6.0, rng=3)
+    a = phasepose.measure(img, pat)
+    b = phasepose.measure(img, pat, estimator="vernier")
+    assert (a.decoding.row_index, a.decoding.col_index) == (b.decoding.row_index, b.decoding.col_index)
+    check_absolute(b, c, 0.8, pat, tol_um=0.05)
+    for name in ("theta_rad", "pixel_size_um"):
+        diff = getattr(b, name) - getattr(a, name)
+        sig = math.hypot(getattr(a, "sigma_" + name), getattr(b, "sigma_" + name))
+        assert abs(diff) < 5 * sig, (name, diff, sig)
+    dc = np.array(b.center_um) - np.array(a.center_um)
+    sig_c = np.hypot([a.sigma_center_u_um, a.sigma_center_v_um], [b.sigma_center_u_um, b.sigma_center_v_um])
+    assert np.all(np.abs(dc) < 5 * sig_c), (dc, sig_c)
+
+
+def test_estimator_argument_is_checked():
+    img = render_view(MegarenaPattern(period_um=9.0, code_depth=8), (300.0, 400.0), 0.2, shape=(128, 128))
+    with pytest.raises(ValueError, match="estimator"):
+        phasepose.measure(img, MegarenaPattern(period_um=9.0, code_depth=8), estimator="best")
+    with pytest.raises(ValueError, match="coded targets"):
+        phasepose.measure(img, phasepose.PeriodicPattern(period_um=9.0), estimator="vernier")
