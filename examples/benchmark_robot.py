@@ -96,7 +96,7 @@ def main(argv=None):
         all_ok &= ok
         tgt = f"{target * 1e3:g} ms" if target < 1 else f"{target:g} s"
         print(f"{name:<45} {fmt(tw)} {fmt(tc)} {tgt:>9}  {'ok' if ok else 'OVER'}")
-    print(f"\none forward solve (P1, 3 model evaluations with exact derivatives) takes {t_fp1[0] / t_rk4:.3f} "
+    print(f"\none forward solve (P1, all its Newton steps) takes {t_fp1[0] / t_rk4:.3f} "
           f"of the time of a single RK4 evaluation of the three rods")
     print(f"Monte Carlo check: std_l {mc.std_l_nm:.3f} nm, std_a {mc.std_a_urad:.4f} urad, "
           f"max residual {mc.max_residual:.1e}; workspace area {ws.area_mm2:.2f} mm^2")

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.linalg.lapack import dgesv as _dgesv
 
 from .rod import _state
 
@@ -28,6 +29,8 @@ _GROWTH = 10.0  # residual growth tolerated from one Newton step before it is ha
 _MAX_DKAPPA = 0.5
 _MAX_DLEN = 0.02
 _MAX_DTHETA = 0.05
+# The same per unknown of one problem (the force entries are set from |N| at each step).
+_W_TRUST = np.array([_MAX_DKAPPA] * 9 + [_MAX_DLEN] * 2 + [_MAX_DTHETA])
 
 
 def _limit(z, dz):
@@ -58,6 +61,8 @@ def tolerance(z, tol):
     ``TOL_CAP`` (beyond, near the taut limit, the solve is refused). It equals ``tol`` up
     to ``F ~ 4``; 3e-13 at ``F = 10``, 4e-12 at ``F = 30``.
     """
+    if z.shape[0] == 1:  # one problem: scalar arithmetic, as in its Newton iteration
+        return np.array([_tolerance_one(float(np.hypot(z[0, 1:9:3], z[0, 2:9:3]).max()), tol)])
     F = np.hypot(z[:, 1:9:3], z[:, 2:9:3]).max(axis=1)
     with np.errstate(over="ignore", invalid="ignore"):
         floor = 64.0 * _EPS * np.exp(np.sqrt(np.minimum(np.where(np.isfinite(F), F, 0.0), 2500.0)))
@@ -93,6 +98,13 @@ class Model:
         self._row11 = (11 * 12 + 3 * i + b).ravel()
         self._theta_col = np.array([0 * 12 + 11, 1 * 12 + 11, 3 * 12 + 11, 4 * 12 + 11,
                                     6 * 12 + 11, 7 * 12 + 11, 11 * 12 + 11])
+        # The same places addressed from the rods' derivatives d[rod i, unknown b, output a]
+        # (flat, C order): outputs 0..2 go to the block (3i + a, 3i + b), kappa1 (a = 3) to
+        # the moment row (11, 3i + b); and the moment row's lever entries (11, 3i + 1),
+        # (11, 3i + 2), which add -r_y, r_x. One scatter each in the single-problem residual.
+        i, b, a = np.meshgrid(range(3), range(3), range(4), indexing="ij")
+        self._d_to_J = np.where(a < 3, (3 * i + a) * 12 + 3 * i + b, 11 * 12 + 3 * i + b).ravel()
+        self._lever = np.array([11 * 12 + 3 * k + c for k in range(3) for c in (1, 2)])
         common = np.zeros((12, 12))
         for k in range(3):
             common[9, 3 * k + 1] = common[10, 3 * k + 2] = 1.0
@@ -124,12 +136,22 @@ class Model:
         unknown (third axis).
         """
         B = U.shape[0]
+        vals = np.empty((B, 3, 4))
         if not jac:
-            out = _state(U[..., 0].copy(), U[..., 1].copy(), U[..., 2].copy(), self._psi(B, False), 1.0)
-            return np.stack(out, axis=-1), None
-        Uc = U[:, :, None, :] + _STEPS  # (B, 3, copy j, unknown)
-        o = np.stack(_state(Uc[..., 0], Uc[..., 1], Uc[..., 2], self._psi(B, True), 1.0), axis=-1)
-        return o[:, :, 0, :].real, o.imag * (1.0 / _H)  # d[b, rod, unknown, output]
+            for k, o in enumerate(_state(U[..., 0], U[..., 1], U[..., 2], self._psi(B, False), 1.0)):
+                vals[..., k] = o
+            return vals, None
+        # Copy j of each rod carries the complex step in its unknown j: inputs (B, rod, copy),
+        # formed contiguous. All copies share the real parts (the values); the imaginary
+        # parts give the nine derivatives.
+        out = _state(U[..., 0, None] + _STEPS[0], U[..., 1, None] + _STEPS[1], U[..., 2, None] + _STEPS[2],
+                     self._psi(B, True), 1.0)
+        d = np.empty((B, 3, 3, 4))  # d[b, rod, unknown, output]
+        for k, o in enumerate(out):
+            vals[..., k] = o.real[..., 0]
+            d[..., k] = o.imag
+        d *= 1.0 / _H
+        return vals, d
 
     def _psi(self, B, cplx):
         key = (B, cplx)
@@ -201,41 +223,38 @@ class Model:
         """
         v = vals[0].tolist()  # [rod][dx, dy, theta1, kappa1]
         Ul = U[0].tolist()
-        x, y, th = (float(t) for t in pose[0])
-        ql = [float(t) for t in q[0]]
+        x, y, th = pose[0].tolist()
+        ql = q[0].tolist()
         c, s = math.cos(th), math.sin(th)
         res = [0.0] * 12
-        rx, ry = [0.0] * 3, [0.0] * 3
-        fx = fy = mom = 0.0
+        te = [0.0] * 7  # d res / d Theta: (r_y, -r_x) per rod, then -sum r.N
+        fx = fy = mom = rn = 0.0
         scale = 1.0
         for i in range(3):
             bx, by = self._bl[i]
-            rx[i], ry[i] = c * bx - s * by, s * bx + c * by
+            rx, ry = c * bx - s * by, s * bx + c * by
             k0, nx, ny = Ul[i]
             dx, dy, t1, k1 = v[i]
             ax, ay = self._al[i]
             ux, uy = self._ul[i]
-            res[3 * i] = ax + ql[i] * ux + dx - x - rx[i]
-            res[3 * i + 1] = ay + ql[i] * uy + dy - y - ry[i]
+            res[3 * i] = ax + ql[i] * ux + dx - x - rx
+            res[3 * i + 1] = ay + ql[i] * uy + dy - y - ry
             res[3 * i + 2] = t1 - self._betal[i] - th
             fx += nx
             fy += ny
-            mom += rx[i] * ny - ry[i] * nx + k1
+            mom += rx * ny - ry * nx + k1
+            rn += rx * nx + ry * ny
             scale += (abs(nx) + abs(ny)) * self._rbl[i] + abs(k1)
+            te[2 * i], te[2 * i + 1] = ry, -rx
+        te[6] = -rn
         res[9], res[10], res[11] = fx, fy, mom
         res_a = np.array([res])
         scale_a = np.array([scale])
         if d is None:
             return res_a, scale_a, None, None, vals
         J = self._tmpl[mode].copy()
-        dd = np.swapaxes(d[0], 1, 2)  # [rod][output][unknown]
-        J[self._blocks] = dd[:, 0:3, :].ravel()
-        row11 = dd[:, 3, :].copy()
-        row11[:, 1] -= ry
-        row11[:, 2] += rx
-        J[self._row11] = row11.ravel()
-        te = [ry[0], -rx[0], ry[1], -rx[1], ry[2], -rx[2],
-              -sum(rx[i] * Ul[i][1] + ry[i] * Ul[i][2] for i in range(3))]
+        J[self._d_to_J] = d[0].ravel()
+        J[self._lever] -= te[:6]  # the lever r x N adds (-r_y, r_x) to the moment row
         if mode == "forward":
             J[self._theta_col] = te
             Jfix = self._jq.copy()
@@ -253,10 +272,11 @@ def newton(model, mode, z0, fixed, *, tol, max_iter=40, min_steps=0, need_J=True
     Convergence: the scaled residual below :func:`tolerance` (``tol``, raised for rods in
     strong tension). A step that raises the residual more than tenfold is halved (up to 30
     times). With
-    ``need_J=False`` the last evaluation, once quadratic convergence predicts a residual far
-    below ``tol`` (``e_k^3 / e_{k-1}^2 < tol / 100``), skips the Jacobian; a problem that is
-    still above ``tol`` then steps with the previous Jacobian (a chord step). The residual
-    at the returned ``z`` is always evaluated.
+    ``need_J=False`` an evaluation skips the Jacobian once quadratic convergence predicts
+    a residual there far below ``tol`` (``e_k^3 / e_{k-1}^2 < tol / 100``), or one that a
+    step with the previous Jacobian (a chord step) takes far below it (see
+    :func:`_skip_jacobian`); a problem still above ``tol`` then takes that chord step. The
+    residual at the returned ``z`` is always evaluated.
 
     Returns ``z, err, it, ok, J, Jfix, vals`` for every problem: the solution, its final
     scaled residual (max norm at the returned ``z``), the number of Newton steps, the
@@ -330,6 +350,7 @@ def newton(model, mode, z0, fixed, *, tol, max_iter=40, min_steps=0, need_J=True
                 except np.linalg.LinAlgError:
                     dz = np.stack([_lstsq(a, -b) for a, b in zip(Jstep[nxt], res[go])])
                 pred = np.where(np.isfinite(pe[go]), e[go] ** 3 / pe[go] ** 2, np.inf)
+                reach = np.minimum(pred, 2.0 * pred * pred / e[go])  # Newton or chord step (_skip_jacobian)
             dz[~np.isfinite(dz)] = 0.0
             dz = _limit(z[nxt], dz)
             prev_z[nxt] = z[nxt]
@@ -338,7 +359,7 @@ def newton(model, mode, z0, fixed, *, tol, max_iter=40, min_steps=0, need_J=True
             halvings[nxt] = 0
             z[nxt] += dz
             it[nxt] += 1
-            jac = need_J or not bool(np.all(pred < tl[go] * 1e-2))
+            jac = need_J or not bool(np.all(reach < tl[go] * 1e-2))
         if back.any():
             active = np.concatenate([active[back], nxt])
             jac = True
@@ -348,7 +369,14 @@ def newton(model, mode, z0, fixed, *, tol, max_iter=40, min_steps=0, need_J=True
 
 
 def _newton_one(model, mode, z, fixed, tol, max_iter, min_steps, need_J):
-    """:func:`newton` for a single problem: the same steps with scalar bookkeeping."""
+    """:func:`newton` for a single problem: the same steps with scalar bookkeeping.
+
+    One difference: with ``need_J`` an evaluation may still skip the Jacobian when the
+    residual there is predicted above the tolerance but one chord step from it below
+    (:func:`_skip_jacobian`); the Jacobian then comes with the next evaluation. Should
+    such a point meet the tolerance after all, it is evaluated once more with the
+    Jacobian, so ``J`` is always that of the returned ``z``.
+    """
     forward = mode == "forward"
     e_prev = math.inf
     z_prev = z
@@ -357,63 +385,89 @@ def _newton_one(model, mode, z, fixed, tol, max_iter, min_steps, need_J):
     it = 0
     jac = True
     J = Jf = Jstep = None
-    W = np.full(12, _MAX_DKAPPA)
-    W[9:11], W[11] = _MAX_DLEN, _MAX_DTHETA
+    W = _W_TRUST.copy()
     ok = False
     e = math.inf
     vals = None
-    for _ in range(max_iter + 31):
-        U = z[:, :9].reshape(1, 3, 3)
-        with np.errstate(all="ignore"):  # a wild iterate gives non-finite residuals: handled below
+    with np.errstate(all="ignore"):  # a wild iterate gives non-finite residuals: handled below
+        for _ in range(max_iter + 32):
+            U = z[:, :9].reshape(1, 3, 3)
             if forward:
                 res, scale, Ja, Jfa, v = model.residual(mode, U, z[:, 9:], fixed, jac=jac)
             else:
                 res, scale, Ja, Jfa, v = model.residual(mode, U, fixed, z[:, 9:], jac=jac)
-        res[:, 9:] /= scale[0]
-        e_new = float(np.abs(res).max())
-        if not math.isfinite(e_new):
-            e_new = math.inf
-        Fi = np.hypot(z[0, 1:9:3], z[0, 2:9:3])
-        F_max = float(Fi.max())
-        tl = min(TOL_CAP, max(tol, 64.0 * _EPS * math.exp(math.sqrt(min(F_max, 2500.0))))) \
-            if math.isfinite(F_max) else tol
-        if e_new > _GROWTH * e_prev and e_new > tl and halvings < 30:
-            step = step * 0.5
-            halvings += 1
-            z = z_prev + step
-            jac = True
-            continue
-        e = e_new
-        vals = v
-        if jac:
-            J, Jf = Ja, Jfa
-            Jstep = Ja.copy()
-            Jstep[:, 9:, :] /= scale[0]
-        if e <= tl and it >= min_steps:
-            ok = True
-            break
-        if it >= max_iter or halvings >= 30:
-            break
-        try:
-            dz = -np.linalg.solve(Jstep[0], res[0])
-        except np.linalg.LinAlgError:
-            dz = -_lstsq(Jstep[0], res[0])
-        if not np.all(np.isfinite(dz)):
-            break
-        W[1:9:3] = W[2:9:3] = 0.5 * (1.0 + Fi)  # trust region as in _limit
-        cap = float((np.abs(dz) / W).max())
-        if cap > 1.0:
-            dz = dz / cap
-        pred = e**3 / e_prev**2 if math.isfinite(e_prev) and e_prev > 0 else math.inf
-        z_prev, e_prev, step, halvings = z, e, dz[None], 0
-        z = z + step
-        it += 1
-        jac = need_J or not pred < tl * 1e-2
+            res[:, 9:] /= scale[0]
+            e_new = float(np.abs(res).max())
+            if not math.isfinite(e_new):
+                e_new = math.inf
+            Fi = np.hypot(z[0, 1:9:3], z[0, 2:9:3])
+            tl = _tolerance_one(float(Fi.max()), tol)
+            if e_new > _GROWTH * e_prev and e_new > tl and halvings < 30:
+                step = step * 0.5
+                halvings += 1
+                z = z_prev + step
+                jac = True
+                continue
+            e = e_new
+            vals = v
+            if jac:
+                J, Jf = Ja, Jfa
+                Jstep = Ja.copy()
+                Jstep[:, 9:, :] /= scale[0]
+            if e <= tl and it >= min_steps:
+                if need_J and not jac:  # converged earlier than predicted: J is wanted here
+                    jac = True
+                    continue
+                ok = True
+                break
+            if it >= max_iter or halvings >= 30:
+                break
+            # LAPACK's gesv directly: numpy's wrapper costs twice the solve at 12 x 12.
+            dz, info = _dgesv(Jstep[0], res[0])[2:]
+            dz = -(dz if info == 0 else _lstsq(Jstep[0], res[0]))
+            if not np.isfinite(dz).all():
+                break
+            W[1:9:3] = W[2:9:3] = 0.5 * (1.0 + Fi)  # trust region as in _limit
+            cap = float((np.abs(dz) / W).max())
+            if cap > 1.0:
+                dz = dz / cap
+            jac = not _skip_jacobian(e, e_prev, tl, need_J)
+            z_prev, e_prev, step, halvings = z, e, dz[None], 0
+            z = z + step
+            it += 1
     if J is None:
         J, Jf = np.zeros((1, 12, 12)), np.zeros((1, 12, 3))
     if vals is None:
         vals = np.zeros((1, 3, 4))
     return z, np.array([e]), np.array([it]), np.array([ok]), J, Jf, vals
+
+
+def _skip_jacobian(e, e_prev, tl, need_J):
+    """Whether the next evaluation may go without the Jacobian (single problem).
+
+    ``e``, ``e_prev``: residuals of the current and the previous iterate. Quadratic
+    convergence ``e_{k+1} = C e_k^2`` with ``C = e / e_prev^2`` predicts the next residual
+    ``pred = e^3 / e_prev^2``; a chord step from there with the current Jacobian (off by
+    ``~2 C |step|``) would leave ``~2 C e pred = 2 pred^2 / e``. Without ``need_J`` the
+    Jacobian is skipped when either is far below the tolerance (factor 100: over 1000
+    random moves of +-500 um the residual came within 0.3-16 times ``pred``); with
+    ``need_J`` only when the next point still needs a step, and the chord step from it
+    suffices (its Jacobian would serve no step and is not the one at the solution).
+    """
+    if not (math.isfinite(e_prev) and e_prev > 0.0):
+        return False
+    pred = e**3 / e_prev**2
+    chord = 2.0 * pred * pred / e if e > 0.0 else 0.0
+    if need_J:
+        return pred > tl and chord < tl * 1e-2
+    return min(pred, chord) < tl * 1e-2
+
+
+def _tolerance_one(F_max, tol):
+    """:func:`tolerance` for one problem from its largest rod force ``F_max`` (floats)."""
+    if not math.isfinite(F_max):
+        F_max = 0.0
+    return min(TOL_CAP, max(tol, 64.0 * _EPS * math.exp(math.sqrt(min(F_max, 2500.0)))))
 
 
 def _lstsq(a, b):
@@ -425,4 +479,8 @@ def _lstsq(a, b):
 
 def tangent(J, Jfix):
     """``dz / d(fixed)`` at a solution (implicit function theorem), shape (B, 12, 3)."""
+    if J.shape[0] == 1:  # one problem: LAPACK's gesv directly (singular: numpy raises below)
+        T, info = _dgesv(J[0], Jfix[0])[2:]
+        if info == 0:
+            return -T[None]
     return -np.linalg.solve(J, Jfix)

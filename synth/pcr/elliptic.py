@@ -47,6 +47,15 @@ def _re(z):
     return z.real if np.iscomplexobj(z) else z
 
 
+def _complex(re, im):
+    """``re + 1j im`` for real arrays of one shape, without numpy's complex product and
+    mixed-type sum (which cost more than the arithmetic on the robot's small arrays)."""
+    out = np.empty(re.shape, complex)
+    out.real = re
+    out.imag = im
+    return out
+
+
 def jacobi(u, m, m1):
     """Jacobi elliptic functions and the integral of ``sn^2``.
 
@@ -79,7 +88,7 @@ def _jacobi(u, m, m1, want_K=True):
     come from ``scipy.special`` and a complex step is carried through the analytic
     derivatives; near ``m = 0`` and ``m = 1``, where those derivatives divide by ``m`` or
     ``m1``, the AGM below runs in complex arithmetic instead. ``want_K=False`` may skip
-    ``K`` (returned as zeros then).
+    ``K`` (returned as ``None`` then, or as its values).
     """
     if u.size == 0:
         z = np.zeros_like(u)
@@ -107,7 +116,7 @@ def _scipy(u, m, m1, want_K=True):
     if np.abs(ph).max() > np.pi / 2:
         j = np.rint(ph / np.pi)
         isn2 = (1.0 - 2.0 * np.mod(j, 2.0)) * isn2 + j * (2.0 / 3.0) * _sp.elliprd(0.0, m1r, 1.0)
-    K = _sp.ellipkm1(m1r) if want_K else np.zeros_like(ur)
+    K = _sp.ellipkm1(m1r) if want_K else None
     if not (np.iscomplexobj(u) or np.iscomplexobj(m)):
         return sn, cn, dn, isn2, K
     ui, mi = u.imag, m.imag
@@ -115,10 +124,10 @@ def _scipy(u, m, m1, want_K=True):
     sncn = sn * cn
     ph_m = (sncn - dn * (ur - isn2)) / (2.0 * m1r)
     dph = dn * ui + ph_m * mi
-    sn_c = sn + 1j * (cn * dph)
-    cn_c = cn - 1j * (sn * dph)
-    dn_c = dn - 1j * ((mr * sncn) * ui + (sn2 + 2.0 * mr * sncn * ph_m) / (2.0 * dn) * mi)
-    isn2_c = isn2 + 1j * (sn2 * ui - (dn * ph_m + 0.5 * isn2) / mr * mi)
+    sn_c = _complex(sn, cn * dph)
+    cn_c = _complex(cn, -(sn * dph))
+    dn_c = _complex(dn, -((mr * sncn) * ui + (sn2 + 2.0 * mr * sncn * ph_m) / (2.0 * dn) * mi))
+    isn2_c = _complex(isn2, sn2 * ui - (dn * ph_m + 0.5 * isn2) / mr * mi)
     return sn_c, cn_c, dn_c, isn2_c, K
 
 

@@ -142,6 +142,8 @@ class PlanarPCR:
             raise ValueError(f"geometry must be a PCRGeometry (got {type(geometry).__name__})")
         self.geometry = geometry
         self._m = Model(geometry)
+        # Row scales from the dimensionless tangent d(X, Y, Theta)/dq to um/um, um/um, rad/um.
+        self._per_um = np.array([1.0, 1.0, 1.0 / self._m.L])
         self._home = self._solve_home()
 
     # ------------------------------------------------------------------ presets
@@ -218,24 +220,28 @@ class PlanarPCR:
         """
         m = self._m
         B = target.shape[0]
-        z_start = np.broadcast_to(z_start, (B, 12)).copy()
-        p_start = np.broadcast_to(p_start, (B, 3)).copy()
+        # The start values (z_start, p_start, T) are one for all problems or one per row;
+        # they broadcast against the targets.
         if T_start is not None:
-            T = np.broadcast_to(T_start, (B, 12, 3))
+            T = T_start
         elif J_start.ndim == 2:
-            T = np.broadcast_to(tangent(J_start[None], Jf_start[None])[0], (B, 12, 3))
+            T = tangent(J_start[None], Jf_start[None])[0]
         else:
             T = tangent(J_start, Jf_start)
         dp = target - p_start
-        guess = z_start + (np.einsum("bij,bj->bi", T, dp) if predict else 0.0)
-        if predict and H_start is not None:
-            guess = guess + 0.5 * np.einsum("ijk,bj,bk->bi", H_start, dp, dp)
+        if predict:
+            guess = z_start + (T @ dp[..., None])[..., 0]
+            if H_start is not None:
+                guess = guess + 0.5 * np.einsum("ijk,bj,bk->bi", H_start, dp, dp)
+        else:
+            guess = np.broadcast_to(z_start, (B, 12))
         z, err, it, ok, J, Jf, vals = newton(m, mode, guess, target, tol=TOL, min_steps=min_steps, need_J=need_J)
         bad = np.nonzero(~ok)[0]
         if bad.size and continuation:
             log.debug("%s: %d of %d problems need continuation", mode, bad.size, B)
-            zc, Jc, Jfc = self._continue(mode, target[bad], z_start[bad], p_start[bad], T[bad],
-                                         max_steps=int(continuation))
+            zs, ps, Ts = (np.broadcast_to(a, (B,) + np.shape(a)[-n:])[bad]
+                          for a, n in ((z_start, 1), (p_start, 1), (T, 2)))
+            zc, Jc, Jfc = self._continue(mode, target[bad], zs, ps, Ts, max_steps=int(continuation))
             if zc is not None:
                 got = np.nonzero(zc["ok"])[0]
                 idx = bad[got]
@@ -297,7 +303,7 @@ class PlanarPCR:
                 f"workspace, past a loss of stability or at the taut limit of a rod"
             )
         # The residual at the returned point is always the last thing evaluated.
-        if not np.all(err <= tl):
+        if not (err <= tl).all():
             raise ConvergenceError(f"{what}: final residual {err.max():.3g} above its tolerance")
 
     def _equilibrium(self, z, q, err, it, vals, single):
@@ -332,15 +338,25 @@ class PlanarPCR:
         Equilibrium
         """
         q, single = _as_batch("q_um", q_um, "um")
+        qd, z, err, it, vals, J, Jf = self._forward_solution(q, start, min_steps, need_J=_full)
+        eq = self._equilibrium(z, qd, err, it, vals, single)
+        return (eq, z, J, Jf) if _full else eq
+
+    def _forward_solution(self, q, start=None, min_steps=0, need_J=False):
+        """Checked forward solve of validated actuator positions ``q`` (n, 3), um.
+
+        Returns ``(qd, z, err, it, vals, J, Jf)`` (dimensionless; ``J``, ``Jf`` at ``z`` with
+        ``need_J``). :meth:`forward` and :meth:`jacobian` use it directly: they need no
+        :class:`Equilibrium`.
+        """
         qd = q / self._m.L
         zs, Js, Jfs, ps = self._start(start, "forward")
         H = self._home["forward_H"] if start is None else None
         T = self._home["forward_T"] if start is None else None
         z, err, it, ok, J, Jf, vals = self._solve("forward", qd, zs, ps, Js, Jfs, min_steps=min_steps,
-                                                  predict=min_steps == 0, H_start=H, T_start=T, need_J=_full)
+                                                  predict=min_steps == 0, H_start=H, T_start=T, need_J=need_J)
         self._check(ok, err, "forward kinematics", q, z)
-        eq = self._equilibrium(z, qd, err, it, vals, single)
-        return (eq, z, J, Jf) if _full else eq
+        return qd, z, err, it, vals, J, Jf
 
     def solve_inverse(self, pose, *, start: Equilibrium | None = None, min_steps: int = 0, _full: bool = False):
         """Inverse kinematics with the full solution; ``pose`` is ``(x_um, y_um, theta_rad)``
@@ -414,10 +430,12 @@ class PlanarPCR:
         ConvergenceError
             If the model does not converge to its tolerance (the residual is checked).
         """
-        eq = self.solve_forward(q_um)
-        if np.ndim(eq.x_um) == 0:
-            return float(eq.x_um), float(eq.y_um), float(eq.theta_rad)
-        return eq.x_um, eq.y_um, eq.theta_rad
+        q, single = _as_batch("q_um", q_um, "um")
+        z = self._forward_solution(q)[1]
+        x, y, t = z[:, 9] * self._m.L, z[:, 10] * self._m.L, z[:, 11].copy()
+        if single:
+            return float(x[0]), float(y[0]), float(t[0])
+        return x, y, t
 
     def inverse(self, pose):
         """Actuator positions (um) that put the platform at ``pose = (x_um, y_um, theta_rad)``.
@@ -433,9 +451,8 @@ class PlanarPCR:
         theorem on the exact model's Jacobian at the solution.
         """
         q, single = _as_batch("q_um", q_um, "um")
-        eq, z, J, Jf = self.solve_forward(q_um, _full=True)
-        T = tangent(J, Jf)[:, 9:, :]
-        T = T * np.array([1.0, 1.0, 1.0 / self._m.L])[None, :, None]
+        J, Jf = self._forward_solution(q, need_J=True)[5:]
+        T = tangent(J, Jf)[:, 9:, :] * self._per_um[:, None]
         return T[0] if single else T
 
     def inverse_jacobian(self, pose):

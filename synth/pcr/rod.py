@@ -39,7 +39,7 @@ import math
 
 import numpy as np
 
-from .elliptic import _jacobi
+from .elliptic import _complex, _jacobi
 
 __all__ = [
     "F_SERIES",
@@ -67,7 +67,7 @@ def _atan2(y, x):
     if not (np.iscomplexobj(y) or np.iscomplexobj(x)):
         return np.arctan2(y, x)
     yr, xr = y.real, x.real
-    return np.arctan2(yr, xr) + 1j * ((xr * y.imag - yr * x.imag) / (xr * xr + yr * yr))
+    return _complex(np.arctan2(yr, xr), (xr * y.imag - yr * x.imag) / (xr * xr + yr * yr))
 
 
 def rod_state(kappa0, nx, ny, theta0, s=1.0):
@@ -151,7 +151,7 @@ def _inflectional(S0, C0, D0, rF, half, theta0, s, kappa0, F):
     D = (D0 * dn - S0 * C0 * sn * cn) / den
     theta = theta0 + 2.0 * (np.arctan(S / D) - half)  # D = dn > 0
     kappa = (2.0 * rF) * C
-    one_minus_cn = sn * sn / (1.0 + cn) if np.all(cn.real >= 0) else np.where(cn.real >= 0, sn * sn / (1.0 + cn), 1.0 - cn)
+    one_minus_cn = sn * sn / (1.0 + cn) if (cn.real >= 0).all() else np.where(cn.real >= 0, sn * sn / (1.0 + cn), 1.0 - cn)
     # int_0^s cos(phi) = s - 2 int S^2,  int S^2 = (m int sn^2 + S0 S sn) / sqrt(F);
     # int_0^s sin(phi) = 2 int S D = 2 (C0 - C) / sqrt(F).
     X = s - 2.0 * (m * isn2 + S0 * S * sn) / rF
