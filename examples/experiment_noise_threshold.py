@@ -11,6 +11,10 @@ that number of samples) and the paper's measured 8.2 nm / 2.6 urad (single) and
 Two environments:
 
 * ``camera``: no environment: only the sensor noise of the camera model;
+* ``vibration+drift``: white platform vibration (10 nm per axis, 2 urad per frame) and a
+  slow drift (0.5 nm/s in x, 0.05 urad/s). The vibration is part of the prediction; the
+  drift is not (it is deterministic): its figures are printed raw and detrended, and only
+  the detrended ones are expected to agree.
 
 Each case is compared with two predictions of the measurement noise: phasepose's own
 per-frame uncertainty (the main prediction) and the Cramer-Rao bound of the image (rows
@@ -18,10 +22,13 @@ per-frame uncertainty (the main prediction) and the Cramer-Rao bound of the imag
 which of the two the instrument misses; rows "vs true meas. scatter" use the actual
 scatter of the per-frame errors against the truth (known only in simulation), a check
 of the combination law (vibration + measurement, averaging) on its own.
-* ``vibration+drift``: white platform vibration (10 nm per axis, 2 urad per frame) and a
-  slow drift (0.5 nm/s in x, 0.05 urad/s). The vibration is part of the prediction; the
-  drift is not (it is deterministic): its figures are printed raw and detrended, and only
-  the detrended ones are expected to agree.
+
+The camera's fixed-pattern noise (PRNU, DSNU) is the same in every frame and the view
+does not change: its error is a static bias of the hold, absent from the scatter.
+phasepose's per-frame sigma, from one frame's residual, counts it (6-7 % for this
+camera), so the prediction takes phasepose's efficiency against the bound *with* the
+fixed-pattern noise and applies it to the bound *without* it (synth.chain). The static
+error is printed beside its prediction.
 
 Usage: ``python examples/experiment_noise_threshold.py [--frames 100] [--seed 1] [--env both]``
 (a few minutes: about 2 s per 448 x 448 frame).
@@ -33,8 +40,10 @@ import argparse
 import time
 
 import numpy as np
+from scipy.stats import chi2
 
 import phasepose
+import synth
 from synth import chain
 from synth.pcr import PlanarPCR
 
@@ -47,7 +56,7 @@ ENVIRONMENTS = {
 }
 
 
-def one(name, env, robot, pattern, n_frames, seed, bound):
+def one(name, env, robot, pattern, n_frames, seed, bounds):
     sc = chain.Scenario(robot=robot, trajectory=chain.Trajectory.hold((0.0, 0.0, 0.0), n_frames), pattern=pattern,
                         environment=env)
     t0 = time.perf_counter()
@@ -57,21 +66,27 @@ def one(name, env, robot, pattern, n_frames, seed, bound):
     print(f"\n[{name}] {n_frames} frames rendered and measured in {dt:.1f} s; {ok.sum()} measured, "
           f"{(~ok).sum()} failed")
     sig_th = float(np.nanmean(res.sigma[ok, 2]))
+    sig_c = tuple(np.nanmean(res.sigma_center[ok], axis=0))
     scatter = chain.measurement_scatter(res)
     poses = res.measured_platform_pose[ok]
     time_s = res.truth.time_s[ok]
+    if bounds is None:
+        nominal = np.column_stack(robot.forward(sc.trajectory.q_um[:1]))[0]  # what predict() uses
+        bounds = chain.measurement_bounds(pattern, sc.mounting.pattern_pose(nominal), sc.camera)
+    bt, bf = bounds
     rows = []
     for k in (1, 3):
         p = phasepose.average_frames(poses, k)
         tk = phasepose.average_frames(time_s, k)
-        pred = chain.predict(sc, sigma_theta_rad=sig_th, frames_averaged=k, n=p.shape[0], bound=bound, rng=seed)
-        bound = pred.bound
+        kw = dict(frames_averaged=k, n=p.shape[0], bound=bt, frame_bound=bf, rng=seed)
+        pred = chain.predict(sc, sigma_theta_rad=sig_th, sigma_center_um=sig_c, **kw)
+        if k == 1:
+            pred1 = pred
         lab = "single frames" if k == 1 else "averages of 3"
         rows.append(chain.compare(f"{lab}", p, pred.stats))
-        low = chain.predict(sc, sigma_theta_rad=None, frames_averaged=k, n=p.shape[0], bound=bound, rng=seed)
+        low = chain.predict(sc, sigma_theta_rad=None, **kw)
         rows.append(chain.compare(f"{lab} vs Cramer-Rao", p, low.stats))
-        orc = chain.predict(sc, sigma_theta_rad=None, frames_averaged=k, n=p.shape[0], bound=bound,
-                            frame_cov=scatter, rng=seed)
+        orc = chain.predict(sc, sigma_theta_rad=None, frame_cov=scatter, **kw)
         rows.append(chain.compare(f"{lab} vs true meas. scatter", p, orc.stats))
         if env.has_drift:
             rows.append(chain.compare(f"{lab}, detrended", chain.detrend(p, tk), pred.stats))
@@ -80,14 +95,35 @@ def one(name, env, robot, pattern, n_frames, seed, bound):
     print(f"  truth: measured - true platform pose: mean ({e[:, 0].mean() * 1e3:+.3f}, {e[:, 1].mean() * 1e3:+.3f}) nm, "
           f"{e[:, 2].mean() * 1e6:+.3f} urad; std ({e[:, 0].std(ddof=1) * 1e3:.3f}, {e[:, 1].std(ddof=1) * 1e3:.3f}) nm, "
           f"{e[:, 2].std(ddof=1) * 1e6:.3f} urad")
-    print(f"  prediction per frame: measurement sigma_c = {np.sqrt(pred.measurement_cov[0, 0]) * 1e3:.3f}, "
-          f"{np.sqrt(pred.measurement_cov[1, 1]) * 1e3:.3f} nm, sigma_theta = {sig_th * 1e6:.3f} urad "
-          f"(phasepose; Cramer-Rao bound {pred.bound.sigma_theta_rad * 1e6:.3f} urad, "
-          f"{pred.bound.sigma_c_um[0] * 1e3:.3f} nm: efficiency factor {pred.efficiency_factor:.2f}); "
-          f"vibration {env.vibration_um[0] * 1e3:.1f} nm, {env.vibration_rad * 1e6:.2f} urad")
+    f = pred1.efficiency_factor
+    sm = np.sqrt(np.diag(pred1.measurement_cov)) * [1e3, 1e3, 1e6]
+    print(f"  phasepose per frame (stated, fixed-pattern noise included): sigma_c {sig_c[0] * 1e3:.3f}, "
+          f"{sig_c[1] * 1e3:.3f} nm, sigma_theta {sig_th * 1e6:.3f} urad; Cramer-Rao bound with / without the "
+          f"fixed-pattern noise {bf.sigma_c_um[0] * 1e3:.3f} / {bt.sigma_c_um[0] * 1e3:.3f} nm, "
+          f"{bf.sigma_theta_rad * 1e6:.3f} / {bt.sigma_theta_rad * 1e6:.3f} urad; efficiency {f[0]:.3f}, {f[1]:.3f}, "
+          f"{f[2]:.3f}")
+    print(f"  prediction of the scatter per frame (platform): {sm[0]:.3f}, {sm[1]:.3f} nm, {sm[2]:.3f} urad; "
+          f"actual (truth) {e[:, 0].std(ddof=1) * 1e3:.3f}, {e[:, 1].std(ddof=1) * 1e3:.3f} nm, "
+          f"{e[:, 2].std(ddof=1) * 1e6:.3f} urad; vibration {env.vibration_um[0] * 1e3:.1f} nm, "
+          f"{env.vibration_rad * 1e6:.2f} urad")
+    if not env.has_drift:
+        # The static error of the hold: the mean error minus the estimator's own bias on the
+        # noise-free image (no fixed pattern, no temporal noise) is this camera's
+        # fixed-pattern error, one draw of a zero-mean error of covariance static_cov.
+        pose0 = tuple(res.truth.pattern_pose[0])
+        m0 = phasepose.measure(synth.render(pattern, pose0, sc.camera, noise=False), pattern)
+        bias0 = sc.mounting.platform_pose(np.array([m0.center_um]), m0.theta_rad)[0] - res.truth.platform_pose[0]
+        stat = e.mean(axis=0) - bias0
+        cov_stat = pred1.static_cov + pred1.measurement_cov / e.shape[0]
+        z2 = float(stat @ np.linalg.solve(cov_stat, stat))
+        ss = np.sqrt(np.diag(pred1.static_cov)) * [1e3, 1e3, 1e6]
+        print(f"  static error of the hold (mean error - noise-free bias {bias0[0] * 1e3:+.3f}, {bias0[1] * 1e3:+.3f} nm, "
+              f"{bias0[2] * 1e6:+.3f} urad): {stat[0] * 1e3:+.3f}, {stat[1] * 1e3:+.3f} nm, {stat[2] * 1e6:+.3f} urad; "
+              f"predicted fixed-pattern error sd {ss[0]:.3f}, {ss[1]:.3f} nm, {ss[2]:.3f} urad: chi^2(3) {z2:.2f} "
+              f"(percentile {100 * chi2.cdf(z2, 3):.1f})")
     print(f"  paper (measured): single frames {PAPER['single'][0]} nm, {PAPER['single'][1]} urad; "
           f"averages of 3 {PAPER['avg3'][0]} nm, {PAPER['avg3'][1]} urad")
-    return rows, bound
+    return rows, bounds
 
 
 def main(argv=None):
@@ -99,10 +135,10 @@ def main(argv=None):
     robot = PlanarPCR.paper()
     pattern = phasepose.MegarenaPattern(period_um=9.0, code_depth=12)
     names = list(ENVIRONMENTS) if args.env == "both" else [args.env]
-    bound = None
+    bounds = None
     allrows = []
     for name in names:
-        rows, bound = one(name, ENVIRONMENTS[name], robot, pattern, args.frames, args.seed, bound)
+        rows, bounds = one(name, ENVIRONMENTS[name], robot, pattern, args.frames, args.seed, bounds)
         allrows += [(name, r) for r in rows]
     print("\n" + chain.format_agreement(allrows))
 

@@ -11,6 +11,8 @@ the mounting. Printed: error statistics (mean, std, largest) of
   measurement covariance (``c`` and ``theta`` noise and the lever arm from the viewed
   point to the platform origin, up to the 6 mm of the workspace);
 * measured - commanded pose: robot + measurement, predicted by adding ``J Cov(q) J^T``;
+* measured - true minus the estimator's error on the noise-free frame of each view (a
+  simulation oracle: phasepose's view-dependent systematic error, not in its sigma);
 
 and, as a check of the combination law, measured - commanded against the robot plus the
 measurement's true per-frame scatter (known only in simulation); with the RMS of the
@@ -89,13 +91,15 @@ def main(argv=None):
     home_view = sc.mounting.pattern_pose(np.array(robot.home_pose))
     bound = chain.measurement_bound(pattern, home_view, sc.camera, fixed_pattern_as_noise=True)
     sig_th = float(np.nanmean(res.sigma[ok, 2]))
-    cm, f = chain.frame_measurement_cov(bound, sig_th)
+    sig_c = tuple(np.nanmean(res.sigma_center[ok], axis=0))
+    cm, f = chain.frame_measurement_cov(bound, sig_th, sigma_center_um=sig_c)
     G = sc.mounting.measurement_jacobian(res.center_um[ok], res.measured_pattern_pose[ok, 2])
     cov_meas = G @ cm @ np.swapaxes(G, 1, 2)
     cov_rob = chain.robot_covariance(robot, res.truth.q_cmd_um[ok], SIGMA_Q_NM, (0, 1, 2))
     lever = np.hypot(*(np.array(sc.mounting.pattern_point_um) - res.center_um[ok]).T)
     print(f"measurement per frame: sigma_theta {sig_th * 1e6:.3f} urad (phasepose; Cramer-Rao {bound.sigma_theta_rad * 1e6:.3f}), "
-          f"sigma_c {np.sqrt(cm[0, 0]) * 1e3:.3f} nm; lever arm viewed point -> platform origin {lever.min():.0f}.."
+          f"sigma_c {sig_c[0] * 1e3:.3f}, {sig_c[1] * 1e3:.3f} nm (Cramer-Rao {bound.sigma_c_um[0] * 1e3:.3f}); "
+          f"efficiency {f[0]:.3f}, {f[1]:.3f}, {f[2]:.3f}; lever arm viewed point -> platform origin {lever.min():.0f}.."
           f"{lever.max():.0f} um")
     e_true = res.error[ok]
     e_cmd = res.measured_platform_pose[ok] - res.truth.commanded_pose[ok]
@@ -108,6 +112,13 @@ def main(argv=None):
     print(f"true per-frame scatter of the measurement (simulation oracle): sigma_c "
           f"{np.sqrt(scat[0, 0]) * 1e3:.3f}, {np.sqrt(scat[1, 1]) * 1e3:.3f} nm, sigma_theta {np.sqrt(scat[2, 2]) * 1e6:.3f} urad")
     normalised("measured - commanded, robot + true measurement scatter", e_cmd, cov_rob + cov_scat)
+    # The estimator's own systematic error at each view (noise-free frames, a simulation
+    # oracle): it changes from view to view and is not in phasepose's sigma.
+    bias = chain.noise_free_error(res, np.flatnonzero(ok))
+    rb = np.sqrt(np.nanmean(bias ** 2, axis=0))
+    print(f"estimator bias at these views (noise-free frames): RMS {rb[0] * 1e3:.3f}, {rb[1] * 1e3:.3f} nm, "
+          f"{rb[2] * 1e6:.3f} urad")
+    normalised("measured - true - estimator bias, against the measurement", e_true - bias, cov_meas)
     big = np.abs(e_true[:, :2]).max() * 1e3
     print(f"largest position error {big:.3f} nm: the absolute code was decoded at every measured pose"
           if big < 1e3 else f"largest position error {big:.1f} nm: a wrong decoding")

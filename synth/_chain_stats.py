@@ -3,7 +3,9 @@
 * :func:`measurement_bound`: Cramer-Rao bound of the pose of *this* image model, from the
   Fisher information of the renderer's expected electrons (numerical derivatives of the
   noise-free image with respect to the pose) and the sensor's noise variance. It does
-  not use :mod:`phasepose`, so it is an independent oracle of the measurement's noise.
+  not use :mod:`phasepose`, so it is an independent oracle of the measurement's noise;
+  :func:`measurement_bounds` gives it with and without the camera's fixed-pattern noise
+  (one frame's error against the truth, and the scatter of frames of one view).
 * :func:`expected_statistics`: the mean and 5-95 % interval of eq. 7 (``std_l``) and
   eq. 8 (``std_a``) for ``n`` samples of a Gaussian pose with a given covariance.
 
@@ -21,7 +23,7 @@ from .sensor import as_generator
 
 from .render import expected_electrons
 
-__all__ = ["MeasurementBound", "measurement_bound", "ExpectedStatistics", "expected_statistics",
+__all__ = ["MeasurementBound", "measurement_bound", "measurement_bounds", "ExpectedStatistics", "expected_statistics",
            "rotation", "drotation"]
 
 
@@ -53,6 +55,48 @@ class MeasurementBound:
     fixed_pattern_as_noise: bool
 
 
+def _pose_derivatives(pattern, pose, camera, step_um, step_rad):
+    """Expected electrons ``mu`` (H, W) and its derivatives (6, H*W) for the Fisher matrix.
+
+    Rows: ``c_x``, ``c_y``, ``theta``, pixel size, illumination gain, offset.
+    """
+    if not (step_um > 0 and step_rad > 0):
+        raise ValueError(f"step_um and step_rad must be > 0 (got {step_um}, {step_rad})")
+    x, y, th = (float(v) for v in pose)
+    t = np.array([x, y])
+    c0 = -rotation(th).T @ t
+
+    def mu(c, theta, cam=camera):
+        tt = -rotation(theta) @ c
+        return expected_electrons(pattern, (tt[0], tt[1], theta), cam, fixed_pattern=False)
+
+    m0 = mu(c0, th)
+    d = []
+    for k in range(2):
+        e = np.zeros(2)
+        e[k] = step_um
+        d.append((mu(c0 + e, th) - mu(c0 - e, th)) / (2 * step_um))
+    d.append((mu(c0, th + step_rad) - mu(c0, th - step_rad)) / (2 * step_rad))
+    ds = 1e-4 * camera.pixel_size_um
+    d.append((mu(c0, th, camera.replace(pixel_size_um=camera.pixel_size_um + ds))
+              - mu(c0, th, camera.replace(pixel_size_um=camera.pixel_size_um - ds))) / (2 * ds))
+    d.append(m0 - camera.dark_electrons)  # illumination gain
+    d.append(np.ones_like(m0))            # offset
+    return m0, np.stack([v.ravel() for v in d])
+
+
+def _bound(m0, D, camera, fixed_pattern_as_noise):
+    var = np.maximum(m0, 0.0) + camera.read_noise_e ** 2 + 1.0 / (12.0 * camera.gain_dn_per_e ** 2)
+    if fixed_pattern_as_noise:
+        var = var + (camera.prnu * (m0 - camera.dark_electrons)) ** 2 + camera.dsnu_e ** 2
+    F = (D / var.ravel()) @ D.T
+    cov = np.linalg.inv(F)[:3, :3]
+    cov = 0.5 * (cov + cov.T)
+    sig = np.sqrt(np.diag(cov))
+    return MeasurementBound(cov=cov, sigma_c_um=(float(sig[0]), float(sig[1])), sigma_theta_rad=float(sig[2]),
+                            fixed_pattern_as_noise=bool(fixed_pattern_as_noise))
+
+
 def measurement_bound(pattern, pose, camera, *, step_um: float = 0.02, step_rad: float = 2e-6,
                       fixed_pattern_as_noise: bool = False) -> MeasurementBound:
     """Cramer-Rao bound of the centre point ``c`` and angle ``theta`` of one frame.
@@ -82,39 +126,21 @@ def measurement_bound(pattern, pose, camera, *, step_um: float = 0.02, step_rad:
     -------
     MeasurementBound
     """
-    if not (step_um > 0 and step_rad > 0):
-        raise ValueError(f"step_um and step_rad must be > 0 (got {step_um}, {step_rad})")
-    x, y, th = (float(v) for v in pose)
-    t = np.array([x, y])
-    c0 = -rotation(th).T @ t
+    m0, D = _pose_derivatives(pattern, pose, camera, step_um, step_rad)
+    return _bound(m0, D, camera, fixed_pattern_as_noise)
 
-    def mu(c, theta, cam=camera):
-        tt = -rotation(theta) @ c
-        return expected_electrons(pattern, (tt[0], tt[1], theta), cam, fixed_pattern=False)
 
-    m0 = mu(c0, th)
-    d = []
-    for k in range(2):
-        e = np.zeros(2)
-        e[k] = step_um
-        d.append((mu(c0 + e, th) - mu(c0 - e, th)) / (2 * step_um))
-    d.append((mu(c0, th + step_rad) - mu(c0, th - step_rad)) / (2 * step_rad))
-    ds = 1e-4 * camera.pixel_size_um
-    d.append((mu(c0, th, camera.replace(pixel_size_um=camera.pixel_size_um + ds))
-              - mu(c0, th, camera.replace(pixel_size_um=camera.pixel_size_um - ds))) / (2 * ds))
-    d.append(m0 - camera.dark_electrons)  # illumination gain
-    d.append(np.ones_like(m0))            # offset
-    D = np.stack([v.ravel() for v in d])
-    var = np.maximum(m0, 0.0) + camera.read_noise_e ** 2 + 1.0 / (12.0 * camera.gain_dn_per_e ** 2)
-    if fixed_pattern_as_noise:
-        var = var + (camera.prnu * (m0 - camera.dark_electrons)) ** 2 + camera.dsnu_e ** 2
-    F = (D / var.ravel()) @ D.T
-    cov = np.linalg.inv(F)[:3, :3]
-    cov = 0.5 * (cov + cov.T)
-    sig = np.sqrt(np.diag(cov))
-    return MeasurementBound(cov=cov, sigma_c_um=(float(sig[0]), float(sig[1])), sigma_theta_rad=float(sig[2]),
-                            fixed_pattern_as_noise=bool(fixed_pattern_as_noise))
+def measurement_bounds(pattern, pose, camera, *, step_um: float = 0.02,
+                       step_rad: float = 2e-6) -> tuple[MeasurementBound, MeasurementBound]:
+    """Both bounds of :func:`measurement_bound` from one set of derivatives.
 
+    Returns ``(temporal, frame)``: ``temporal`` counts only the noise drawn anew in every
+    frame (shot, read, quantisation), the bound on the scatter of frames that all see the
+    same part of the target; ``frame`` also counts the fixed-pattern maps, the bound on one
+    frame's error against the truth (what a single image's fit residual sees).
+    """
+    m0, D = _pose_derivatives(pattern, pose, camera, step_um, step_rad)
+    return _bound(m0, D, camera, False), _bound(m0, D, camera, True)
 
 
 @dataclass(frozen=True)

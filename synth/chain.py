@@ -38,12 +38,28 @@ what turns an angle error into a position error.
 Prediction of the precision (:func:`predict`): per sample, the covariance of the
 measured platform pose is the robot's ``J Cov(q) J^T`` (one actuator draw per commanded
 position) plus the vibration and the measurement noise divided by the frames averaged.
-The measurement noise of ``(c, theta)`` is phasepose's own per-frame ``sigma_theta_rad``
-and, for ``c``, the Cramer-Rao bound of the image (:func:`measurement_bound`) scaled by
-the ratio of phasepose's ``sigma_theta`` to its bound (phasepose reports the
-uncertainty of the pattern origin ``t`` only, whose 55 mm lever arm hides that of ``c``).
-Drift is deterministic and is not part of the Gaussian prediction: its effect is reported
-separately (detrended figures).
+The measurement noise of ``(c, theta)`` comes from phasepose's own per-frame
+uncertainties (``sigma_center_u_um``, ``sigma_center_v_um``, ``sigma_theta_rad``) and
+the Cramer-Rao bound of the image (:func:`measurement_bounds`), which supplies the
+correlations phasepose does not report and separates two kinds of sensor noise:
+
+* phasepose's sigma is estimated from one frame's fit residual, which holds the
+  temporal noise (shot, read, quantisation) *and* the camera's fixed-pattern noise
+  (PRNU, DSNU maps: the same in every frame). Its ratio to the bound that counts both
+  (``frame_bound``) is the estimator's efficiency, per parameter;
+* frames that all see the same part of the target (a hold, or returns to one commanded
+  position: the robot's nanometre errors move the view by < 0.01 pixel) share the
+  fixed-pattern error: it is a static bias of the set, common to every frame, and does
+  not appear in their scatter nor shrink with averaging. The scatter is that
+  efficiency times the bound of the temporal noise alone (``bound``).
+
+For the default camera the fixed-pattern maps add 13 % to the variance of the bound
+(0.128 -> 0.136 nm for ``c``, 0.498 -> 0.530 urad at the home view), so phasepose's
+stated sigma exceeds the scatter of a hold by 6-7 %. Where every frame sees another part
+of the target (poses across the workspace) the fixed-pattern error changes from frame to
+frame and is noise: pass the bound with the fixed-pattern noise alone to
+:func:`frame_measurement_cov`. Drift is deterministic and is not part of the Gaussian
+prediction: its effect is reported separately (detrended figures).
 """
 
 from __future__ import annotations
@@ -62,6 +78,7 @@ from ._chain_stats import (
     drotation,
     expected_statistics,
     measurement_bound,
+    measurement_bounds,
     rotation,
 )
 from .camera import Camera
@@ -70,9 +87,10 @@ from .render import render
 __all__ = [
     "format_agreement",
     "Mounting", "Trajectory", "Environment", "Scenario", "Truth", "Frame", "ChainResult", "Prediction",
-    "run", "predict", "measurement_bound", "expected_statistics", "MeasurementBound", "ExpectedStatistics",
+    "run", "predict", "measurement_bound", "measurement_bounds", "expected_statistics", "MeasurementBound",
+    "ExpectedStatistics",
     "demo_scenario", "DEFAULT_CAMERA", "Comparison", "compare", "format_table", "detrend",
-    "robot_covariance", "frame_measurement_cov", "measurement_scatter",
+    "robot_covariance", "frame_measurement_cov", "measurement_scatter", "noise_free_error",
 ]
 
 log = logging.getLogger(__name__)
@@ -421,11 +439,17 @@ class Scenario:
 class Prediction:
     """Predicted precision of the measured platform pose (see the module docstring).
 
-    ``robot_cov``, ``measurement_cov`` (one frame, at the nominal pose), ``vibration_cov``
-    and ``sample_cov`` (one sample: robot + (vibration + measurement) / frames averaged)
-    are (3, 3) in (um, um, rad). ``stats`` the eq. 7/8 expectation for ``n`` samples;
-    ``bound`` the Cramer-Rao bound used for ``c``; ``efficiency_factor`` the ratio
-    phasepose sigma_theta / bound sigma_theta applied to it.
+    ``robot_cov``, ``measurement_cov`` (scatter of one frame's platform pose, at the
+    nominal pose), ``vibration_cov`` and ``sample_cov`` (one sample: robot + (vibration +
+    measurement) / frames averaged) are (3, 3) in (um, um, rad). ``stats`` the eq. 7/8
+    expectation for ``n`` samples; ``bound`` the Cramer-Rao bound of the temporal noise
+    (the scatter), ``frame_bound`` that with the fixed-pattern noise (one frame's whole
+    error, what phasepose's stated sigma estimates); ``efficiency_factor`` (3,) the ratios
+    of phasepose's sigma of ``(c_u, c_v, theta)`` to ``frame_bound`` applied to ``bound``
+    (NaN with ``frame_cov``, 1 with ``sigma_theta_rad=None``); ``static_cov`` (3, 3) the
+    covariance of the fixed-pattern error of the platform pose, common to every frame of
+    the view (a bias over cameras, not a scatter), the same efficiencies times
+    ``frame_bound - bound``.
     """
 
     robot_cov: np.ndarray
@@ -436,7 +460,9 @@ class Prediction:
     n: int
     stats: ExpectedStatistics
     bound: MeasurementBound
-    efficiency_factor: float
+    frame_bound: MeasurementBound
+    efficiency_factor: np.ndarray
+    static_cov: np.ndarray
 
 
 def robot_covariance(robot, q_um, sigma_q_nm, actuators) -> np.ndarray:
@@ -448,36 +474,85 @@ def robot_covariance(robot, q_um, sigma_q_nm, actuators) -> np.ndarray:
     return J @ S @ np.swapaxes(J, -1, -2)
 
 
-def frame_measurement_cov(bound: MeasurementBound, sigma_theta_rad: float) -> tuple[np.ndarray, float]:
-    """Per-frame covariance of ``(c_x, c_y, theta)``: the bound scaled to phasepose's sigma_theta.
+def frame_measurement_cov(bound: MeasurementBound, sigma_theta_rad: float, *, sigma_center_um=None,
+                          frame_bound: MeasurementBound | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Covariance of ``(c_x, c_y, theta)`` from phasepose's stated sigmas and a bound.
 
-    Returns ``(cov, factor)`` with ``factor = sigma_theta_rad / bound.sigma_theta_rad``.
+    The estimator's efficiency per parameter, ``f = stated sigma / frame_bound sigma``
+    (``frame_bound``: the bound of the noise phasepose's residual saw, default
+    ``bound``), scales ``bound``: ``cov = F bound.cov F`` with ``F = diag(f)``. So the
+    correlations are the bound's and the diagonal is ``f^2`` times ``bound``'s.
+
+    Parameters
+    ----------
+    bound : MeasurementBound
+        Bound of the noise whose covariance is wanted: the temporal bound for the
+        scatter of frames of one view, the bound with fixed-pattern noise for frames that
+        each see another part of the target.
+    sigma_theta_rad : float
+        phasepose's per-frame ``sigma_theta_rad`` (mean over the frames), rad.
+    sigma_center_um : (float, float), optional
+        phasepose's ``(sigma_center_u_um, sigma_center_v_um)``, um. Default: ``c`` takes
+        the efficiency of ``theta``.
+    frame_bound : MeasurementBound, optional
+        Bound the stated sigmas are calibrated against (default ``bound``).
+
+    Returns
+    -------
+    cov : ndarray (3, 3)
+        um^2, um rad, rad^2.
+    factor : ndarray (3,)
+        The efficiencies ``f`` of ``(c_x, c_y, theta)``.
     """
-    f = float(sigma_theta_rad) / bound.sigma_theta_rad
-    return bound.cov * f * f, f
+    fb = bound if frame_bound is None else frame_bound
+    st = _finite("sigma_theta_rad", sigma_theta_rad, "rad")
+    if not st > 0:
+        raise ValueError(f"sigma_theta_rad must be > 0 rad (got {sigma_theta_rad!r}); pass phasepose's "
+                         "mean per-frame sigma_theta_rad")
+    f_th = st / fb.sigma_theta_rad
+    if sigma_center_um is None:
+        f = np.full(3, f_th)
+    else:
+        sc = _pair("sigma_center_um", sigma_center_um, "um")
+        if min(sc) <= 0:
+            raise ValueError(f"sigma_center_um must be two sigmas > 0 um (got {sigma_center_um!r}); pass "
+                             "phasepose's mean (sigma_center_u_um, sigma_center_v_um)")
+        f = np.array([sc[0] / fb.sigma_c_um[0], sc[1] / fb.sigma_c_um[1], f_th])
+    return bound.cov * np.outer(f, f), f
 
 
-def predict(scenario: Scenario, *, sigma_theta_rad: float | None, frames_averaged: int, n: int, bound=None,
-            frame_cov=None, rng=0, n_rep: int = 20000) -> Prediction:
+def predict(scenario: Scenario, *, sigma_theta_rad: float | None, frames_averaged: int, n: int,
+            sigma_center_um=None, bound=None, frame_bound=None, frame_cov=None, rng=0,
+            n_rep: int = 20000) -> Prediction:
     """Predicted eq. 7/8 of ``n`` samples, each the mean of ``frames_averaged`` frames.
+
+    All frames see one part of the target (one commanded position), so the camera's
+    fixed-pattern error is common to them: the measurement scatter is phasepose's
+    efficiency (its stated sigma over ``frame_bound``) times the temporal ``bound``
+    (module docstring, :func:`frame_measurement_cov`).
 
     Parameters
     ----------
     scenario : Scenario
     sigma_theta_rad : float or None
         phasepose's per-frame angle uncertainty (mean over frames); ``None``: use the
-        Cramer-Rao bound itself (the best any unbiased estimator can do).
+        Cramer-Rao bound of the temporal noise itself (the best any unbiased estimator
+        can do).
     frames_averaged : int
         Frames per sample. One visit (``Trajectory.hold``): any ``k``, the robot part is
         zero (the frames share one actuator draw). Repeated visits: ``frames_per_visit``
         (one sample per visit; the robot part does not shrink with averaging).
     n : int
         Samples in the statistic.
-    bound : MeasurementBound, optional
-        Reuse a bound (default: computed at the first commanded pose).
+    sigma_center_um : (float, float), optional
+        phasepose's per-frame ``(sigma_center_u_um, sigma_center_v_um)`` (mean over
+        frames); default: ``c`` takes the efficiency of ``theta``.
+    bound, frame_bound : MeasurementBound, optional
+        Reuse the bounds of :func:`measurement_bounds` (temporal noise; with the
+        fixed-pattern noise), default computed at the first commanded pose.
     frame_cov : array_like (3, 3), optional
         Per-frame covariance of ``(c_x, c_y, theta)`` to use instead of the bound and
-        ``sigma_theta_rad`` (e.g. :func:`measurement_scatter`, the simulation's oracle).
+        the stated sigmas (e.g. :func:`measurement_scatter`, the simulation's oracle).
     rng, n_rep
         For :func:`expected_statistics`.
     """
@@ -496,28 +571,48 @@ def predict(scenario: Scenario, *, sigma_theta_rad: float | None, frames_average
     q0 = tr.q_um[0]
     pose0 = np.column_stack(scenario.robot.forward(q0[None]))[0]
     pat_pose = scenario.mounting.pattern_pose(pose0)
-    if bound is None:
-        bound = measurement_bound(scenario.pattern, pat_pose, scenario.camera)
+    if bound is None or frame_bound is None:
+        bt, bf = measurement_bounds(scenario.pattern, pat_pose, scenario.camera)
+        bound = bt if bound is None else bound
+        frame_bound = bf if frame_bound is None else frame_bound
+    if bound.fixed_pattern_as_noise:
+        raise ValueError("bound must count only the noise drawn anew in each frame (fixed_pattern_as_noise=False): "
+                         "the frames of one commanded position see one part of the target and share the "
+                         "fixed-pattern error; pass the first bound of measurement_bounds()")
+    cam = scenario.camera
+    if not frame_bound.fixed_pattern_as_noise and (cam.prnu > 0 or cam.dsnu_e > 0):
+        raise ValueError("frame_bound must count the fixed-pattern noise (fixed_pattern_as_noise=True), as "
+                         "phasepose's per-frame residual does; pass the second bound of measurement_bounds()")
     if frame_cov is not None:
-        cm, f = np.asarray(frame_cov, dtype=float), math.nan
+        cm, f = np.asarray(frame_cov, dtype=float), np.full(3, math.nan)
         if cm.shape != (3, 3):
             raise ValueError(f"frame_cov must be a (3, 3) covariance of (c_x, c_y, theta) (got shape {cm.shape})")
     elif sigma_theta_rad is None:
-        cm, f = bound.cov, 1.0
+        cm, f = bound.cov, np.ones(3)
     else:
-        cm, f = frame_measurement_cov(bound, sigma_theta_rad)
+        cm, f = frame_measurement_cov(bound, sigma_theta_rad, sigma_center_um=sigma_center_um,
+                                      frame_bound=frame_bound)
     c = -rotation(pat_pose[2]).T @ pat_pose[:2]
     G = scenario.mounting.measurement_jacobian(c, pat_pose[2])[0]
     meas = G @ cm @ G.T
+    static = G @ ((frame_bound.cov - bound.cov) * np.outer(f, f)) @ G.T
     if tr.n_visits > 1 and tr.sigma_q_nm > 0 and tr.noisy_actuators:
         rob = robot_covariance(scenario.robot, q0, tr.sigma_q_nm, tr.noisy_actuators)
     else:
         rob = np.zeros((3, 3))  # one visit: every frame shares its actuator error
     vib = scenario.environment.vibration_cov
+    # The common fixed-pattern error needs the view to move by much less than a pixel
+    # (the maps' correlation length); warn when the platform's spread approaches it.
+    spread_um = math.sqrt(max(np.linalg.eigvalsh((rob + vib)[:2, :2]).max(), 0.0))
+    if spread_um > 0.1 * cam.pixel_size_um:
+        log.warning("the platform position spreads by %.3g um (> 0.1 pixel): the frames see different pixels "
+                    "and the fixed-pattern error is no longer common to them; the prediction is optimistic",
+                    spread_um)
     total = rob + (vib + meas) / k
     stats = expected_statistics(total, n, rng=rng, n_rep=n_rep)
     return Prediction(robot_cov=rob, measurement_cov=meas, vibration_cov=vib, sample_cov=total,
-                      frames_averaged=k, n=int(n), stats=stats, bound=bound, efficiency_factor=f)
+                      frames_averaged=k, n=int(n), stats=stats, bound=bound, frame_bound=frame_bound,
+                      efficiency_factor=f, static_cov=static)
 
 
 # --------------------------------------------------------------------------- run
@@ -530,7 +625,8 @@ class ChainResult:
     ``measured_platform_pose`` (n, 3) from it through the mounting, ``error`` (n, 3) measured
     minus true platform pose (um, um, rad), ``sigma`` (n, 4) phasepose's per-frame
     ``sigma_x_um, sigma_y_um, sigma_theta_rad, sigma_pixel_size_um``, ``status`` (n,)
-    ``"ok"`` or the error class name.
+    ``"ok"`` or the error class name, ``sigma_center`` (n, 2) phasepose's
+    ``sigma_center_u_um, sigma_center_v_um`` (the uncertainty of ``center_um``).
     """
 
     scenario: Scenario
@@ -541,6 +637,7 @@ class ChainResult:
     error: np.ndarray
     sigma: np.ndarray
     status: np.ndarray
+    sigma_center: np.ndarray | None = None
 
     @property
     def ok(self) -> np.ndarray:
@@ -575,6 +672,35 @@ def measurement_scatter(result: ChainResult) -> np.ndarray:
     return np.cov(d.T)
 
 
+def noise_free_error(result: ChainResult, frames=None, *, measure_kw=None) -> np.ndarray:
+    """The estimator's own error on the noise-free image of each frame's true pose.
+
+    Known only in simulation: measured minus true platform pose (n, 3) in (um, um, rad)
+    for :func:`synth.render` with ``noise=False`` (no temporal and no fixed-pattern
+    noise) at the true pattern pose of the ``frames`` (indices, default all). It is the
+    estimator's systematic error at each view (model misfit, region and mask choices),
+    which phasepose's stated sigma does not include; NaN where the measurement fails.
+    """
+    import phasepose
+
+    sc = result.scenario
+    idx = np.arange(result.truth.n_frames) if frames is None else np.atleast_1d(np.asarray(frames, dtype=int))
+    if idx.size and (idx.min() < 0 or idx.max() >= result.truth.n_frames):
+        raise ValueError(f"frames must be indices in 0..{result.truth.n_frames - 1} (got {frames!r})")
+    out = np.full((idx.size, 3), np.nan)
+    kw = dict(measure_kw or {})
+    for r, i in enumerate(idx):
+        pose = tuple(float(v) for v in result.truth.pattern_pose[i])
+        try:
+            m = phasepose.measure(render(sc.pattern, pose, sc.camera, noise=False), sc.pattern, **kw)
+        except phasepose.MeasurementError as e:
+            log.warning("noise-free frame %d not measured: %s", i, e)
+            continue
+        out[r] = sc.mounting.platform_pose(np.array([m.center_um]), m.theta_rad)[0] - result.truth.platform_pose[i]
+    out[:, 2] = (out[:, 2] + math.pi) % (2 * math.pi) - math.pi
+    return out
+
+
 def run(scenario: Scenario, rng=None, *, progress=None, measure_kw=None) -> ChainResult:
     """Render every frame of ``scenario`` and measure it with :func:`phasepose.measure`.
 
@@ -595,6 +721,7 @@ def run(scenario: Scenario, rng=None, *, progress=None, measure_kw=None) -> Chai
     meas = np.full((n, 3), np.nan)
     cen = np.full((n, 2), np.nan)
     sig = np.full((n, 4), np.nan)
+    sig_c = np.full((n, 2), np.nan)
     status = np.empty(n, dtype=object)
     kw = dict(measure_kw or {})
     for fr in scenario.frames(truth):
@@ -609,6 +736,7 @@ def run(scenario: Scenario, rng=None, *, progress=None, measure_kw=None) -> Chai
             meas[i] = (m.x_um, m.y_um, m.theta_rad)
             cen[i] = m.center_um
             sig[i] = (m.sigma_x_um, m.sigma_y_um, m.sigma_theta_rad, m.sigma_pixel_size_um)
+            sig_c[i] = (m.sigma_center_u_um, m.sigma_center_v_um)
         if progress is not None:
             progress(i + 1, n)
     plat = np.full((n, 3), np.nan)
@@ -618,7 +746,8 @@ def run(scenario: Scenario, rng=None, *, progress=None, measure_kw=None) -> Chai
     err = plat - truth.platform_pose
     err[:, 2] = (err[:, 2] + math.pi) % (2 * math.pi) - math.pi
     return ChainResult(scenario=scenario, truth=truth, measured_pattern_pose=meas, center_um=cen,
-                       measured_platform_pose=plat, error=err, sigma=sig, status=status.astype(str))
+                       measured_platform_pose=plat, error=err, sigma=sig, status=status.astype(str),
+                       sigma_center=sig_c)
 
 
 def demo_scenario(robot=None, *, n_visits: int = 4, frames_per_visit: int = 3, q_um=(100.0, 0.0, 0.0),

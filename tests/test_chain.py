@@ -167,6 +167,137 @@ def test_measurement_bound_matches_closed_form_crlb():
     assert b.sigma_theta_rad == pytest.approx(ref.sigma_theta_rad, rel=0.01)
 
 
+def test_fixed_pattern_bound_equals_read_noise_bound_for_a_uniform_offset_map():
+    """Oracle: a DSNU map counted as noise adds dsnu^2 to every pixel's variance, as read
+    noise of sqrt(read^2 + dsnu^2) does; the temporal bound ignores it."""
+    cam = synth.Camera.ideal(shape=(48, 48), pixel_size_um=1.0, dsnu_e=30.0, read_noise_e=2.0)
+    pat = phasepose.PeriodicPattern(period_um=8.0, profile="cosine")
+    pose = (0.4, -0.3, 0.02)
+    bt, bf = chain.measurement_bounds(pat, pose, cam)
+    assert not bt.fixed_pattern_as_noise and bf.fixed_pattern_as_noise
+    ref_f = chain.measurement_bound(pat, pose, cam.replace(dsnu_e=0.0, read_noise_e=math.hypot(2.0, 30.0)))
+    ref_t = chain.measurement_bound(pat, pose, cam.replace(dsnu_e=0.0))
+    # Same derivatives, same formula: rounding only.
+    np.testing.assert_allclose(bf.cov, ref_f.cov, rtol=1e-9, atol=0)
+    np.testing.assert_allclose(bt.cov, ref_t.cov, rtol=1e-9, atol=0)
+    assert bf.sigma_theta_rad > 1.1 * bt.sigma_theta_rad  # the 30 e- map is a sizeable noise here
+    # The pair equals the single calls.
+    np.testing.assert_array_equal(chain.measurement_bound(pat, pose, cam, fixed_pattern_as_noise=True).cov, bf.cov)
+
+
+def test_frame_measurement_cov_scales_the_bound_per_parameter():
+    """Closed form: cov = F B F with F = diag(stated / frame-bound sigma)."""
+    B = np.array([[4e-8, 1e-9, 2e-12], [1e-9, 9e-8, -3e-12], [2e-12, -3e-12, 2.5e-13]])
+    b = chain.MeasurementBound(cov=B, sigma_c_um=(2e-4, 3e-4), sigma_theta_rad=5e-7, fixed_pattern_as_noise=False)
+    fb = chain.MeasurementBound(cov=1.21 * B, sigma_c_um=(2.2e-4, 3.3e-4), sigma_theta_rad=5.5e-7,
+                                fixed_pattern_as_noise=True)
+    cov, f = chain.frame_measurement_cov(b, 6e-7, sigma_center_um=(2.31e-4, 3.3e-4), frame_bound=fb)
+    np.testing.assert_allclose(f, [1.05, 1.0, 6 / 5.5], rtol=1e-12)
+    np.testing.assert_allclose(cov, np.diag(f) @ B @ np.diag(f), rtol=1e-12)
+    # Without sigma_center, c takes theta's efficiency; without frame_bound, bound is both.
+    cov2, f2 = chain.frame_measurement_cov(b, 6e-7)
+    np.testing.assert_allclose(f2, [1.2, 1.2, 1.2], rtol=1e-12)
+    np.testing.assert_allclose(cov2, 1.44 * B, rtol=1e-12)
+    with pytest.raises(ValueError, match="sigma_center_um must be two sigmas > 0"):
+        chain.frame_measurement_cov(b, 6e-7, sigma_center_um=(0.0, 1e-4))
+    with pytest.raises(ValueError, match="sigma_theta_rad must be > 0"):
+        chain.frame_measurement_cov(b, 0.0)
+
+
+def _hold_with_fixed_pattern_noise(robot, n_frames, camera_seed):
+    # 64 x 64 pixels, 8 periods of a cosine lattice, 20 % background: PRNU of 1 % of the
+    # ~40000 e- signal (~400 e-) against ~200 e- of shot noise makes the fixed-pattern
+    # noise the larger part of one frame's noise (bound 0.19 -> 0.26 nm), so counting it
+    # or not changes the predicted scatter by a factor ~1.8.
+    cam = synth.Camera.ideal(shape=(64, 64), pixel_size_um=1.0, prnu=0.01, pattern_contrast=0.8, seed=camera_seed)
+    pat = phasepose.PeriodicPattern(period_um=8.0, profile="cosine")
+    mnt = chain.Mounting(pattern_point_um=(-0.3, 0.2), camera_point_um=robot.home_pose[:2])
+    return chain.Scenario(robot=robot, trajectory=chain.Trajectory.hold((0.0, 0.0, 0.0), n_frames), pattern=pat,
+                          camera=cam, mounting=mnt)
+
+
+@pytest.mark.parametrize("camera_seed", [0, 1])
+def test_scatter_of_a_hold_excludes_the_fixed_pattern_error(robot, camera_seed):
+    """Oracle: the simulated scatter of 400 frames of one view against the truth.
+
+    phasepose's per-frame sigma (from one frame's residual) includes the fixed-pattern
+    noise; the frames of a hold share that error, so their scatter is the efficiency
+    times the temporal bound (predict), and the shared error is a static bias of
+    covariance ``static_cov`` that does not shrink with the number of frames.
+    """
+    n = 400
+    sc = _hold_with_fixed_pattern_noise(robot, n, camera_seed)
+    res = chain.run(sc, rng=5 + camera_seed)
+    assert res.ok.all()
+    sig_th = float(np.mean(res.sigma[:, 2]))
+    sig_c = tuple(np.mean(res.sigma_center, axis=0))
+    pred = chain.predict(sc, sigma_theta_rad=sig_th, sigma_center_um=sig_c, frames_averaged=1, n=n, n_rep=200)
+    scatter = chain.measurement_scatter(res)  # of (c, theta), for phasepose's stated sigmas
+    # predict's scatter of the platform pose against the truth's.
+    ratio = np.sqrt(np.diag(np.cov(res.error.T)) / np.diag(pred.measurement_cov))
+    # 400 frames: the sample sd is known to 3.5 %; measured ratios 0.91-1.04 over 4 seeds
+    # (the estimator is ~3 % more efficient against the temporal noise alone than against
+    # the total it calibrates its sigma on): 15 % is 3 sd plus that.
+    assert np.all(np.abs(ratio - 1) < 0.15), ratio
+    # The old law (phasepose's stated sigma as the scatter) is 1.6-2.0 times too large here.
+    stated = np.array([*sig_c, sig_th])
+    assert np.all(stated / np.sqrt(np.diag(scatter)) > 1.4)
+    # The mean error is the static fixed-pattern error: consistent with static_cov
+    # (chi^2(3) < 16.3, p = 0.001), far beyond the temporal noise of the mean (> 30).
+    m = res.error.mean(axis=0)
+    z_static = m @ np.linalg.solve(pred.static_cov + pred.measurement_cov / n, m)
+    z_temporal = m @ np.linalg.solve(pred.measurement_cov / n, m)
+    assert z_static < 16.3 and z_temporal > 30, (z_static, z_temporal)
+
+
+def test_noise_free_error_is_the_estimators_error_at_each_view(robot):
+    """Oracles: a cosine lattice without PSF is phasepose's model exactly, so its error on
+    the noise-free frames is the fit's convergence tolerance only; through a 40 mm lever
+    arm the position error is that lever times the angle error (any slip in the frame
+    mapping would show as millimetres)."""
+    base = _hold_with_fixed_pattern_noise(robot, 3, 0)
+    # The pattern origin 40 mm from the platform origin, and the camera on it (a periodic
+    # lattice is read modulo its period, so the view must stay near the origin's dot).
+    u0, phi_m = np.array([40000.0, 0.0]), 0.1
+    p1 = np.column_stack(robot.forward(np.array([[100.0, 0.0, 0.0]])))[0]
+    w_c = p1[:2] - _R(p1[2] + phi_m) @ u0 + [0.3, -0.2]
+    mnt = chain.Mounting(pattern_point_um=tuple(u0), pattern_angle_rad=phi_m, camera_point_um=tuple(w_c),
+                         camera_angle_rad=0.1)  # lattice square to the pixels, lever turned by 0.1 rad
+    sc = chain.Scenario(robot=robot, trajectory=chain.Trajectory.repeat((100.0, 0.0, 0.0), 3, 1), pattern=base.pattern,
+                        camera=base.camera.replace(prnu=0.0), mounting=mnt)
+    res = chain.run(sc, rng=2)
+    e = chain.noise_free_error(res)
+    assert e.shape == (3, 3)
+    # Measured |e_theta| <= 1.6e-8 rad on these 64 x 64 noise-free frames (the fit's
+    # stopping tolerance; their noisy twins err by ~1e-5 rad): 1e-7 rad bounds it.
+    assert np.all(np.abs(e[:, 2]) < 1e-7), e
+    # Position error = lever x angle error; the centre point's own error is < 1e-5 um
+    # (4e-4 um would be 1e-4 of the 8 um period in phase), so 2e-5 um + 1 % bound it.
+    np.testing.assert_allclose(np.hypot(e[:, 0], e[:, 1]), 40000.0 * np.abs(e[:, 2]), rtol=0.01, atol=2e-5)
+    np.testing.assert_array_equal(chain.noise_free_error(res, [2]), e[2:])
+    with pytest.raises(ValueError, match="frames must be indices in 0..2"):
+        chain.noise_free_error(res, [3])
+
+
+def test_predict_needs_bounds_of_the_right_noise(robot):
+    sc = _hold_with_fixed_pattern_noise(robot, 4, 0)
+    pose = sc.mounting.pattern_pose(np.column_stack(robot.forward(np.zeros((1, 3))))[0])
+    bt, bf = chain.measurement_bounds(sc.pattern, pose, sc.camera)
+    with pytest.raises(ValueError, match="bound must count only the noise drawn anew"):
+        chain.predict(sc, sigma_theta_rad=1e-5, frames_averaged=1, n=4, bound=bf, frame_bound=bf, n_rep=100)
+    with pytest.raises(ValueError, match="frame_bound must count the fixed-pattern noise"):
+        chain.predict(sc, sigma_theta_rad=1e-5, frames_averaged=1, n=4, bound=bt, frame_bound=bt, n_rep=100)
+    p = chain.predict(sc, sigma_theta_rad=1.1 * bf.sigma_theta_rad, frames_averaged=1, n=4, bound=bt, frame_bound=bf,
+                      n_rep=100)
+    # Closed form: efficiency 1.1 on every parameter, scatter 1.21 x the temporal bound and
+    # static error 1.21 x the difference of the bounds, both through the mounting Jacobian.
+    c = -_R(pose[2]).T @ pose[:2]
+    G = sc.mounting.measurement_jacobian(c, pose[2])[0]
+    np.testing.assert_allclose(p.efficiency_factor, 1.1, rtol=1e-12)
+    np.testing.assert_allclose(p.measurement_cov, 1.21 * G @ bt.cov @ G.T, rtol=1e-9, atol=1e-30)
+    np.testing.assert_allclose(p.static_cov, 1.21 * G @ (bf.cov - bt.cov) @ G.T, rtol=1e-9, atol=1e-30)
+
+
 # --------------------------------------------------------------------------- measured
 @pytest.mark.slow
 def test_platform_move_appears_in_the_measured_pose(robot):
