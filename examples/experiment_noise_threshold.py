@@ -30,17 +30,24 @@ camera), so the prediction takes phasepose's efficiency against the bound *with*
 fixed-pattern noise and applies it to the bound *without* it (synth.chain). The static
 error is printed beside its prediction.
 
-Usage: ``python examples/experiment_noise_threshold.py [--frames 100] [--seed 1] [--env both]``
-(a few minutes: about 2 s per 448 x 448 frame).
+``--seeds N`` repeats the camera-only hold for seeds 1..N and prints where each run's
+std_l and std_a fall in their predicted distributions: if the prediction is right, these
+percentiles are uniform over the seeds (Kolmogorov-Smirnov test), and about one run in ten
+falls outside the 5-95 % interval in each column.
+
+Usage: ``python examples/experiment_noise_threshold.py [--frames 100] [--seed 1] [--env both]
+[--seeds N]`` (a few minutes: about 0.3 s per 448 x 448 frame).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import time
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.stats import chi2, kstest
 
 import phasepose
 import synth
@@ -131,9 +138,13 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--env", choices=["camera", "vibration+drift", "both"], default="both")
+    ap.add_argument("--seeds", type=int, default=0,
+                    help="repeat the camera-only hold for seeds 1..N and test the percentiles for uniformity")
     args = ap.parse_args(argv)
     robot = PlanarPCR.paper()
     pattern = phasepose.MegarenaPattern(period_um=9.0, code_depth=12)
+    if args.seeds:
+        return over_seeds(robot, pattern, args.frames, args.seeds)
     names = list(ENVIRONMENTS) if args.env == "both" else [args.env]
     bounds = None
     allrows = []
@@ -141,6 +152,28 @@ def main(argv=None):
         rows, bounds = one(name, ENVIRONMENTS[name], robot, pattern, args.frames, args.seed, bounds)
         allrows += [(name, r) for r in rows]
     print("\n" + chain.format_agreement(allrows))
+
+
+def over_seeds(robot, pattern, n_frames, n_seeds):
+    """The camera-only hold for seeds 1..n_seeds: percentiles of the main prediction."""
+    cols = ["single std_l", "single std_a", "avg-3 std_l", "avg-3 std_a"]
+    table, bounds = [], None
+    print(f"camera-only hold of {n_frames} frames, seeds 1..{n_seeds}: percentile of each measured figure in its "
+          "predicted distribution")
+    print("seed  " + "  ".join(f"{c:>12s}" for c in cols))
+    for seed in range(1, n_seeds + 1):
+        with contextlib.redirect_stdout(io.StringIO()):  # the per-run report, not needed here
+            rows, bounds = one("camera", ENVIRONMENTS["camera"], robot, pattern, n_frames, seed, bounds)
+        single = next(r for r in rows if r.label == "single frames")
+        avg3 = next(r for r in rows if r.label == "averages of 3")
+        pct = [single.std_l_percentile, single.std_a_percentile, avg3.std_l_percentile, avg3.std_a_percentile]
+        table.append(pct)
+        print(f"{seed:4d}  " + "  ".join(f"{v:12.1f}" for v in pct), flush=True)
+    t = np.array(table)
+    outside = int(np.sum((t < 5) | (t > 95)))
+    print("mean  " + "  ".join(f"{v:12.1f}" for v in t.mean(axis=0)))
+    print("KS p  " + "  ".join(f"{kstest(t[:, j] / 100, 'uniform').pvalue:12.2f}" for j in range(t.shape[1])))
+    print(f"{outside} of {t.size} outside the 5-95 % interval ({0.1 * t.size:.0f} expected if the prediction is right)")
 
 
 if __name__ == "__main__":

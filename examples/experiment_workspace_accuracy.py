@@ -20,13 +20,19 @@ errors normalised by their predicted sigma (expected 1, 5-95 %
 interval from chi^2 for the number of poses) and the sum of squared Mahalanobis distances
 (chi^2 with 3 N degrees of freedom).
 
-Usage: ``python examples/experiment_workspace_accuracy.py [--poses 30] [--seed 3]``
-(about 2 s per pose).
+``--seeds N`` repeats the run for seeds 1..N and pools the measured - true errors of all
+poses: a per-axis statistic of 30 poses falls outside its 5-95 % interval in one run of ten
+by chance, the pooled one tests the prediction with N times the samples.
+
+Usage: ``python examples/experiment_workspace_accuracy.py [--poses 30] [--seed 3] [--seeds N]``
+(about 1 s per pose).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import time
 
 import numpy as np
@@ -68,21 +74,42 @@ def main(argv=None):
     ap.add_argument("--poses", type=int, default=30)
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--step", type=float, default=1000.0, help="workspace grid step, um")
+    ap.add_argument("--seeds", type=int, default=0,
+                    help="repeat for seeds 1..N and pool the measured - true errors of all poses")
     args = ap.parse_args(argv)
     robot = PlanarPCR.paper()
     pattern = phasepose.MegarenaPattern(period_um=9.0, code_depth=12)
     ws = A.workspace(robot, step_um=args.step)
+    if not args.seeds:
+        one(robot, pattern, ws, args.poses, args.seed, args.step)
+        return
+    errors, covs = [], []
+    print(f"{args.seeds} seeds of {args.poses} poses: RMS(e/sigma) of measured - true per seed (x, y, theta)")
+    for seed in range(1, args.seeds + 1):
+        with contextlib.redirect_stdout(io.StringIO()):  # the per-run report, not needed here
+            e, cov = one(robot, pattern, ws, args.poses, seed, args.step)
+        z = e / np.sqrt(np.einsum("nii->ni", cov))
+        print(f"  seed {seed:2d}: " + ", ".join(f"{v:.3f}" for v in np.sqrt(np.mean(z * z, axis=0))), flush=True)
+        errors.append(e)
+        covs.append(cov)
+    normalised(f"pooled over {args.seeds} seeds: measured - true platform pose (prediction: measurement)",
+               np.concatenate(errors), np.concatenate(covs))
+
+
+def one(robot, pattern, ws, n_poses, seed, step):
+    """One run of ``n_poses`` poses; prints the report, returns the measured - true errors
+    (n, 3) and their predicted covariances (n, 3, 3)."""
     iy, ix = np.nonzero(ws.safe)
-    g = np.random.default_rng(args.seed)
-    pick = g.choice(iy.size, size=min(args.poses, iy.size), replace=False)
+    g = np.random.default_rng(seed)
+    pick = g.choice(iy.size, size=min(n_poses, iy.size), replace=False)
     q_cmd = ws.q_um[iy[pick], ix[pick]]
-    print(f"safe workspace at theta = {ws.theta_rad:.4g} rad ({args.step:g} um grid): {iy.size} safe points, "
+    print(f"safe workspace at theta = {ws.theta_rad:.4g} rad ({step:g} um grid): {iy.size} safe points, "
           f"{ws.area_mm2:.1f} mm^2; {pick.size} poses, x {ws.x_um[ix[pick]].min():.0f}..{ws.x_um[ix[pick]].max():.0f} um, "
           f"y {ws.y_um[iy[pick]].min():.0f}..{ws.y_um[iy[pick]].max():.0f} um")
     tr = chain.Trajectory(q_um=q_cmd, frames_per_visit=1, sigma_q_nm=SIGMA_Q_NM, noisy_actuators=(0, 1, 2))
     sc = chain.Scenario(robot=robot, trajectory=tr, pattern=pattern)
     t0 = time.perf_counter()
-    res = chain.run(sc, rng=args.seed)
+    res = chain.run(sc, rng=seed)
     print(f"{tr.n_frames} frames rendered and measured in {time.perf_counter() - t0:.1f} s; {res.ok.sum()} measured, "
           f"{(~res.ok).sum()} failed {sorted(set(res.status[~res.ok]))}")
     ok = res.ok
@@ -122,6 +149,7 @@ def main(argv=None):
     big = np.abs(e_true[:, :2]).max() * 1e3
     print(f"largest position error {big:.3f} nm: the absolute code was decoded at every measured pose"
           if big < 1e3 else f"largest position error {big:.1f} nm: a wrong decoding")
+    return e_true, cov_meas
 
 
 if __name__ == "__main__":
