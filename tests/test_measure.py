@@ -290,3 +290,20 @@ def test_reported_uncertainty_matches_scatter_white_noise():
         sig.append([m.sigma_x_um, m.sigma_y_um, m.sigma_theta_rad])
     ratio = np.mean(sig, axis=0) / np.std(res, axis=0, ddof=1)
     assert np.all(np.abs(ratio - 1) < 0.2), ratio
+
+
+def test_blas_thread_setting_does_not_change_the_result(monkeypatch):
+    # measure() limits the BLAS threads (phasepose._threads); the result must not depend on it
+    import phasepose._threads as threads
+
+    yy, xx = np.mgrid[:160, :176] - np.array([79.5, 87.5])[:, None, None]
+    img = (1 + np.cos(2 * np.pi * (xx - 1.3) / 9.0)) * (1 + np.cos(2 * np.pi * (yy + 0.4) / 9.0))
+    pat = phasepose.PeriodicPattern(period_um=9.0, profile="cosine")
+    a = phasepose.measure(img, pat)
+    monkeypatch.setattr(threads, "BLAS_THREADS", None)
+    b = phasepose.measure(img, pat)
+    monkeypatch.setattr(threads, "BLAS_THREADS", 2)
+    c = phasepose.measure(img, pat)
+    for m in (b, c):
+        # float32 products summed in another order: ~1e-7 px at most (conventions: 1e-6 px)
+        assert abs(m.x_um - a.x_um) < 1e-6 and abs(m.y_um - a.y_um) < 1e-6
