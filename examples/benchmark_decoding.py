@@ -16,6 +16,8 @@
    lattice; for the coded target the pixels of the missing-dot cells are masked).
 3. Speed: ``measure`` of a coded target against the periodic ``measure`` of the same
    2048 x 2048 render (medians, same run); cProfile of the coded call if the ratio is > 2.
+4. Real image (``../shared/data``, skipped where absent): both estimators against the
+   reference library's result of the data README.
 
 Image sizes: a view of ``F`` periods at ``p`` px per period is ``F p`` px wide; the side
 is capped at ``--max-side`` (1024 px) by drawing ``p`` in ``[5, min(25, max_side / F)]``.
@@ -46,6 +48,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from collections import defaultdict  # noqa: E402
 from multiprocessing import get_context  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -445,6 +448,33 @@ def speed(args):
     return mc / mp
 
 
+# ----------------------------------------------------------------------------- 4. real image
+
+REAL_IMAGE = Path(__file__).resolve().parents[2] / "shared" / "data" / "megarena-12bit-9um.jpg"
+# The reference library's result (shared/data/README.md), in phasepose's conventions.
+REAL_REF = dict(c_um=(34827.522, 26759.970), theta_rad=2.998949, pixel_um=0.611845, lines=(3870, 2973))
+
+
+def real_image():
+    say(f"\n== 4. Real image {REAL_IMAGE.name} against the reference library's result "
+        "(tolerances 0.2 um, 2e-4 rad, 1e-4)")
+    if not REAL_IMAGE.exists():
+        say(f"  skipped: {REAL_IMAGE} is not present")
+        return
+    import cv2
+
+    img = cv2.imread(str(REAL_IMAGE), cv2.IMREAD_UNCHANGED)
+    pat = MegarenaPattern(P_UM, 12)
+    for est in ("phasepose", "vernier"):
+        m = phasepose.measure(img, pat, estimator=est)
+        dc = np.array(m.center_um) - REAL_REF["c_um"]
+        dth = (m.theta_rad - REAL_REF["theta_rad"] + math.pi) % (2 * math.pi) - math.pi
+        say(f"  estimator={est!r}: lines ({m.decoding.col_index}, {m.decoding.row_index}) "
+            f"[reference {REAL_REF['lines']}], bit errors {m.decoding.bit_errors}; centre off by "
+            f"({dc[0]:+.3f}, {dc[1]:+.3f}) um (|dc| {np.hypot(*dc):.3f}), theta {dth:+.2e} rad, pixel size "
+            f"{m.pixel_size_um / REAL_REF['pixel_um'] - 1:+.2e} relative")
+
+
 # ----------------------------------------------------------------------------- main
 
 def main(argv=None):
@@ -464,7 +494,7 @@ def main(argv=None):
     ap.add_argument("--profile", action="store_true", help="profile the speed test even when the ratio is met")
     ap.add_argument("--save", default="", help="write one JSON line per robustness trial to this file "
                     "(keep it outside the repository)")
-    ap.add_argument("--skip", default="", help="comma-separated sections to skip: robustness,precision,speed")
+    ap.add_argument("--skip", default="", help="comma-separated sections to skip: robustness,precision,speed,real")
     args = ap.parse_args(argv)
     if args.quick:
         args.trials, args.max_side, args.prec_trials = min(args.trials, 12), min(args.max_side, 320), min(args.prec_trials, 8)
@@ -491,6 +521,8 @@ def main(argv=None):
             pool.join()
     if "speed" not in skip:
         speed(args)
+    if "real" not in skip:
+        real_image()
     if bad:
         say(f"\nCRITICAL: {len(bad)} wrong or unexpected results (see above)")
         return 1
