@@ -25,12 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["AffineCarrierFit", "fit_affine_carriers", "hann_window"]
+from .lattice_fit import _Grid
+from .spectrum import hann_window
 
-
-def hann_window(n: int) -> np.ndarray:
-    """Hann window over ``n`` samples, zero half a sample outside both ends."""
-    return 0.5 - 0.5 * np.cos(2 * np.pi * (np.arange(n) + 0.5) / n)
+__all__ = ["AffineCarrierFit", "fit_affine_carriers"]
 
 
 @dataclass
@@ -61,19 +59,6 @@ class AffineCarrierFit:
     cov: np.ndarray
     iterations: int
     converged: bool
-
-
-def _moments(wx, wy, x, y, mask=None) -> np.ndarray:
-    """``sum w (1, x, y)^T (1, x, y)`` for the weights ``mask * wy wx^T``."""
-    px = np.stack([wx, wx * x, wx * x * x], axis=1)  # (W, 3)
-    py = np.stack([wy, wy * y, wy * y * y], axis=1)  # (H, 3)
-    if mask is None:
-        T = np.outer(py.sum(axis=0), px.sum(axis=0))
-    else:
-        T = py.T @ (mask @ px.astype(np.float32)).astype(float)  # T[b, a] = sum w y^b x^a
-    return np.array([[T[0, 0], T[0, 1], T[1, 0]],
-                     [T[0, 1], T[0, 2], T[1, 1]],
-                     [T[1, 0], T[1, 1], T[2, 0]]])
 
 
 def fit_affine_carriers(
@@ -125,8 +110,9 @@ def fit_affine_carriers(
                                                                         np.asarray(window[1], float))
     k = np.array(k, dtype=float).reshape(2, 2)
     phi = np.array(phi, dtype=float).reshape(2)
-    mom = _moments(wx, wy, x, y, mask)
-    mom2 = _moments(wx**2, wy**2, x, y, mask)
+    # sum w (1, x, y)^T (1, x, y) for w = mask * window, and for mask * window^2 (sandwich)
+    grid = _Grid(x, y, mask, (wx, wy))
+    mom, mom2 = grid.moments, grid.moments2
     half = max(np.abs(x).max(), np.abs(y).max())
     img = np.asarray(image, dtype=np.float32)
     if mask is not None:

@@ -447,26 +447,29 @@ def _check_polarity(fit: LatticeFit) -> None:
         )
 
 
-def _absolute_measurement(fit: LatticeFit, pattern, axes, dirs, quadrant: int, j_axis: int) -> Measurement:
-    P = pattern.period_um
-    phi = fit.phi
-    # continuous pattern index of the image centre along each fit axis: I_a(phi_a / 2 pi)
+def _centre_point(phi, P: float, axes, dirs, j_axis: int):
+    """Continuous pattern indices ``Ic`` of the image centre along the fit axes, the
+    pattern point there ``c`` (um) and ``A = dc/dphi`` (um/rad)."""
+    # I_a(phi_a / 2 pi) along fit axis a; c_u from the j axis, c_v from the i axis
     Ic = [axes[a].index0 + dirs[a] * phi[a] / (2 * math.pi) for a in (0, 1)]
     i_axis = 1 - j_axis
-    c = np.array([P * Ic[j_axis], P * Ic[i_axis]])  # pattern point at the image centre
-    theta = fit.theta + quadrant * math.pi / 2
-    theta = math.atan2(math.sin(theta), math.cos(theta))
-    if theta <= -math.pi:
-        theta += 2 * math.pi
-    R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
-    t = -R @ c
-    # dc/dphi: c_u from the j axis, c_v from the i axis, each P d_a / 2 pi
+    c = np.array([P * Ic[j_axis], P * Ic[i_axis]])
     A = np.zeros((2, 2))
     A[0, j_axis] = P * dirs[j_axis] / (2 * math.pi)
     A[1, i_axis] = P * dirs[i_axis] / (2 * math.pi)
-    cov = _pose_covariance_matrix(fit, theta, c, P, A)
-    sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    sig_c = np.sqrt(np.maximum(np.diag(A @ fit.cov[:2, :2] @ A.T), 0.0))
+    return Ic, c, A
+
+
+def _decoded_measurement(c, theta: float, pixel_um: float, period_um: float, cov_pose, cov_c, Ic, axes,
+                         quadrant: int, j_axis: int, fit: LatticeFit, n_pixels: float) -> Measurement:
+    """The absolute :class:`Measurement`: ``t = -R(theta) c``, the standard uncertainties
+    from ``cov_pose`` (x, y, theta, pixel size) and ``cov_c`` (2x2, of ``c``), the decoding
+    details, and the quality figures of the lattice ``fit``."""
+    R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+    t = -R @ c
+    sig = np.sqrt(np.maximum(np.diag(cov_pose), 0.0))
+    sig_c = np.sqrt(np.maximum(np.diag(cov_c), 0.0))
+    i_axis = 1 - j_axis
     info = DecodingInfo(
         row_index=int(round(Ic[i_axis])), col_index=int(round(Ic[j_axis])),
         bits_visible=(axes[i_axis].visible, axes[j_axis].visible),
@@ -475,13 +478,25 @@ def _absolute_measurement(fit: LatticeFit, pattern, axes, dirs, quadrant: int, j
         quadrant=quadrant,
     )
     return Measurement(
-        x_um=float(t[0]), y_um=float(t[1]), theta_rad=float(theta), pixel_size_um=float(fit.kappa * P / (2 * math.pi)),
+        x_um=float(t[0]), y_um=float(t[1]), theta_rad=float(theta), pixel_size_um=float(pixel_um),
         sigma_x_um=float(sig[0]), sigma_y_um=float(sig[1]), sigma_theta_rad=float(sig[2]),
-        sigma_pixel_size_um=float(sig[3]), absolute=True, period_px=2 * math.pi / fit.kappa,
+        sigma_pixel_size_um=float(sig[3]), absolute=True, period_px=period_um / pixel_um,
         snr=carrier_snr(fit), residual=fit.residual_rms,
-        n_periods=float(math.sqrt(fit.n_pixels)) * fit.kappa / (2 * math.pi), decoding=info,
+        n_periods=float(math.sqrt(n_pixels)) * fit.kappa / (2 * math.pi), decoding=info,
         sigma_center_u_um=float(sig_c[0]), sigma_center_v_um=float(sig_c[1]),
     )
+
+
+def _absolute_measurement(fit: LatticeFit, pattern, axes, dirs, quadrant: int, j_axis: int) -> Measurement:
+    P = pattern.period_um
+    Ic, c, A = _centre_point(fit.phi, P, axes, dirs, j_axis)
+    theta = fit.theta + quadrant * math.pi / 2
+    theta = math.atan2(math.sin(theta), math.cos(theta))
+    if theta <= -math.pi:
+        theta += 2 * math.pi
+    cov = _pose_covariance_matrix(fit, theta, c, P, A)
+    return _decoded_measurement(c, theta, fit.kappa * P / (2 * math.pi), P, cov, A @ fit.cov[:2, :2] @ A.T, Ic,
+                                axes, quadrant, j_axis, fit, fit.n_pixels)
 
 
 def _vernier_measurement(prep: Prepared, fit: LatticeFit, weights, pattern, axes, dirs, quadrant: int,
@@ -507,20 +522,15 @@ def _vernier_measurement(prep: Prepared, fit: LatticeFit, weights, pattern, axes
     if np.max(np.abs(dphi)) > math.pi / 2:
         raise DecodingError("the two-carrier fit moved by more than a quarter period from the decoded cells")
     phi = fit.phi + dphi
+    Ic, c, A = _centre_point(phi, P, axes, dirs, j_axis)
     j, i = j_axis, 1 - j_axis
-    Ic = [axes[a].index0 + dirs[a] * phi[a] / (2 * math.pi) for a in (0, 1)]
-    c = np.array([P * Ic[j], P * Ic[i]])
     row_u = P * dirs[j] * af.k[j] / (2 * math.pi)  # d(pattern u)/d(pixel), um/px
     row_v = P * dirs[i] * af.k[i] / (2 * math.pi)
     theta = math.atan2(row_u[1], row_u[0])
     pixel = float(np.hypot(*row_v))
     R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
     dR = np.array([[-math.sin(theta), -math.cos(theta)], [math.cos(theta), -math.sin(theta)]])
-    t = -R @ c
     # Jacobian of (x, y, theta, pixel) on (phi1, phi2, k1x, k1y, k2x, k2y)
-    A = np.zeros((2, 2))
-    A[0, j] = P * dirs[j] / (2 * math.pi)
-    A[1, i] = P * dirs[i] / (2 * math.pi)
     kj, ki = af.k[j], af.k[i]
     T = np.zeros((4, 6))
     T[:2, :2] = -R @ A
@@ -529,18 +539,5 @@ def _vernier_measurement(prep: Prepared, fit: LatticeFit, weights, pattern, axes
     T[:2] += np.outer(-dR @ c, dtheta)
     T[2] = dtheta
     T[3, 2 + 2 * i: 4 + 2 * i] = P * ki / (2 * math.pi * float(np.hypot(*ki)))
-    cov = T @ af.cov @ T.T
-    sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    sig_c = np.sqrt(np.maximum(np.diag(A @ af.cov[:2, :2] @ A.T), 0.0))
-    info = DecodingInfo(
-        row_index=int(round(Ic[i])), col_index=int(round(Ic[j])),
-        bits_visible=(axes[i].visible, axes[j].visible), bit_errors=(axes[i].errors, axes[j].errors),
-        margin=(axes[i].margin, axes[j].margin), quadrant=quadrant,
-    )
-    return Measurement(
-        x_um=float(t[0]), y_um=float(t[1]), theta_rad=float(theta), pixel_size_um=pixel,
-        sigma_x_um=float(sig[0]), sigma_y_um=float(sig[1]), sigma_theta_rad=float(sig[2]),
-        sigma_pixel_size_um=float(sig[3]), absolute=True, period_px=P / pixel, snr=carrier_snr(fit),
-        residual=fit.residual_rms, n_periods=float(math.sqrt(prep.img.size)) * fit.kappa / (2 * math.pi),
-        decoding=info, sigma_center_u_um=float(sig_c[0]), sigma_center_v_um=float(sig_c[1]),
-    )
+    return _decoded_measurement(c, theta, pixel, P, T @ af.cov @ T.T, A @ af.cov[:2, :2] @ A.T, Ic, axes,
+                                quadrant, j_axis, fit, prep.img.size)

@@ -57,8 +57,13 @@ class CarrierEstimate:
 
 
 @lru_cache(maxsize=16)
+def hann_window(n: int) -> np.ndarray:
+    """Hann window over ``n`` samples (float64), zero half a sample outside both ends."""
+    return 0.5 - 0.5 * np.cos(2 * np.pi * (np.arange(n) + 0.5) / n)
+
+
 def _hann(n: int) -> np.ndarray:
-    return (0.5 - 0.5 * np.cos(2 * np.pi * (np.arange(n) + 0.5) / n)).astype(np.float32)
+    return hann_window(n).astype(np.float32)
 
 
 @lru_cache(maxsize=16)
