@@ -175,17 +175,71 @@ def _bases(orders: np.ndarray, kappa: float, theta: float, grid: _Grid):
     return cx, sx, cy, sy
 
 
-def _synthesise(a0, amps, Phi, bases, grid: _Grid) -> np.ndarray:
-    """Model image (float32) ``a0 + sum a_m cos(w_m . xi + Phi_m)``."""
+def _synthesis_factors(a0, amps, Phi, bases):
+    """The model as a float32 matrix product ``left @ right_t``: (H, 2M+1) and (2M+1, W).
+
+    ``cos(wx x + wy y + Phi) = Re[e^{i(wy y + Phi)} e^{i wx x}]``, and the mean level is one
+    more rank-one term.
+    """
     cx, sx, cy, sy = bases
-    # cos(wx x + wy y + Phi) = Re[(e^{i(wy y + Phi)}) e^{i wx x}]
     ey_re = cy * np.cos(Phi) - sy * np.sin(Phi)
     ey_im = sy * np.cos(Phi) + cy * np.sin(Phi)
     H, W = cy.shape[0], cx.shape[0]
-    # the mean level as one more rank-one term: no separate pass over the pixels
     left = np.concatenate([ey_re * amps, -ey_im * amps, np.full((H, 1), a0)], axis=1).astype(np.float32)
-    right = np.concatenate([cx, sx, np.ones((W, 1))], axis=1).astype(np.float32)  # (W, 2M+1)
-    return left @ right.T
+    right_t = np.concatenate([cx.T, sx.T, np.ones((1, W))], axis=0).astype(np.float32)
+    return left, right_t
+
+
+def _synthesise(a0, amps, Phi, bases, grid: _Grid) -> np.ndarray:
+    """Model image (float32) ``a0 + sum a_m cos(w_m . xi + Phi_m)``."""
+    left, right_t = _synthesis_factors(a0, amps, Phi, bases)
+    return left @ right_t
+
+
+# Rows per block of the synthesising pass: blocks of about 256 kB stay in the L2 cache, and
+# no image-sized temporaries are made (each costs its page faults, ~1 ms per 4 MB here).
+_BLOCK_BYTES = 256 * 1024
+
+
+def _residual_rows(image, weights, left, right_t, cols_t, variance, mu_min: float):
+    """Row projections ``Z = (w (image - mu) / v) @ cols_t``, by blocks of rows.
+
+    ``mu = left @ right_t`` is synthesised block by block; ``w`` are the 0/1 ``weights``
+    (None: all); ``v`` is the variance model ``max(alpha + beta mu, floor)`` up to the
+    scalar ``beta`` (None: no weighting). Returns ``Z`` (float64) and the factor that the
+    caller applies to it (``1 / beta``, or 1), which saves a pass over the pixels.
+    """
+    H, W = image.shape
+    rows = max(8, _BLOCK_BYTES // (4 * W))
+    factor, shift, clip = 1.0, None, None
+    if variance is not None:
+        alpha, beta, floor = variance
+        if beta <= 0:
+            factor = 1.0 / max(alpha, floor)
+            variance = None
+        else:
+            # alpha + beta mu = beta (mu + alpha / beta); the floor binds only where the
+            # model dips below mu_min (a lower bound of mu)
+            factor = 1.0 / beta
+            shift = np.float32(alpha / beta)
+            clip = np.float32(floor / beta) if alpha + beta * mu_min < floor else None
+    Z = np.empty((H, cols_t.shape[1]), dtype=np.float32)
+    mu_buf = np.empty((min(rows, H), W), dtype=np.float32)
+    d_buf = np.empty_like(mu_buf)
+    for r0 in range(0, H, rows):
+        r1 = min(H, r0 + rows)
+        mu, d = mu_buf[: r1 - r0], d_buf[: r1 - r0]
+        np.matmul(left[r0:r1], right_t, out=mu)
+        np.subtract(image[r0:r1], mu, out=d)
+        if weights is not None:
+            d *= weights[r0:r1]
+        if shift is not None:
+            mu += shift
+            if clip is not None:
+                np.maximum(mu, clip, out=mu)
+            d /= mu
+        np.matmul(d, cols_t, out=Z[r0:r1])
+    return Z.astype(float), factor
 
 
 def _columns(bases, grid: _Grid) -> np.ndarray:
@@ -220,38 +274,48 @@ def _reduce_rows(Z: np.ndarray, Phi, bases, grid: _Grid):
     """Sums ``S = sum D e^{i Psi}``, ``Sx = sum D xi_x e^{i Psi}``, ``Sy = sum D xi_y e^{i Psi}``
     and ``sum D`` from the row projections ``Z = D @ cols``."""
     _, _, cy, sy = bases
-    M = cy.shape[1]
-    z0 = Z[:, :M] + 1j * Z[:, M:2 * M]
-    z1 = Z[:, 2 * M:3 * M] + 1j * Z[:, 3 * M:4 * M]
-    ey = cy + 1j * sy
+    H, M = cy.shape
+    # Z = [C, S, xC, xS, 1] per row; sum_r (cy + i sy)(C + i S) and the like, in real sums
+    Zr = Z[:, :4 * M].reshape(H, 4, M)
+    c = np.einsum("rm,rkm->km", cy, Zr)
+    s = np.einsum("rm,rkm->km", sy, Zr)
     yy = grid.xi_y[:, None]
+    cY = np.einsum("rm,rkm->km", cy * yy, Zr[:, :2])
+    sY = np.einsum("rm,rkm->km", sy * yy, Zr[:, :2])
     ph = np.exp(1j * Phi)
-    S = ph * np.sum(ey * z0, axis=0)
-    Sy = ph * np.sum(yy * ey * z0, axis=0)
-    Sx = ph * np.sum(ey * z1, axis=0)
+    S = ph * ((c[0] - s[1]) + 1j * (s[0] + c[1]))
+    Sx = ph * ((c[2] - s[3]) + 1j * (s[2] + c[3]))
+    Sy = ph * ((cY[0] - sY[1]) + 1j * (sY[0] + cY[1]))
     return S, Sx, Sy, float(Z[:, 4 * M].sum())
+
+
+def _image_rows(D: np.ndarray, cols_t: np.ndarray, grid: _Grid) -> np.ndarray:
+    """Tapered row projections ``D @ cols_t`` of an image (one float32 matrix product)."""
+    return _tapered_rows((D @ cols_t.astype(np.float32)).astype(float), grid)
 
 
 def _project(D: np.ndarray, Phi, bases, grid: _Grid):
     """Projections of an image ``D`` (tapered) on the components: one matrix product."""
-    cols_t = _tapered_columns(bases, grid).astype(np.float32)
-    return _reduce_rows(_tapered_rows((D @ cols_t).astype(float), grid), Phi, bases, grid)
+    return _reduce_rows(_image_rows(D, _tapered_columns(bases, grid), grid), Phi, bases, grid)
 
 
-def _residual_projection(image, a0, amps, Phi, bases, grid: _Grid):
+def _residual_projection(image, a0, amps, Phi, bases, grid: _Grid, image_rows=None):
     """Projections of the weighted residual ``w (image - mu)``, ``w = mask * taper``.
 
-    ``image`` is already masked. Unmasked: the image is projected and the model's
-    projection, known in closed form from its low-rank structure, is subtracted in float64.
-    Masked: the model is synthesised and the residual projected.
+    ``image`` is already masked. Unmasked: the image is projected (or its projections
+    ``image_rows`` at these bases are given) and the model's projection, known in closed
+    form from its low-rank structure, is subtracted in float64. Masked: the model is
+    synthesised and the residual projected.
     """
     cols_t = _tapered_columns(bases, grid)
     if grid.weights is None:
-        Z = (image @ cols_t.astype(np.float32)).astype(float) - _model_rows(a0, amps, Phi, bases, cols_t, grid)
-        return _reduce_rows(_tapered_rows(Z, grid), Phi, bases, grid)
-    D = image - _synthesise(a0, amps, Phi, bases, grid)
-    D *= grid.weights
-    return _reduce_rows(_tapered_rows((D @ cols_t.astype(np.float32)).astype(float), grid), Phi, bases, grid)
+        if image_rows is None:
+            image_rows = _image_rows(image, cols_t, grid)
+        Z = image_rows - _tapered_rows(_model_rows(a0, amps, Phi, bases, cols_t, grid), grid)
+        return _reduce_rows(Z, Phi, bases, grid)
+    left, right_t = _synthesis_factors(a0, amps, Phi, bases)
+    Z, _ = _residual_rows(image, grid.weights, left, right_t, cols_t.astype(np.float32), None, 0.0)
+    return _reduce_rows(_tapered_rows(Z, grid), Phi, bases, grid)
 
 
 def _pose_design(orders, omega, kappa):
@@ -277,8 +341,8 @@ def _pose_gradient(amps, orders, omega, kappa, S, Sx, Sy) -> np.ndarray:
     return g
 
 
-def _noise_sample(D, mu, grid: "_Grid", p, n_bins: int = 64, target: int = 60_000):
-    """The residual ``D`` without its lattice-periodic part, on a subsample of pixels.
+def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, target: int = 60_000):
+    """The residual without its lattice-periodic part, on a subsample of pixels.
 
     A deterministic misfit of the model (harmonics left out) is a periodic function of the
     lattice phases; pixel noise is not. Subtracting the mean residual per phase bin
@@ -286,25 +350,30 @@ def _noise_sample(D, mu, grid: "_Grid", p, n_bins: int = 64, target: int = 60_00
     uncertainty honestly even where the model is incomplete.
 
     The subsample is a regular grid of about ``target`` pixels: 60,000 fix the noise level
-    to 0.3 % (one standard deviation), far below what the stated uncertainty needs.
+    to 0.3 % (one standard deviation), far below what the stated uncertainty needs. The
+    model ``left @ right_t`` (:func:`_synthesis_factors`) is synthesised on it alone.
 
     Returns (residual, model, weights) on the subsample (flat), the degrees of freedom
     left after the bin means, and the mean square of the residual itself.
     """
-    H, W = D.shape
+    H, W = image.shape
     step = max(1, int(math.ceil(math.sqrt(H * W / target))))
-    Ds = D[::step, ::step].astype(float).ravel()
-    mus = mu[::step, ::step].astype(float).ravel()
+    mus = (left[::step] @ right_t[:, ::step]).astype(float)
+    Ds = image[::step, ::step] - mus
+    if grid.weights is not None:
+        Ds *= grid.weights[::step, ::step]
+    Ds, mus = Ds.ravel(), mus.ravel()
     xs, ys = grid.xi_x[::step], grid.xi_y[::step]
     c, s = math.cos(p[2]), math.sin(p[2])
     # bin index of each sample's lattice phase: the outer sum of a column and a row part,
     # both offset by a whole number of cells so that truncation is the floor, and the
-    # index taken modulo n_bins (a power of two) by a mask
+    # index taken modulo n_bins (a power of two) by a mask. float32 and int32: a rounding
+    # at a bin edge only moves a sample to the neighbouring bin.
     f = n_bins / (2 * math.pi)
 
     def bins(col_part, row_part):
         shift = n_bins * math.ceil(1.0 + (np.abs(col_part).max() + np.abs(row_part).max()) / n_bins)
-        b = ((col_part + shift)[None, :] + row_part[:, None]).astype(np.int64)
+        b = np.add.outer(row_part.astype(np.float32), (col_part + shift).astype(np.float32)).astype(np.int32)
         b &= n_bins - 1
         return b
 
@@ -332,24 +401,6 @@ def _noise_sample(D, mu, grid: "_Grid", p, n_bins: int = 64, target: int = 60_00
     # per-pixel noise rates are then sum(r^2) / n_eff: scale to the whole field
     ss_rate = float(np.dot(Ds, Ds * ws)) / max(n_w, 1.0)
     return r, mus, ws, float(n_eff), ss_rate
-
-
-def _divide_by_variance(D, mu, variance, mu_min: float) -> float:
-    """``D /= max(alpha + beta mu, floor) / beta`` in place; ``mu`` is overwritten.
-
-    ``alpha + beta mu = beta (mu + alpha / beta)``: one pass forms the variance up to the
-    scalar ``beta``, one divides. Returns the factor ``1 / beta`` that the caller applies to
-    the (small) projections of ``D`` instead of a third pass. The floor binds only where
-    the model dips below ``mu_min`` (a lower bound of ``mu``).
-    """
-    alpha, beta, floor = variance
-    if beta <= 0:
-        return 1.0 / max(alpha, floor)
-    mu += np.float32(alpha / beta)
-    if alpha + beta * mu_min < floor:
-        np.maximum(mu, np.float32(floor / beta), out=mu)
-    D /= mu
-    return 1.0 / beta
 
 
 def _variance_model_from(r, mu, w, n_eff, a0, amps):
@@ -564,8 +615,10 @@ def fit_lattice(
     # ``image`` comes masked (zero where the weights are): the taper is applied on the
     # column and row factors of every projection.
     n_w = grid.moments[0, 0]
+    image_rows = None  # the image's projections at the starting bases, reused by the first step
     if phi is None or amps is None or a0 is None:
-        S0, _, _, total = _project(image, np.zeros(M), bases, grid)
+        image_rows = _image_rows(image, _tapered_columns(bases, grid), grid)
+        S0, _, _, total = _reduce_rows(image_rows, np.zeros(M), bases, grid)
         if phi is None:
             # D ~ (a/2) N e^{i(Phi - phi_true)}: phi_true = -arg S at Phi = 0
             p[0] = -np.angle(S0[0])
@@ -601,16 +654,14 @@ def fit_lattice(
         if bases is None:
             bases = _bases(orders, p[3], p[2], grid)
         if not final:
-            S, Sx, Sy, Ssum = _residual_projection(image, a0, amps, Phi, bases, grid)
+            S, Sx, Sy, Ssum = _residual_projection(image, a0, amps, Phi, bases, grid,
+                                                   image_rows=image_rows if it == 1 else None)
         else:
-            mu = _synthesise(a0, amps, Phi, bases, grid)
-            D = image - mu
-            if weights is not None:
-                D *= weights
+            left, right_t = _synthesis_factors(a0, amps, Phi, bases)
             # The noise alone: the residual minus its lattice-periodic part (what the
             # harmonics left unmodelled), on a pixel subsample; the residual's mean square
             # from the same subsample (a quality figure: 0.4 % precision is plenty).
-            r_n, mu_n, w_n, n_eff, ss_rate = _noise_sample(D, mu, grid, p)
+            r_n, mu_n, w_n, n_eff, ss_rate = _noise_sample(image, left, right_t, grid, p)
             ss = ss_rate * grid.n
             if variance is None and weighting != "none":
                 variance = _variance_model_from(r_n, mu_n, w_n, n_eff, a0, amps)
@@ -621,17 +672,14 @@ def fit_lattice(
                 # Inverse-variance weighting with the variance of this model (IRLS): from the
                 # uniform-weight optimum, the first weighted Newton step is already an
                 # efficient one-step estimator (Le Cam).
-                factor = _divide_by_variance(D, mu, variance, a0 - float(np.abs(amps).sum()))
                 chi2_rate = float(np.sum(r_n**2 / _variance_of(mu_n, variance))) / max(n_eff, 1.0)
             else:
-                factor = 1.0
                 chi2_rate = float(np.sum(r_n**2)) / max(n_eff, 1.0)
             noise_rms = math.sqrt(float(np.sum(r_n**2)) / max(n_eff, 1.0))
-            del mu
             scale = chi2_rate * grid.n / dof
             cols_t = _tapered_columns(bases, grid).astype(np.float32)
-            Z = (D @ cols_t).astype(float)
-            del D
+            Z, factor = _residual_rows(image, weights, left, right_t, cols_t, variance if use_weights else None,
+                                       a0 - float(np.abs(amps).sum()))
             S, Sx, Sy, Ssum = _reduce_rows(_tapered_rows(Z * factor, grid), Phi, bases, grid)
         g = _pose_gradient(amps, orders, omega, p[3], S, Sx, Sy)
         G = _pose_design(orders, omega, p[3])
