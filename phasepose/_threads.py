@@ -1,24 +1,39 @@
-"""Thread count of the BLAS behind the fit's matrix products.
+"""Threads of the fit: the BLAS behind its matrix products, and the passes over the pixels.
 
 The fit's products are small (an image times a few dozen columns). On a machine whose
 cores are busy, a multi-threaded BLAS makes them several times slower, its threads waiting
 for cores (seen here: 207 ms instead of 71 ms for a 2048 x 2048 image at a load of 5), for
-a gain of at most the core count when the machine is idle. One thread by default.
+a gain of at most the core count when the machine is idle. So the BLAS gets one thread,
+and the passes over the pixels are shared out instead by rows, in blocks, between
+``PASS_THREADS`` threads of our own: numpy releases the GIL in its products and
+element-wise operations, and a thread that finds no free core simply waits its turn.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import functools
+import os
+import threading
 
 from threadpoolctl import ThreadpoolController
 
-__all__ = ["BLAS_THREADS", "limited_blas"]
+__all__ = ["BLAS_THREADS", "PASS_THREADS", "limited_blas", "split_rows"]
 
 #: BLAS threads during :func:`phasepose.measure` (None: leave the library's own setting).
 BLAS_THREADS: int | None = 1
 
+#: Threads that share a pass over the pixels (1: the calling thread alone). Worker
+#: processes of batch jobs set 1: their parallelism is the processes.
+PASS_THREADS: int = min(4, os.cpu_count() or 1)
+
+# Fewer rows than this per thread are not worth a hand-over (~50 us).
+_MIN_ROWS_PER_THREAD = 128
+
 _controller: ThreadpoolController | None = None
+_pool: concurrent.futures.ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
 
 
 def _limit():
@@ -39,3 +54,37 @@ def limited_blas(fun):
             return fun(*args, **kwargs)
 
     return wrapper
+
+
+def _executor() -> concurrent.futures.ThreadPoolExecutor:
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1),
+                                                          thread_name_prefix="phasepose-pass")
+        return _pool
+
+
+def split_rows(work, n_rows: int, align: int = 1) -> None:
+    """Run ``work(r0, r1)`` over ``[0, n_rows)`` in up to ``PASS_THREADS`` contiguous parts.
+
+    Parts start at multiples of ``align`` (a caller's block size); the first part runs in
+    the calling thread. ``work`` must write disjoint rows of its outputs only. Exceptions
+    of any part are raised here, after all parts have ended.
+    """
+    n = max(1, min(int(PASS_THREADS), n_rows // _MIN_ROWS_PER_THREAD))
+    if n == 1:
+        work(0, n_rows)
+        return
+    step = -(-n_rows // n)
+    step = -(-step // align) * align
+    bounds = [(r0, min(n_rows, r0 + step)) for r0 in range(0, n_rows, step)]
+    pool = _executor()
+    futures = [pool.submit(work, r0, r1) for r0, r1 in bounds[1:]]
+    try:
+        work(*bounds[0])
+    finally:
+        for f in futures:
+            f.exception()  # wait for every part before anything is raised
+    for f in futures:
+        f.result()

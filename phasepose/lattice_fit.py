@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._threads import split_rows
+
 __all__ = ["LatticeFit", "fit_lattice", "component_frequencies", "carrier_snr", "edge_taper"]
 
 log = logging.getLogger(__name__)
@@ -147,7 +149,60 @@ class _Grid:
 
 
 
-def _bases(orders: np.ndarray, kappa: float, theta: float, grid: _Grid):
+class _Bases:
+    """Plane-wave factors of the components over a grid, and what the passes make of them.
+
+    ``row_cs = [cos, sin]`` (H, 2M) of the row parts ``wy y`` and ``col_cs`` (W, 2M) of the
+    column parts ``wx x``; the projection columns and the Gram matrix are made once per
+    parameter set, when first needed.
+    """
+
+    def __init__(self, col_cs: np.ndarray, row_cs: np.ndarray, grid: _Grid):
+        self.col_cs, self.row_cs, self.grid = col_cs, row_cs, grid
+        self.M = col_cs.shape[1] // 2
+        self._cols = self._cols32 = self._gram = self._row_y = None
+
+    def __iter__(self):  # cx, sx, cy, sy
+        M = self.M
+        return iter((self.col_cs[:, :M], self.col_cs[:, M:], self.row_cs[:, :M], self.row_cs[:, M:]))
+
+    def columns(self) -> np.ndarray:
+        """Tapered column factors ``tx [cos, sin, x cos, x sin, 1]`` (W, 4M+1), float64.
+
+        ``(D * ty tx^T) @ cols = ty * (D @ (tx cols))``: the separable taper never costs a
+        pass over the pixels.
+        """
+        if self._cols is None:
+            g, M = self.grid, self.M
+            cols = np.empty((self.col_cs.shape[0], 4 * M + 1))
+            if g.taper is None:
+                cols[:, :2 * M] = self.col_cs
+            else:
+                np.multiply(self.col_cs, g.tx[:, None], out=cols[:, :2 * M])
+            np.multiply(cols[:, :2 * M], g.xi_x[:, None], out=cols[:, 2 * M:4 * M])
+            cols[:, 4 * M] = g.tx
+            self._cols = cols
+        return self._cols
+
+    def columns32(self) -> np.ndarray:
+        if self._cols32 is None:
+            self._cols32 = self.columns().astype(np.float32)
+        return self._cols32
+
+    def gram(self) -> np.ndarray:
+        """``col_cs^T @ columns`` (2M, 4M+1): the model's row projections in closed form."""
+        if self._gram is None:
+            self._gram = self.col_cs.T @ self.columns()
+        return self._gram
+
+    def row_y(self) -> np.ndarray:
+        """``row_cs`` times the row coordinates (H, 2M), for the ``xi_y`` moments."""
+        if self._row_y is None:
+            self._row_y = self.row_cs * self.grid.xi_y[:, None]
+        return self._row_y
+
+
+def _bases(orders: np.ndarray, kappa: float, theta: float, grid: _Grid) -> _Bases:
     """Row and column plane-wave factors (cos, sin) of the components of ``orders`` (M, 2).
 
     A component's wave is ``e1^n1 e2^n2`` with ``e1``, ``e2`` the fundamentals' waves, so
@@ -159,6 +214,7 @@ def _bases(orders: np.ndarray, kappa: float, theta: float, grid: _Grid):
     w2 = (-kappa * s, kappa * c)  # order (0, 1)
     orders = np.asarray(orders)
     n_max = int(np.abs(orders).max())
+    M = orders.shape[0]
 
     def factors(coord, f1, f2):
         e = np.exp(1j * np.outer(np.array([f1, f2]), coord))  # (2, N)
@@ -168,29 +224,45 @@ def _bases(orders: np.ndarray, kappa: float, theta: float, grid: _Grid):
             powers[:, n_max + n] = powers[:, n_max + n - 1] * e
         powers[:, :n_max] = np.conj(powers[:, :n_max:-1])  # e^-n, for n = n_max .. 1
         wave = (powers[0, orders[:, 0] + n_max] * powers[1, orders[:, 1] + n_max]).T  # (N, M)
-        return np.ascontiguousarray(wave.real), np.ascontiguousarray(wave.imag)
+        cs = np.empty((coord.size, 2 * M))
+        cs[:, :M] = wave.real
+        cs[:, M:] = wave.imag
+        return cs
 
-    cx, sx = factors(grid.xi_x, w1[0], w2[0])
-    cy, sy = factors(grid.xi_y, w1[1], w2[1])
-    return cx, sx, cy, sy
+    return _Bases(factors(grid.xi_x, w1[0], w2[0]), factors(grid.xi_y, w1[1], w2[1]), grid)
 
 
-def _synthesis_factors(a0, amps, Phi, bases):
+def _phase_rotation(amps, Phi) -> np.ndarray:
+    """(2M, 2M) matrix ``R`` with ``row_cs @ R = [a Re e^{i(wy y + Phi)}, -a Im e^{i(wy y + Phi)}]``."""
+    ac, as_ = amps * np.cos(Phi), amps * np.sin(Phi)
+    M = len(amps)
+    R = np.zeros((2 * M, 2 * M))
+    i = np.arange(M)
+    R[i, i] = ac
+    R[i, M + i] = -as_
+    R[M + i, i] = -as_
+    R[M + i, M + i] = -ac
+    return R
+
+
+def _synthesis_factors(a0, amps, Phi, bases: _Bases):
     """The model as a float32 matrix product ``left @ right_t``: (H, 2M+1) and (2M+1, W).
 
     ``cos(wx x + wy y + Phi) = Re[e^{i(wy y + Phi)} e^{i wx x}]``, and the mean level is one
     more rank-one term.
     """
-    cx, sx, cy, sy = bases
-    ey_re = cy * np.cos(Phi) - sy * np.sin(Phi)
-    ey_im = sy * np.cos(Phi) + cy * np.sin(Phi)
-    H, W = cy.shape[0], cx.shape[0]
-    left = np.concatenate([ey_re * amps, -ey_im * amps, np.full((H, 1), a0)], axis=1).astype(np.float32)
-    right_t = np.concatenate([cx.T, sx.T, np.ones((1, W))], axis=0).astype(np.float32)
+    H, W = bases.row_cs.shape[0], bases.col_cs.shape[0]
+    M2 = 2 * bases.M
+    left = np.empty((H, M2 + 1), dtype=np.float32)
+    left[:, :M2] = bases.row_cs @ _phase_rotation(amps, Phi)
+    left[:, M2] = a0
+    right_t = np.empty((M2 + 1, W), dtype=np.float32)
+    right_t[:M2] = bases.col_cs.T
+    right_t[M2] = 1.0
     return left, right_t
 
 
-def _synthesise(a0, amps, Phi, bases, grid: _Grid) -> np.ndarray:
+def _synthesise(a0, amps, Phi, bases: _Bases, grid: _Grid) -> np.ndarray:
     """Model image (float32) ``a0 + sum a_m cos(w_m . xi + Phi_m)``."""
     left, right_t = _synthesis_factors(a0, amps, Phi, bases)
     return left @ right_t
@@ -224,64 +296,49 @@ def _residual_rows(image, weights, left, right_t, cols_t, variance, mu_min: floa
             shift = np.float32(alpha / beta)
             clip = np.float32(floor / beta) if alpha + beta * mu_min < floor else None
     Z = np.empty((H, cols_t.shape[1]), dtype=np.float32)
-    mu_buf = np.empty((min(rows, H), W), dtype=np.float32)
-    d_buf = np.empty_like(mu_buf)
-    for r0 in range(0, H, rows):
-        r1 = min(H, r0 + rows)
-        mu, d = mu_buf[: r1 - r0], d_buf[: r1 - r0]
-        np.matmul(left[r0:r1], right_t, out=mu)
-        np.subtract(image[r0:r1], mu, out=d)
-        if weights is not None:
-            d *= weights[r0:r1]
-        if shift is not None:
-            mu += shift
-            if clip is not None:
-                np.maximum(mu, clip, out=mu)
-            d /= mu
-        np.matmul(d, cols_t, out=Z[r0:r1])
+
+    def work(r_start, r_stop):  # the rows of one thread, by blocks, with its own buffers
+        mu_buf = np.empty((min(rows, r_stop - r_start), W), dtype=np.float32)
+        d_buf = np.empty_like(mu_buf)
+        for r0 in range(r_start, r_stop, rows):
+            r1 = min(r_stop, r0 + rows)
+            mu, d = mu_buf[: r1 - r0], d_buf[: r1 - r0]
+            np.matmul(left[r0:r1], right_t, out=mu)
+            np.subtract(image[r0:r1], mu, out=d)
+            if weights is not None:
+                d *= weights[r0:r1]
+            if shift is not None:
+                mu += shift
+                if clip is not None:
+                    np.maximum(mu, clip, out=mu)
+                d /= mu
+            np.matmul(d, cols_t, out=Z[r0:r1])
+
+    split_rows(work, H, align=rows)
     return Z.astype(float), factor
-
-
-def _columns(bases, grid: _Grid) -> np.ndarray:
-    """Column factors ``[cos, sin, x cos, x sin, 1]`` (W, 4M+1) for the row projections."""
-    cx, sx, _, _ = bases
-    xx = grid.xi_x[:, None]
-    return np.concatenate([cx, sx, xx * cx, xx * sx, np.ones_like(xx)], axis=1)
-
-
-def _tapered_columns(bases, grid: _Grid) -> np.ndarray:
-    """Column factors times the column taper: ``(D * ty tx^T) @ cols = ty * (D @ (tx cols))``,
-    so the separable taper never costs a pass over the pixels."""
-    cols = _columns(bases, grid)
-    return cols if grid.taper is None else cols * grid.tx[:, None]
 
 
 def _tapered_rows(Z: np.ndarray, grid: _Grid) -> np.ndarray:
     return Z if grid.taper is None else Z * grid.ty[:, None]
 
 
-def _model_rows(a0, amps, Phi, bases, cols_t: np.ndarray, grid: "_Grid") -> np.ndarray:
-    """Row projections ``mu @ cols_t`` of the model, from its low-rank form (no pixel pass)."""
-    cx, sx, cy, sy = bases
-    ey_re = cy * np.cos(Phi) - sy * np.sin(Phi)
-    ey_im = sy * np.cos(Phi) + cy * np.sin(Phi)
-    left = np.concatenate([ey_re * amps, -ey_im * amps], axis=1)  # (H, 2M)
-    right = np.concatenate([cx, sx], axis=1)  # (W, 2M)
-    return left @ (right.T @ cols_t) + a0 * cols_t.sum(axis=0)[None, :]
+def _model_rows(a0, amps, Phi, bases: _Bases) -> np.ndarray:
+    """Row projections ``mu @ columns`` of the model, from its low-rank form (no pixel pass)."""
+    return (bases.row_cs @ (_phase_rotation(amps, Phi) @ bases.gram())
+            + a0 * bases.columns().sum(axis=0)[None, :])
 
 
-def _reduce_rows(Z: np.ndarray, Phi, bases, grid: _Grid):
+def _reduce_rows(Z: np.ndarray, Phi, bases: _Bases, grid: _Grid):
     """Sums ``S = sum D e^{i Psi}``, ``Sx = sum D xi_x e^{i Psi}``, ``Sy = sum D xi_y e^{i Psi}``
     and ``sum D`` from the row projections ``Z = D @ cols``."""
-    _, _, cy, sy = bases
-    H, M = cy.shape
+    H, M = Z.shape[0], bases.M
     # Z = [C, S, xC, xS, 1] per row; sum_r (cy + i sy)(C + i S) and the like, in real sums
     Zr = Z[:, :4 * M].reshape(H, 4, M)
-    c = np.einsum("rm,rkm->km", cy, Zr)
-    s = np.einsum("rm,rkm->km", sy, Zr)
-    yy = grid.xi_y[:, None]
-    cY = np.einsum("rm,rkm->km", cy * yy, Zr[:, :2])
-    sY = np.einsum("rm,rkm->km", sy * yy, Zr[:, :2])
+    row, row_y = bases.row_cs, bases.row_y()
+    c = np.einsum("rm,rkm->km", row[:, :M], Zr)
+    s = np.einsum("rm,rkm->km", row[:, M:], Zr)
+    cY = np.einsum("rm,rkm->km", row_y[:, :M], Zr[:, :2])
+    sY = np.einsum("rm,rkm->km", row_y[:, M:], Zr[:, :2])
     ph = np.exp(1j * Phi)
     S = ph * ((c[0] - s[1]) + 1j * (s[0] + c[1]))
     Sx = ph * ((c[2] - s[3]) + 1j * (s[2] + c[3]))
@@ -289,17 +346,20 @@ def _reduce_rows(Z: np.ndarray, Phi, bases, grid: _Grid):
     return S, Sx, Sy, float(Z[:, 4 * M].sum())
 
 
-def _image_rows(D: np.ndarray, cols_t: np.ndarray, grid: _Grid) -> np.ndarray:
-    """Tapered row projections ``D @ cols_t`` of an image (one float32 matrix product)."""
-    return _tapered_rows((D @ cols_t.astype(np.float32)).astype(float), grid)
+def _image_rows(D: np.ndarray, bases: _Bases, grid: _Grid) -> np.ndarray:
+    """Tapered row projections ``D @ columns`` of an image (one float32 matrix product)."""
+    cols = bases.columns32()
+    Z = np.empty((D.shape[0], cols.shape[1]), dtype=np.float32)
+    split_rows(lambda r0, r1: np.matmul(D[r0:r1], cols, out=Z[r0:r1]), D.shape[0])
+    return _tapered_rows(Z.astype(float), grid)
 
 
-def _project(D: np.ndarray, Phi, bases, grid: _Grid):
+def _project(D: np.ndarray, Phi, bases: _Bases, grid: _Grid):
     """Projections of an image ``D`` (tapered) on the components: one matrix product."""
-    return _reduce_rows(_image_rows(D, _tapered_columns(bases, grid), grid), Phi, bases, grid)
+    return _reduce_rows(_image_rows(D, bases, grid), Phi, bases, grid)
 
 
-def _residual_projection(image, a0, amps, Phi, bases, grid: _Grid, image_rows=None):
+def _residual_projection(image, a0, amps, Phi, bases: _Bases, grid: _Grid, image_rows=None):
     """Projections of the weighted residual ``w (image - mu)``, ``w = mask * taper``.
 
     ``image`` is already masked. Unmasked: the image is projected (or its projections
@@ -307,14 +367,13 @@ def _residual_projection(image, a0, amps, Phi, bases, grid: _Grid, image_rows=No
     form from its low-rank structure, is subtracted in float64. Masked: the model is
     synthesised and the residual projected.
     """
-    cols_t = _tapered_columns(bases, grid)
     if grid.weights is None:
         if image_rows is None:
-            image_rows = _image_rows(image, cols_t, grid)
-        Z = image_rows - _tapered_rows(_model_rows(a0, amps, Phi, bases, cols_t, grid), grid)
+            image_rows = _image_rows(image, bases, grid)
+        Z = image_rows - _tapered_rows(_model_rows(a0, amps, Phi, bases), grid)
         return _reduce_rows(Z, Phi, bases, grid)
     left, right_t = _synthesis_factors(a0, amps, Phi, bases)
-    Z, _ = _residual_rows(image, grid.weights, left, right_t, cols_t.astype(np.float32), None, 0.0)
+    Z, _ = _residual_rows(image, grid.weights, left, right_t, bases.columns32(), None, 0.0)
     return _reduce_rows(_tapered_rows(Z, grid), Phi, bases, grid)
 
 
@@ -353,8 +412,9 @@ def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, targ
     to 0.3 % (one standard deviation), far below what the stated uncertainty needs. The
     model ``left @ right_t`` (:func:`_synthesis_factors`) is synthesised on it alone.
 
-    Returns (residual, model, weights) on the subsample (flat), the degrees of freedom
-    left after the bin means, and the mean square of the residual itself.
+    Returns (residual, model, weights) on the subsample (flat; weights None when all
+    count), the degrees of freedom left after the bin means, and the mean square of the
+    residual itself.
     """
     H, W = image.shape
     step = max(1, int(math.ceil(math.sqrt(H * W / target))))
@@ -393,13 +453,14 @@ def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, targ
     mean = np.divide(tot, cnt, out=np.zeros_like(tot), where=cnt > 0)
     r = Ds - mean[idx]
     if ws is None:
-        ws = np.ones_like(Ds)
+        n_w = float(Ds.size)
+        ss_rate = float(np.dot(Ds, Ds)) / max(n_w, 1.0)
     else:
         r *= ws
-    n_w = float(ws.sum())
+        n_w = float(ws.sum())
+        ss_rate = float(np.dot(Ds, Ds * ws)) / max(n_w, 1.0)
     n_eff = n_w - np.count_nonzero(cnt > 0)
     # per-pixel noise rates are then sum(r^2) / n_eff: scale to the whole field
-    ss_rate = float(np.dot(Ds, Ds * ws)) / max(n_w, 1.0)
     return r, mus, ws, float(n_eff), ss_rate
 
 
@@ -410,14 +471,14 @@ def _variance_model_from(r, mu, w, n_eff, a0, amps):
     variance (beta not positive, or the variance varying by less than 20 % over the
     pattern's range, where weighting gains under 1 % of efficiency) or is at rounding level.
     """
-    n = float(w.sum())
+    n = float(r.size) if w is None else float(w.sum())
     if n_eff <= 0 or n <= 0:
         return None
     r2 = r * r * (n / n_eff)  # undo the variance taken by the bin means
     s_r2 = float(r2.sum())
     if s_r2 <= 1e-10 * n * max(float(np.sum(amps**2)), 1e-300):
         return None  # noise-free: nothing to weight
-    mw = mu * w
+    mw = mu if w is None else mu * w
     s_mu = float(mw.sum())
     s_mu2 = float(mw @ mu)
     s_mr2 = float(r2 @ mu)
@@ -433,7 +494,10 @@ def _variance_model_from(r, mu, w, n_eff, a0, amps):
     return (float(alpha), float(beta), float(0.05 * v_mean))
 
 
-_CELL_BINS = 48
+# Samples per axis of the lattice cell for the Hessian's cell averages: exact for
+# trigonometric polynomials of degree below 32; 48 changes sigma by 1e-7 (relative) and the
+# pose by 5e-13 um on a square-dot image (856 x 1024, 14.7 px/period).
+_CELL_BINS = 32
 # Smallest contraction (ratio of successive steps) assumed when predicting the next step: the
 # large-field Hessian is exact only to about the inverse number of periods.
 _MIN_CONTRACTION = 1e-3
@@ -446,7 +510,7 @@ def _phase_occupancy(grid: "_Grid", kappa, theta, phi, n: int = _CELL_BINS) -> n
     """Fraction of unmasked pixels per lattice-phase bin, normalised to mean 1 (None: no mask).
 
     A mask that follows the pattern (saturated dot tops) changes the cell averages of the
-    Hessian; this histogram, taken on about 100k pixels (some 40 per bin), carries that into them.
+    Hessian; this histogram, taken on about 100k pixels (some 100 per bin), carries that into them.
     """
     w = grid.weights
     if w is None:
@@ -551,6 +615,7 @@ def fit_lattice(
     tol: float = 1e-8,
     noise_tol: float = 0.01,
     contraction: float | None = None,
+    finish: bool = True,
 ) -> LatticeFit:
     """Gauss-Newton fit of the lattice model to ``image`` (float32, mean-subtracted preferred).
 
@@ -600,6 +665,11 @@ def fit_lattice(
         fit of the same image, e.g. its central crop). With it, the final (synthesising)
         iterations start as soon as the next step is predicted to be below half the
         phases' standard uncertainty, saving the cheap iteration that would only confirm it.
+    finish : bool
+        False: stop once the cheap (non-synthesising) iterations have converged, with the
+        noise level and variance model taken from a pixel subsample there, instead of the
+        final synthesising passes: a starting point for a fit of a larger field, which
+        makes those passes itself.
 
     Returns
     -------
@@ -617,7 +687,7 @@ def fit_lattice(
     n_w = grid.moments[0, 0]
     image_rows = None  # the image's projections at the starting bases, reused by the first step
     if phi is None or amps is None or a0 is None:
-        image_rows = _image_rows(image, _tapered_columns(bases, grid), grid)
+        image_rows = _image_rows(image, bases, grid)
         S0, _, _, total = _reduce_rows(image_rows, np.zeros(M), bases, grid)
         if phi is None:
             # D ~ (a/2) N e^{i(Phi - phi_true)}: phi_true = -arg S at Phi = 0
@@ -665,6 +735,12 @@ def fit_lattice(
             ss = ss_rate * grid.n
             if variance is None and weighting != "none":
                 variance = _variance_model_from(r_n, mu_n, w_n, n_eff, a0, amps)
+            noise_rms = math.sqrt(float(np.sum(r_n**2)) / max(n_eff, 1.0))
+            if not finish:
+                # a starting point for a larger fit: the noise level is all it needs from here
+                scale = noise_rms**2 * grid.n / dof
+                converged = True
+                break
             use_weights = weighting == "auto" and variance is not None
             if use_weights:
                 one_step = not weighted
@@ -675,10 +751,8 @@ def fit_lattice(
                 chi2_rate = float(np.sum(r_n**2 / _variance_of(mu_n, variance))) / max(n_eff, 1.0)
             else:
                 chi2_rate = float(np.sum(r_n**2)) / max(n_eff, 1.0)
-            noise_rms = math.sqrt(float(np.sum(r_n**2)) / max(n_eff, 1.0))
             scale = chi2_rate * grid.n / dof
-            cols_t = _tapered_columns(bases, grid).astype(np.float32)
-            Z, factor = _residual_rows(image, weights, left, right_t, cols_t, variance if use_weights else None,
+            Z, factor = _residual_rows(image, weights, left, right_t, bases.columns32(), variance if use_weights else None,
                                        a0 - float(np.abs(amps).sum()))
             S, Sx, Sy, Ssum = _reduce_rows(_tapered_rows(Z * factor, grid), Phi, bases, grid)
         g = _pose_gradient(amps, orders, omega, p[3], S, Sx, Sy)

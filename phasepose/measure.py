@@ -185,11 +185,13 @@ def crop_window(prep: Prepared, period: float) -> tuple[slice, slice]:
 
 
 def fit_crop(prep: Prepared, kappa: float, theta: float, *, harmonics: bool, weighting: str,
-             phi=None, weights=None, window=None) -> CropFit:
+             phi=None, weights=None, window=None, finish: bool = True) -> CropFit:
     """Fit the central crop (fundamentals and first cross terms), then choose the harmonics.
 
     ``weights`` (over the prepared region) replaces the prepared weights, e.g. to mask the
-    missing dots of a coded target.
+    missing dots of a coded target. ``finish=False``: when the crop is smaller than the
+    region, skip its final synthesising pass (:func:`fit_lattice`); the whole-field fit
+    that follows makes its own.
     """
     period = 2 * math.pi / kappa
     rs, cs = window if window is not None else crop_window(prep, period)
@@ -208,7 +210,8 @@ def fit_crop(prep: Prepared, kappa: float, theta: float, *, harmonics: bool, wei
     # The noise model is estimated on the crop; the crop fit itself stays uniform-weighted.
     fit = fit_lattice(sub, xi, sub_w, kappa=kappa, theta=theta, phi=phi, orders=orders1,
                       weighting="uniform" if weighting == "auto" else "none",
-                      taper=(edge_taper(cw, taper_px), edge_taper(ch, taper_px)))
+                      taper=(edge_taper(cw, taper_px), edge_taper(ch, taper_px)),
+                      finish=finish or (ch, cw) == (H, W))
     if harmonics:
         # Judged on the crop (cheap); what is insignificant there adds little on the whole field.
         orders, amps, complete = _select_harmonics(fit, sub, xi, sub_w, min(ch, cw))
@@ -288,7 +291,7 @@ def fit_periodic(
         raise ValueError(f"weighting must be 'auto' or 'uniform' (got {weighting!r})")
     prep = prepare_image(image, roi, mask)
     carriers = find_carriers(prep.img, prep.weights, period_range_px=period_range_px, false_alarm=false_alarm)
-    crop = fit_crop(prep, carriers.kappa, carriers.theta, harmonics=harmonics, weighting=weighting)
+    crop = fit_crop(prep, carriers.kappa, carriers.theta, harmonics=harmonics, weighting=weighting, finish=False)
     fit = fit_field(prep, crop, weighting=weighting)
     check_fit(fit, min_snr)
     bright_dot_gauge(fit)

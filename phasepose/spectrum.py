@@ -76,6 +76,19 @@ def _frequency_grid(ch: int, cw: int):
     return fy, fx, fr, order, fr.ravel()[order]
 
 
+@lru_cache(maxsize=16)
+def _bands(ch: int, cw: int, pmin: float, pmax: float, pmax_view: float):
+    """The rfft2 bins of the allowed periods, and those of a lattice too coarse for the view
+    (below the view's limit but above the user's; None when there are none)."""
+    fr = _frequency_grid(ch, cw)[2]
+    band = (fr >= 1.0 / pmax) & (fr <= 1.0 / pmin) & (fr >= 1.0 / max(pmax_view, 1e-9))
+    coarse = (fr >= 1.0 / pmax) & (fr < 1.0 / pmax_view) if pmax > pmax_view else None
+    band.setflags(write=False)
+    if coarse is not None:
+        coarse.setflags(write=False)
+    return band, coarse
+
+
 def _refine_peak(power: np.ndarray, r: int, c: int) -> tuple[float, float]:
     """Sub-bin peak position by parabolic interpolation of log power (Hann window)."""
     H, Wr = power.shape
@@ -162,12 +175,10 @@ def find_carriers(
     spec = sfft.rfft2(crop, workers=FFT_WORKERS)
     power = (spec.real**2 + spec.imag**2).astype(np.float64)
     fy, fx, fr, order, fr_sorted = _frequency_grid(ch, cw)
-    power_sorted = power.ravel()[order]
+    power_flat = power.ravel()
     f_lo = max(1.0 / pmax, 1.0 / max(pmax_view, 1e-9))
     f_hi = 1.0 / pmin
-    band = (fr >= 1.0 / pmax) & (fr <= 1.0 / pmin) & (fr >= 1.0 / max(pmax_view, 1e-9))
-    # Frequencies below the view limit but above the user's limit: a lattice there is too coarse.
-    coarse = (fr >= 1.0 / pmax) & (fr < 1.0 / pmax_view) if pmax > pmax_view else None
+    band, coarse = _bands(ch, cw, float(pmin), float(pmax), float(pmax_view))
     if not band.any():
         raise PatternNotFoundError(
             f"image {H}x{W} is too small for periods {pmin}-{pmax} px (need {min_periods} periods per side)"
@@ -185,7 +196,7 @@ def find_carriers(
         lo, hi = ring_range(f0)
         if hi - lo < 16:
             lo, hi = ring_range(1.0 / pmax)[0], ring_range(1.0 / pmin)[1]
-        return float(np.median(power_sorted[lo:hi])) / math.log(2.0)
+        return float(np.median(power_flat[order[lo:hi]])) / math.log(2.0)
 
     def lattice_from(rr: float, cc: float):
         fyy = fy[int(round(rr)) % ch, 0] + (rr - round(rr)) / ch

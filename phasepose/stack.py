@@ -242,9 +242,11 @@ def _init_worker(token, source, ref_shape, pattern, opts, measure_fn):
     # Ctrl-C goes to the whole process group: the parent decides, the workers carry on
     # until they are shut down, so no half-written state is left behind.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from . import spectrum
+    from . import _threads, spectrum
 
+    # the processes are the parallelism: threads inside each would only compete for cores
     spectrum.FFT_WORKERS = 1
+    _threads.PASS_THREADS = 1
     _WORKER.update(token=token, source=source, ref_shape=ref_shape, pattern=pattern, opts=opts,
                    measure_fn=measure_fn)
 
