@@ -28,8 +28,9 @@ BLAS_THREADS: int | None = 1
 #: processes of batch jobs set 1: their parallelism is the processes.
 PASS_THREADS: int = min(4, os.cpu_count() or 1)
 
-# Fewer rows than this per thread are not worth a hand-over (~50 us).
-_MIN_ROWS_PER_THREAD = 128
+# Fewer pixels than this per thread are not worth a hand-over (a 352 x 352 crop shared by
+# two threads took 20 % longer than in one).
+_MIN_PIXELS_PER_THREAD = 256 * 1024
 
 _controller: ThreadpoolController | None = None
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
@@ -65,14 +66,15 @@ def _executor() -> concurrent.futures.ThreadPoolExecutor:
         return _pool
 
 
-def split_rows(work, n_rows: int, align: int = 1) -> None:
+def split_rows(work, n_rows: int, row_size: int, align: int = 1) -> None:
     """Run ``work(r0, r1)`` over ``[0, n_rows)`` in up to ``PASS_THREADS`` contiguous parts.
 
-    Parts start at multiples of ``align`` (a caller's block size); the first part runs in
-    the calling thread. ``work`` must write disjoint rows of its outputs only. Exceptions
-    of any part are raised here, after all parts have ended.
+    ``row_size`` is the pixels per row; parts start at multiples of ``align`` (a caller's
+    block size); the first part runs in the calling thread. ``work`` must write disjoint
+    rows of its outputs only. Exceptions of any part are raised here, after all parts have
+    ended.
     """
-    n = max(1, min(int(PASS_THREADS), n_rows // _MIN_ROWS_PER_THREAD))
+    n = max(1, min(int(PASS_THREADS), n_rows * row_size // _MIN_PIXELS_PER_THREAD))
     if n == 1:
         work(0, n_rows)
         return

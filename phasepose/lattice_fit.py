@@ -314,7 +314,7 @@ def _residual_rows(image, weights, left, right_t, cols_t, variance, mu_min: floa
                 d /= mu
             np.matmul(d, cols_t, out=Z[r0:r1])
 
-    split_rows(work, H, align=rows)
+    split_rows(work, H, W, align=rows)
     return Z.astype(float), factor
 
 
@@ -350,7 +350,7 @@ def _image_rows(D: np.ndarray, bases: _Bases, grid: _Grid) -> np.ndarray:
     """Tapered row projections ``D @ columns`` of an image (one float32 matrix product)."""
     cols = bases.columns32()
     Z = np.empty((D.shape[0], cols.shape[1]), dtype=np.float32)
-    split_rows(lambda r0, r1: np.matmul(D[r0:r1], cols, out=Z[r0:r1]), D.shape[0])
+    split_rows(lambda r0, r1: np.matmul(D[r0:r1], cols, out=Z[r0:r1]), D.shape[0], D.shape[1])
     return _tapered_rows(Z.astype(float), grid)
 
 
@@ -400,7 +400,7 @@ def _pose_gradient(amps, orders, omega, kappa, S, Sx, Sy) -> np.ndarray:
     return g
 
 
-def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, target: int = 60_000):
+def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, target: int = 30_000):
     """The residual without its lattice-periodic part, on a subsample of pixels.
 
     A deterministic misfit of the model (harmonics left out) is a periodic function of the
@@ -408,8 +408,8 @@ def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, targ
     (``n_bins`` x ``n_bins`` over one cell) leaves the noise, whose variance then sets the
     uncertainty honestly even where the model is incomplete.
 
-    The subsample is a regular grid of about ``target`` pixels: 60,000 fix the noise level
-    to 0.3 % (one standard deviation), far below what the stated uncertainty needs. The
+    The subsample is a regular grid of about ``target`` pixels: 30,000 fix the noise level
+    to 0.4 % (one standard deviation), far below what the stated uncertainty needs. The
     model ``left @ right_t`` (:func:`_synthesis_factors`) is synthesised on it alone.
 
     Returns (residual, model, weights) on the subsample (flat; weights None when all
@@ -417,7 +417,7 @@ def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, targ
     residual itself.
     """
     H, W = image.shape
-    step = max(1, int(math.ceil(math.sqrt(H * W / target))))
+    step = max(1, round(math.sqrt(H * W / target)))
     mus = (left[::step] @ right_t[:, ::step]).astype(float)
     Ds = image[::step, ::step] - mus
     if grid.weights is not None:
@@ -571,6 +571,15 @@ def _cell_trig(orders_key: bytes, n: int):
     C.setflags(write=False)
     S.setflags(write=False)
     return C, S
+
+
+def _model_minimum(a0, amps, orders) -> float:
+    """A lower bound of the model over the lattice cell: its minimum on the cell grid less
+    2 % of the harmonics' total amplitude (between grid points a sum of cosines of orders
+    up to 5 dips below the grid's minimum by well under that)."""
+    C, _ = _cell_trig(np.asarray(orders, dtype=np.int64).tobytes(), _CELL_BINS)
+    spread = float(np.abs(amps).sum())
+    return a0 + float(np.min(amps @ C)) - 0.02 * spread
 
 
 def _variance_of(mu, variance):
@@ -753,7 +762,7 @@ def fit_lattice(
                 chi2_rate = float(np.sum(r_n**2)) / max(n_eff, 1.0)
             scale = chi2_rate * grid.n / dof
             Z, factor = _residual_rows(image, weights, left, right_t, bases.columns32(), variance if use_weights else None,
-                                       a0 - float(np.abs(amps).sum()))
+                                       _model_minimum(a0, amps, orders))
             S, Sx, Sy, Ssum = _reduce_rows(_tapered_rows(Z * factor, grid), Phi, bases, grid)
         g = _pose_gradient(amps, orders, omega, p[3], S, Sx, Sy)
         G = _pose_design(orders, omega, p[3])
