@@ -307,3 +307,24 @@ def test_blas_thread_setting_does_not_change_the_result(monkeypatch):
     for m in (b, c):
         # float32 products summed in another order: ~1e-7 px at most (conventions: 1e-6 px)
         assert abs(m.x_um - a.x_um) < 1e-6 and abs(m.y_um - a.y_um) < 1e-6
+
+
+def test_pass_threads_do_not_change_the_result(monkeypatch):
+    # the passes over the pixels are shared by rows between threads (phasepose._threads);
+    # each row is computed as in one thread, so the fits must agree to float32 rounding
+    import phasepose._threads as threads
+
+    rng = np.random.default_rng(11)
+    yy, xx = np.mgrid[:720, :800] - np.array([359.5, 399.5])[:, None, None]
+    c, s = np.cos(0.21), np.sin(0.21)
+    u, v = c * xx + s * yy - 2.3, -s * xx + c * yy + 1.1
+    img = 100 * (1 + 0.8 * np.cos(2 * np.pi * u / 11.0)) * (1 + 0.8 * np.cos(2 * np.pi * v / 11.0))
+    img = rng.poisson(img).astype(np.uint16)
+    pat = phasepose.PeriodicPattern(period_um=11.0, profile="cosine")
+    monkeypatch.setattr(threads, "PASS_THREADS", 1)
+    a = phasepose.measure(img, pat)
+    monkeypatch.setattr(threads, "PASS_THREADS", 3)
+    b = phasepose.measure(img, pat)
+    assert 720 * 800 // threads._MIN_PIXELS_PER_THREAD >= 2  # the field pass is shared
+    for name in ("x_um", "y_um", "theta_rad", "pixel_size_um", "sigma_x_um"):
+        assert abs(getattr(a, name) - getattr(b, name)) <= 1e-9 * max(1.0, abs(getattr(a, name))), name
