@@ -319,21 +319,25 @@ def _decode_axis(code: np.ndarray, lines, bits, valid, d_a, n: int, guard: int, 
     return _AxisDecode(index0=index0, visible=n_valid, errors=e_best, margin=e_second - e_best)
 
 
-def _missing_dot_weights(prep: Prepared, fit: LatticeFit, m1, m2, present: np.ndarray) -> np.ndarray:
-    """0/1 pixel weights over the region: 0 on the cells of missing dots (and prior masks)."""
-    H, W = prep.img.shape
+def _missing_dot_weights(prep: Prepared, fit: LatticeFit, m1, m2, present: np.ndarray, window=None) -> np.ndarray:
+    """0/1 pixel weights (float32): 0 on the cells of missing dots (and prior masks).
+
+    Over the prepared region, or over ``window`` (row and column slices of it) only.
+    """
+    rows, cols = window if window is not None else (slice(0, prep.img.shape[0]), slice(0, prep.img.shape[1]))
+    H, W = rows.stop - rows.start, cols.stop - cols.start
     kappa = fit.kappa
     c, s = math.cos(fit.theta), math.sin(fit.theta)
-    x0, y0 = prep.xi[0][0], prep.xi[1][0]
+    x0, y0 = prep.xi[0][cols.start], prep.xi[1][rows.start]
     k = kappa / (2 * math.pi)
     A = np.array([[k * c, k * s, (kappa * (c * x0 + s * y0) + fit.phi[0]) / (2 * math.pi) - m1[0]],
                   [-k * s, k * c, (kappa * (-s * x0 + c * y0) + fit.phi[1]) / (2 * math.pi) - m2[0]]])
-    src = present.astype(np.uint8)  # [m2 - m2[0], m1 - m1[0]]
+    src = present.astype(np.float32)  # [m2 - m2[0], m1 - m1[0]]
     # nearest cell centre (cv2 rounds to nearest); outside the sampled cells: keep
     w = cv2.warpAffine(src, A, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                       borderMode=cv2.BORDER_CONSTANT, borderValue=1).astype(np.float32)
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
     if prep.weights is not None:
-        w *= prep.weights
+        w *= prep.weights[rows, cols]
     return w
 
 
@@ -375,7 +379,7 @@ def measure_megarena(
     frac = _dot_fraction(pattern)
 
     # 1. crop fit (biased by the missing dots), gauge, polarity
-    crop = fit_crop(prep, carriers.kappa, carriers.theta, harmonics=harmonics, weighting=weighting)
+    crop = fit_crop(prep, carriers.kappa, carriers.theta, harmonics=harmonics, weighting=weighting, finish=False)
     fit = crop.fit
     check_fit(fit, min_snr)
     bright_dot_gauge(fit)
@@ -385,9 +389,9 @@ def measure_megarena(
     # 2. mask the missing dots of the crop and refit it
     cells = _sample_cells(prep, fit, rs, cs, frac)
     present = cells.score >= 0.5  # unread (NaN) cells are masked too: they may be missing dots
-    w = _missing_dot_weights(prep, fit, cells.m1, cells.m2, present)
+    w = _missing_dot_weights(prep, fit, cells.m1, cells.m2, present, window=crop.window)
     crop = fit_crop(prep, fit.kappa, fit.theta, harmonics=harmonics, weighting=weighting,
-                    phi=fit.phi, weights=w, window=crop.window)
+                    phi=fit.phi, weights=w, window=crop.window, finish=False)
     fit = crop.fit
     check_fit(fit, min_snr)
     bright_dot_gauge(fit)

@@ -126,27 +126,34 @@ class _Grid:
         tx, ty = (np.ones(W), np.ones(H)) if taper is None else (np.asarray(taper[0], float), np.asarray(taper[1], float))
         self.taper = taper
         self.tx, self.ty = tx, ty
-        self.n = float(H * W) if weights is None else float(weights.sum())
-        self.moments = self._moments(tx, ty)
-        self.moments2 = self._moments(tx**2, ty**2) if taper is not None else self.moments
-
-    def _moments(self, tx, ty) -> np.ndarray:
-        px = [tx, tx * self.xi_x, tx * self.xi_x**2]
-        py = [ty, ty * self.xi_y, ty * self.xi_y**2]
-        if self.weights is None:
-            sx = [v.sum() for v in px]
-            sy = [v.sum() for v in py]
-            s = lambda a, b: sx[a] * sy[b]  # noqa: E731  sum of w x^a y^b
+        tapers = [(tx, ty)] if taper is None else [(tx, ty), (tx**2, ty**2)]
+        if weights is None:
+            self.n = float(H * W)
+            moments = [self._moments(lambda a, b, t=t: (t[0] * self.xi_x**a).sum() * (t[1] * self.xi_y**b).sum())
+                       for t in tapers]
         else:
-            w = self.weights  # float32 0/1
-            cols = np.stack(px, axis=1).astype(np.float32)  # (W, 3)
-            rows = np.stack(py, axis=1)  # (H, 3)
-            T = rows.T @ (w @ cols).astype(float)  # T[b, a] = sum w ty y^b tx x^a
-            s = lambda a, b: T[b, a]  # noqa: E731
+            # one pass over the mask for its count and the moments with every taper:
+            # T[i, j] = sum_rows row_i (w @ cols)_j
+            cols = [np.ones(W)] + [t[0] * self.xi_x**a for t in tapers for a in range(3)]
+            Z = np.empty((H, len(cols)), dtype=np.float32)
+            C = np.stack(cols, axis=1).astype(np.float32)
+            split_rows(lambda r0, r1: np.matmul(weights[r0:r1], C, out=Z[r0:r1]), H, W)
+            Z = Z.astype(float)
+            self.n = float(Z[:, 0].sum())
+            moments = []
+            for k, t in enumerate(tapers):
+                rows = np.stack([t[1] * self.xi_y**b for b in range(3)], axis=1)  # (H, 3)
+                T = rows.T @ Z[:, 1 + 3 * k:4 + 3 * k]  # T[b, a] = sum w ty y^b tx x^a
+                moments.append(self._moments(lambda a, b, T=T: T[b, a]))
+        self.moments = moments[0]
+        self.moments2 = moments[-1]
+
+    @staticmethod
+    def _moments(s) -> np.ndarray:
+        """The 3 x 3 matrix of ``s(a, b) = sum w x^a y^b`` for ``(1, x, y)``."""
         return np.array([[s(0, 0), s(1, 0), s(0, 1)],
                          [s(1, 0), s(2, 0), s(1, 1)],
                          [s(0, 1), s(1, 1), s(0, 2)]])
-
 
 
 class _Bases:
@@ -400,6 +407,31 @@ def _pose_gradient(amps, orders, omega, kappa, S, Sx, Sy) -> np.ndarray:
     return g
 
 
+def _phase_bins(xs, ys, p, n: int) -> np.ndarray:
+    """Flat index ``i1 * n + i2`` of the lattice-phase bin of every pixel of the grid
+    ``ys`` x ``xs`` (rows x columns): ``i_k = floor(psi_k n / 2 pi) mod n`` for the two
+    carrier phases at the parameters ``p = (phi1, phi2, theta, kappa)``; ``n`` a power of two.
+
+    Each phase is the outer sum of a column and a row part, both offset by a whole number
+    of cells so that truncation is the floor, and taken modulo ``n`` by a mask. float32
+    and int32: a rounding at a bin edge only moves a pixel to the neighbouring bin.
+    """
+    c, s = math.cos(p[2]), math.sin(p[2])
+    f = n / (2 * math.pi)
+
+    def bins(col_part, row_part):
+        shift = n * math.ceil(1.0 + (np.abs(col_part).max() + np.abs(row_part).max()) / n)
+        b = np.add.outer(row_part.astype(np.float32), (col_part + shift).astype(np.float32)).astype(np.int32)
+        b &= n - 1
+        return b
+
+    b1 = bins((p[3] * c * xs + p[0]) * f, p[3] * s * ys * f)
+    b2 = bins((-p[3] * s * xs + p[1]) * f, p[3] * c * ys * f)
+    b1 *= n
+    b1 += b2
+    return b1.ravel()
+
+
 def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, target: int = 30_000):
     """The residual without its lattice-periodic part, on a subsample of pixels.
 
@@ -424,24 +456,7 @@ def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, targ
         Ds *= grid.weights[::step, ::step]
     Ds, mus = Ds.ravel(), mus.ravel()
     xs, ys = grid.xi_x[::step], grid.xi_y[::step]
-    c, s = math.cos(p[2]), math.sin(p[2])
-    # bin index of each sample's lattice phase: the outer sum of a column and a row part,
-    # both offset by a whole number of cells so that truncation is the floor, and the
-    # index taken modulo n_bins (a power of two) by a mask. float32 and int32: a rounding
-    # at a bin edge only moves a sample to the neighbouring bin.
-    f = n_bins / (2 * math.pi)
-
-    def bins(col_part, row_part):
-        shift = n_bins * math.ceil(1.0 + (np.abs(col_part).max() + np.abs(row_part).max()) / n_bins)
-        b = np.add.outer(row_part.astype(np.float32), (col_part + shift).astype(np.float32)).astype(np.int32)
-        b &= n_bins - 1
-        return b
-
-    b1 = bins((p[3] * c * xs + p[0]) * f, p[3] * s * ys * f)
-    b2 = bins((-p[3] * s * xs + p[1]) * f, p[3] * c * ys * f)
-    b1 *= n_bins
-    b1 += b2
-    idx = b1.ravel()
+    idx = _phase_bins(xs, ys, p, n_bins)
     if grid.weights is None:
         ws = None
         cnt = np.bincount(idx, minlength=n_bins * n_bins).astype(float)
@@ -517,13 +532,7 @@ def _phase_occupancy(grid: "_Grid", kappa, theta, phi, n: int = _CELL_BINS) -> n
         return None
     H, W = w.shape
     step = max(1, int(math.ceil(math.sqrt(H * W / 100_000))))
-    xs, ys = grid.xi_x[::step], grid.xi_y[::step]
-    c, s = math.cos(theta), math.sin(theta)
-    two_pi = 2 * math.pi
-    p1 = (kappa * (c * xs[None, :] + s * ys[:, None]) + phi[0]) % two_pi
-    p2 = (kappa * (-s * xs[None, :] + c * ys[:, None]) + phi[1]) % two_pi
-    idx = (np.minimum((p1 * (n / two_pi)).astype(int), n - 1) * n
-           + np.minimum((p2 * (n / two_pi)).astype(int), n - 1)).ravel()
+    idx = _phase_bins(grid.xi_x[::step], grid.xi_y[::step], (phi[0], phi[1], theta, kappa), n)
     allc = np.bincount(idx, minlength=n * n).astype(float)
     kept = np.bincount(idx, weights=w[::step, ::step].ravel().astype(float), minlength=n * n)
     frac = np.divide(kept, allc, out=np.zeros_like(kept), where=allc > 0)
@@ -672,8 +681,10 @@ def fit_lattice(
     contraction : float or None
         Expected ratio of successive Gauss-Newton steps (the ``contraction`` of a previous
         fit of the same image, e.g. its central crop). With it, the final (synthesising)
-        iterations start as soon as the next step is predicted to be below half the
-        phases' standard uncertainty, saving the cheap iteration that would only confirm it.
+        iterations start as soon as the next step is predicted to be below the phases'
+        standard uncertainty, saving the cheap iteration that would only confirm it: the
+        final step takes it along with the shift to the weighted optimum (about one sigma),
+        within the 3 sigma of the one-step acceptance, and leaves the contraction times that.
     finish : bool
         False: stop once the cheap (non-synthesising) iterations have converged, with the
         noise level and variance model taken from a pixel subsample there, instead of the
@@ -796,7 +807,7 @@ def fit_lattice(
             if step < tol or (scale is not None and step < sigma_phi) or (scale is None and step < 1e-4):
                 # close: the next Newton step lands within ~1 % of sigma; make it the final one
                 final = True
-            elif scale is not None and rho is not None and rho * step < 0.5 * sigma_phi:
+            elif scale is not None and rho is not None and rho * step < sigma_phi:
                 # the next step is predicted to be small beside the noise: the final step
                 # takes it along (what it leaves is rho times smaller again)
                 final = True

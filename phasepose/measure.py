@@ -188,16 +188,21 @@ def fit_crop(prep: Prepared, kappa: float, theta: float, *, harmonics: bool, wei
              phi=None, weights=None, window=None, finish: bool = True) -> CropFit:
     """Fit the central crop (fundamentals and first cross terms), then choose the harmonics.
 
-    ``weights`` (over the prepared region) replaces the prepared weights, e.g. to mask the
-    missing dots of a coded target. ``finish=False``: when the crop is smaller than the
+    ``weights`` (over the prepared region, or over the crop ``window`` alone) replaces the
+    prepared weights, e.g. to mask the missing dots of a coded target. ``finish=False``: when the crop is smaller than the
     region, skip its final synthesising pass (:func:`fit_lattice`); the whole-field fit
     that follows makes its own.
     """
     period = 2 * math.pi / kappa
     rs, cs = window if window is not None else crop_window(prep, period)
     w_all = prep.weights if weights is None else weights
-    sub = prep.img[rs, cs] if w_all is None else prep.img[rs, cs] * w_all[rs, cs]
-    sub_w = None if w_all is None else w_all[rs, cs]
+    if w_all is None:
+        sub_w = None
+    elif w_all.shape == (rs.stop - rs.start, cs.stop - cs.start) and w_all.shape != prep.img.shape:
+        sub_w = w_all  # weights of the window alone
+    else:
+        sub_w = w_all[rs, cs]
+    sub = prep.img[rs, cs] if sub_w is None else prep.img[rs, cs] * sub_w
     xi = (prep.xi[0][cs], prep.xi[1][rs])
     H, W = prep.img.shape
     orders1 = np.array(_FUNDAMENTALS + (_FIRST_CROSS if harmonics else []))
