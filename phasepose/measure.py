@@ -67,7 +67,6 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
     # the noise alone: a large misfit from the harmonics not yet modelled must not hide them
     noise = fit.noise_rms if math.isfinite(fit.noise_rms) else fit.residual_rms
     sigma = noise / math.sqrt(0.5 * grid.n)
-    keep = [0, 1]
     complete = True
     min_sep = 2 * np.pi * 0.5 / n_side  # half a bin: closer aliases cannot be told apart
     wrapped = _wrap_freq(omega)
@@ -76,20 +75,23 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
     significant = (np.abs(amp) >= 4.0 * sigma) & (np.abs(amp) >= 1e-4 * a_ref)
     # near DC or aliased onto its own conjugate (Nyquist): phase not identifiable
     identifiable = (np.hypot(*wrapped.T) >= min_sep) & (np.hypot(*_wrap_freq(2 * wrapped).T) >= min_sep)
-    # pairwise distances of the wrapped frequencies, and of one to the other's conjugate
-    diff = np.hypot(*_wrap_freq(wrapped[:, None, :] - wrapped[None, :, :]).transpose(2, 0, 1))
-    summ = np.hypot(*_wrap_freq(wrapped[:, None, :] + wrapped[None, :, :]).transpose(2, 0, 1))
+    # the fundamentals, then the significant identifiable harmonics, lowest orders first
+    cands = np.concatenate([[0, 1], 2 + np.flatnonzero((significant & identifiable)[2:])])
+    # pairwise distances of their wrapped frequencies, and of one to the other's conjugate
+    wc = wrapped[cands]
+    diff = np.hypot(*_wrap_freq(wc[:, None, :] - wc[None, :, :]).transpose(2, 0, 1))
+    summ = np.hypot(*_wrap_freq(wc[:, None, :] + wc[None, :, :]).transpose(2, 0, 1))
     near = np.minimum(diff, summ) < min_sep
-    high = np.max(np.abs(cand), axis=1) >= 4
-    for m in np.flatnonzero(significant & identifiable):
-        if m < 2:
-            continue
-        if high[m]:
+    high = np.max(np.abs(cand[cands]), axis=1) >= 4
+    kept = [0, 1]  # indices into cands
+    for j in range(2, len(cands)):
+        if high[j]:
             complete = False  # significant high orders: still higher ones may matter
-        if near[m, keep].any():
-            complete = False
+        if near[j, kept].any():
+            complete = False  # collides with a lower order already kept
         else:
-            keep.append(int(m))
+            kept.append(j)
+    keep = cands[kept].tolist()
     info = amp[keep] ** 2 * np.sum(cand[keep] ** 2, axis=1)  # position information ~ a^2 |n|^2
     rank = np.argsort(-info[2:]) + 2
     chosen = [k for k in rank[: _MAX_COMPONENTS - 2] if info[k] >= _MIN_INFO_SHARE * info.sum()]
