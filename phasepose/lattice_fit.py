@@ -12,11 +12,13 @@ carrier wavenumber in rad/px. With uniform weights this is the maximum-likelihoo
 estimator under white Gaussian noise, and for a cosine lattice (four components) the model
 is exact, so the fit has no bias at all.
 
-Each Gauss-Newton iteration costs two passes over the image, both matrix products with
+Each Gauss-Newton iteration is one pass over the image, made of matrix products with
 separable plane-wave bases (a plane wave ``exp(i w.xi)`` is the outer product of a row and
-a column factor): one to synthesise the model, one to project the residual. The gradient
-is exact; the Hessian uses the large-field approximation (components orthogonal), which
-only affects the convergence rate, never the fixed point.
+a column factor). A cheap iteration projects the image and subtracts the model's
+projection, known in closed form; a final one synthesises the model and projects the
+(inverse-variance weighted) residual block by block of rows, which also gives the noise.
+The gradient is exact; the Hessian uses the large-field approximation (components
+orthogonal), which only affects the convergence rate, never the fixed point.
 """
 
 from __future__ import annotations
@@ -169,10 +171,6 @@ class _Bases:
         self.M = col_cs.shape[1] // 2
         self._cols = self._cols32 = self._gram = self._row_y = None
 
-    def __iter__(self):  # cx, sx, cy, sy
-        M = self.M
-        return iter((self.col_cs[:, :M], self.col_cs[:, M:], self.row_cs[:, :M], self.row_cs[:, M:]))
-
     def columns(self) -> np.ndarray:
         """Tapered column factors ``tx [cos, sin, x cos, x sin, 1]`` (W, 4M+1), float64.
 
@@ -192,6 +190,7 @@ class _Bases:
         return self._cols
 
     def columns32(self) -> np.ndarray:
+        """:meth:`columns` in float32, for the products with the image."""
         if self._cols32 is None:
             self._cols32 = self.columns().astype(np.float32)
         return self._cols32
@@ -267,12 +266,6 @@ def _synthesis_factors(a0, amps, Phi, bases: _Bases):
     right_t[:M2] = bases.col_cs.T
     right_t[M2] = 1.0
     return left, right_t
-
-
-def _synthesise(a0, amps, Phi, bases: _Bases, grid: _Grid) -> np.ndarray:
-    """Model image (float32) ``a0 + sum a_m cos(w_m . xi + Phi_m)``."""
-    left, right_t = _synthesis_factors(a0, amps, Phi, bases)
-    return left @ right_t
 
 
 # Rows per block of the synthesising pass: blocks of about 256 kB stay in the L2 cache, and
