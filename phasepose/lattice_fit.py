@@ -800,6 +800,10 @@ def fit_lattice(
             if step < tol or (scale is not None and step < sigma_phi) or (scale is None and step < 1e-4):
                 # close: the next Newton step lands within ~1 % of sigma; make it the final one
                 final = True
+            elif step < _ROUNDING_FLOOR and step > 0.3 * prev_step:
+                # stalled at the float32 rounding of the image's projection (noise-free
+                # images: ~1e-8 rad, above tol): the synthesising pass takes over
+                final = True
             elif scale is not None and rho is not None and rho * step < sigma_phi:
                 # the next step is predicted to be small beside the noise: the final step
                 # takes it along (what it leaves is rho times smaller again)

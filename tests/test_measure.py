@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import phasepose
@@ -105,6 +105,8 @@ def test_noise_free_bias_sweep(size):
 
 
 @settings(max_examples=25, deadline=None)
+# found by hypothesis: the cheap iterations stalled at the float32 rounding of the projection
+@example(period=4.0, theta=0.0, tx=-4.2764396566702345, ty=0.0, h=133, w=182)
 @given(
     period=st.floats(4.0, 20.0),
     theta=st.floats(-math.pi, math.pi),
