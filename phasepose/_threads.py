@@ -57,6 +57,17 @@ def limited_blas(fun):
     return wrapper
 
 
+def _forget_pool() -> None:
+    # a forked child has none of the parent's threads: it must start its own pool
+    global _pool, _pool_lock
+    _pool = None
+    _pool_lock = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
+
+
 def _executor() -> concurrent.futures.ThreadPoolExecutor:
     global _pool
     with _pool_lock:

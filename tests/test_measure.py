@@ -330,3 +330,34 @@ def test_pass_threads_do_not_change_the_result(monkeypatch):
     assert 720 * 800 // threads._MIN_PIXELS_PER_THREAD >= 2  # the field pass is shared
     for name in ("x_um", "y_um", "theta_rad", "pixel_size_um", "sigma_x_um"):
         assert abs(getattr(a, name) - getattr(b, name)) <= 1e-9 * max(1.0, abs(getattr(a, name))), name
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs os.fork")
+def test_pass_threads_work_in_a_forked_child():
+    # a child forked after the pass threads ran has none of them: it must make its own pool
+    # (an inherited pool would wait forever for threads that do not exist)
+    import multiprocessing as mp
+
+    import phasepose._threads as threads
+
+    out = []
+    threads.split_rows(lambda r0, r1: out.append((r0, r1)), 4096, 1024)
+    assert len(out) == min(threads.PASS_THREADS, 4096 * 1024 // threads._MIN_PIXELS_PER_THREAD)
+    ctx = mp.get_context("fork")
+    with ctx.Pool(1) as pool:
+        res = pool.apply_async(_split_rows_parts, (4096, 1024))
+        assert res.get(timeout=30) == len(out)
+
+
+def _split_rows_parts(n_rows, row_size):
+    import phasepose._threads as threads
+
+    parts = []
+    lock = __import__("threading").Lock()
+
+    def work(r0, r1):
+        with lock:
+            parts.append((r0, r1))
+
+    threads.split_rows(work, n_rows, row_size)
+    return len(parts)
