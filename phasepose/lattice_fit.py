@@ -576,12 +576,17 @@ def _cell_trig(orders_key: bytes, n: int):
 
 
 def _model_minimum(a0, amps, orders) -> float:
-    """A lower bound of the model over the lattice cell: its minimum on the cell grid less
-    2 % of the harmonics' total amplitude (between grid points a sum of cosines of orders
-    up to 5 dips below the grid's minimum by well under that)."""
+    """A lower bound of the model over the lattice cell.
+
+    Its minimum on the cell grid (spacing ``h = 2 pi / n`` in both phases) less the most a
+    smooth function can dip between grid points: at the true minimum the gradient is
+    zero, the nearest grid point is within ``h / sqrt(2)``, and the Hessian of ``a cos(n .
+    psi)`` has norm ``|a| |n|^2``, so the dip is at most ``(h^2 / 4) sum |a| |n|^2``.
+    """
     C, _ = _cell_trig(np.asarray(orders, dtype=np.int64).tobytes(), _CELL_BINS)
-    spread = float(np.abs(amps).sum())
-    return a0 + float(np.min(amps @ C)) - 0.02 * spread
+    h = 2 * math.pi / _CELL_BINS
+    curvature = float(np.sum(np.abs(amps) * np.sum(np.asarray(orders, float) ** 2, axis=1)))
+    return a0 + float(np.min(amps @ C)) - 0.25 * h * h * curvature
 
 
 def _variance_of(mu, variance):

@@ -115,10 +115,15 @@ def test_mask_moments_in_one_pass_equal_direct_sums():
 
 
 def test_model_minimum_is_a_lower_bound():
+    # up to the highest candidate orders (5), where the 32-point cell grid is coarse
+    orders = np.array([(1, 0), (0, 1), (1, 1), (1, -1), (3, 0), (0, 3), (5, 0), (0, 5), (5, 1), (1, -5), (3, 3)])
     rng = np.random.default_rng(3)
-    for _ in range(20):
-        amps = rng.normal(0, 1, len(ORDERS))
-        t = np.linspace(0, 2 * math.pi, 400, endpoint=False)
-        p1, p2 = np.meshgrid(t, t, indexing="ij")
-        mu = sum(a * np.cos(n1 * p1 + n2 * p2) for a, (n1, n2) in zip(amps, ORDERS))
-        assert lf._model_minimum(0.0, amps, ORDERS) <= mu.min()
+    t = np.linspace(0, 2 * math.pi, 600, endpoint=False)
+    p1, p2 = np.meshgrid(t, t, indexing="ij")
+    waves = np.array([np.cos(n1 * p1 + n2 * p2) for n1, n2 in orders])
+    for k in range(40):
+        amps = rng.normal(0, 1, len(orders)) * (1.0 if k % 2 else 1.0 / (1 + np.abs(orders).sum(axis=1)))
+        mu = np.tensordot(amps, waves, axes=1)
+        bound = lf._model_minimum(0.0, amps, orders)
+        assert bound <= mu.min()
+        assert bound >= mu.min() - 0.3 * np.abs(amps).sum()  # and not uselessly low
