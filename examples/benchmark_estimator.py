@@ -72,13 +72,24 @@ def lattice_errors(t_est_px, th_est, t_true_px, th_true, period_px):
 
 def median_time(fn, reps):
     """Median and minimum wall time (s) of ``fn()`` over ``reps`` calls (after one warm-up)."""
-    fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
+    return interleaved_times({"fn": fn}, reps)["fn"]
+
+
+def interleaved_times(fns, reps):
+    """``{name: (median, minimum)}`` wall times (s) of each function over ``reps`` rounds.
+
+    Each round calls every function once, in turn (after one warm-up each), so that the
+    shared machine's drifts in speed affect all of them alike and their ratios stay fair.
+    """
+    for fn in fns.values():
         fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)), float(np.min(ts))
+    ts = {name: [] for name in fns}
+    for _ in range(reps):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            ts[name].append(time.perf_counter() - t0)
+    return {name: (float(np.median(v)), float(np.min(v))) for name, v in ts.items()}
 
 
 def camera(shape, period_px, **kw):
@@ -385,7 +396,7 @@ def speed(args):
     import scipy.fft as sfft
     import synth
 
-    say("\n== 4. Speed (medians; the machine is shared, see the load average) ==")
+    say("\n== 4. Speed (medians of interleaved calls; the machine is shared, see the load average) ==")
     out = {}
     pat = pattern("square")
     gen = np.random.default_rng([args.seed, 4])
@@ -394,9 +405,9 @@ def speed(args):
         cam = camera(shape, per, bit_depth=8, prnu=0.005, dsnu_e=1.0)
         img = synth.render(pat, (0.7, -1.9, -0.1426), cam, rng=gen)
         a32 = img.astype(np.float32)
-        t_m, t_m_min = median_time(lambda: phasepose.measure(img, pat), args.reps)
-        t_f1, _ = median_time(lambda: sfft.rfft2(a32), args.reps)
-        t_f2, _ = median_time(lambda: sfft.rfft2(a32, workers=-1), args.reps)
+        t = interleaved_times({"measure": lambda: phasepose.measure(img, pat), "rfft2": lambda: sfft.rfft2(a32),
+                               "rfft2 all": lambda: sfft.rfft2(a32, workers=-1)}, args.reps)
+        (t_m, t_m_min), (t_f1, _), (t_f2, _) = t["measure"], t["rfft2"], t["rfft2 all"]
         m = phasepose.measure(img, pat)
         say(f"  {shape[0]}x{shape[1]} uint8 (rows x cols), {per} px/period, square dots: measure median "
             f"{1e3 * t_m:.2f} ms (min {1e3 * t_m_min:.2f}); rfft2 float32 median {1e3 * t_f1:.2f} ms "
@@ -482,10 +493,10 @@ def peer_bias_and_time(args, peers):
         ref = synth.render(pat, (0.0, 0.0, th), cam, rng=gen).astype(np.float32)
         img = synth.render(pat, (1.1, -0.6, th), cam, rng=gen)
         f32 = img.astype(np.float32)
-        row = {"phasepose.measure": median_time(lambda: phasepose.measure(img, pat), args.reps)[0]}
-        for name, fn in peers.items():
-            row[name] = median_time(lambda fn=fn: fn(ref, f32), args.reps)[0]
-        say(f"  time per call, {shape[0]}x{shape[1]} square dots ({args.reps} reps, median; peers get float32 "
+        fns = {"phasepose.measure": lambda: phasepose.measure(img, pat)}
+        fns.update({name: (lambda fn=fn: fn(ref, f32)) for name, fn in peers.items()})
+        row = {name: t[0] for name, t in interleaved_times(fns, args.reps).items()}
+        say(f"  time per call, {shape[0]}x{shape[1]} square dots ({args.reps} reps, interleaved, median; peers get float32 "
             f"arrays, phasepose the uint16 image; load average {os.getloadavg()[0]:.2f}):")
         for name, t in row.items():
             say(f"    {name}: {1e3 * t:.2f} ms")
