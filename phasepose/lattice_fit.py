@@ -359,6 +359,17 @@ def _project(D: np.ndarray, Phi, bases: _Bases, grid: _Grid):
     return _reduce_rows(_image_rows(D, bases, grid), Phi, bases, grid)
 
 
+def _component_sums(D: np.ndarray, Phi, bases: _Bases) -> np.ndarray:
+    """``S = sum D e^{i Psi}`` alone (untapered), e.g. for judging amplitudes: half the
+    columns of :func:`_project`, which also gives the coordinate moments."""
+    M = bases.M
+    Z = (D @ bases.col_cs.astype(np.float32)).astype(float)  # (H, 2M): [C, S] per row
+    row = bases.row_cs
+    re = np.einsum("rm,rm->m", row[:, :M], Z[:, :M]) - np.einsum("rm,rm->m", row[:, M:], Z[:, M:])
+    im = np.einsum("rm,rm->m", row[:, M:], Z[:, :M]) + np.einsum("rm,rm->m", row[:, :M], Z[:, M:])
+    return np.exp(1j * Phi) * (re + 1j * im)
+
+
 def _residual_projection(image, a0, amps, Phi, bases: _Bases, grid: _Grid, image_rows=None):
     """Projections of the weighted residual ``w (image - mu)``, ``w = mask * taper``.
 

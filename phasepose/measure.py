@@ -57,12 +57,12 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
     significant at the highest candidate orders, beyond which more may hide)."""
     cand = np.array(_FUNDAMENTALS + _CANDIDATES)
     omega = component_frequencies(cand, fit.kappa, fit.theta)
-    from .lattice_fit import _bases, _Grid, _project  # local: private helpers of the fit
+    from .lattice_fit import _bases, _component_sums, _Grid  # local: private helpers of the fit
 
     grid = _Grid(xi[0], xi[1], weights)
     # image is mean-subtracted (and weighted): the projection is the amplitude of each order,
     # up to leakage of order 1/periods from the others, enough to judge significance.
-    S, _, _, _ = _project(image, cand @ fit.phi, _bases(cand, fit.kappa, fit.theta, grid), grid)
+    S = _component_sums(image, cand @ fit.phi, _bases(cand, fit.kappa, fit.theta, grid))
     amp = S.real / (0.5 * grid.n)
     # the noise alone: a large misfit from the harmonics not yet modelled must not hide them
     noise = fit.noise_rms if math.isfinite(fit.noise_rms) else fit.residual_rms
