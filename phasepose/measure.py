@@ -191,9 +191,9 @@ def fit_crop(prep: Prepared, kappa: float, theta: float, *, harmonics: bool, wei
     """Fit the central crop (fundamentals and first cross terms), then choose the harmonics.
 
     ``weights`` (over the prepared region, or over the crop ``window`` alone) replaces the
-    prepared weights, e.g. to mask the missing dots of a coded target. ``finish=False``: when the crop is smaller than the
-    region, skip its final synthesising pass (:func:`fit_lattice`); the whole-field fit
-    that follows makes its own.
+    prepared weights, e.g. to mask the missing dots of a coded target. ``finish=False``:
+    when the crop is smaller than the region, skip its final synthesising pass
+    (:func:`fit_lattice`); the whole-field fit that follows makes its own.
     """
     period = 2 * math.pi / kappa
     rs, cs = window if window is not None else crop_window(prep, period)
