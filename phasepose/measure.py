@@ -131,7 +131,10 @@ def prepare_image(image, roi=None, mask=None) -> Prepared:
     (rows, cols), weights = region_weights(arr.shape, roi, mask)
     region = arr[rows, cols]
     sat = saturation_level(arr)
-    lo, hi = (region.min(), region.max()) if np.issubdtype(arr.dtype, np.integer) else (None, None)
+    integer = np.issubdtype(arr.dtype, np.integer)
+    hi = region.max() if integer else None
+    # unsigned images are never below 0 (their constancy is told by the sum, below)
+    lo = (0 if np.issubdtype(arr.dtype, np.unsignedinteger) else region.min()) if integer else None
     if sat is not None and hi >= sat:
         saturated = region >= sat
         n_sat = int(saturated.sum())
@@ -146,21 +149,22 @@ def prepare_image(image, roi=None, mask=None) -> Prepared:
     if n_used < 0.1 * region.size:
         raise PatternNotFoundError("fewer than 10 % of the pixels are left after masking")
     if weights is None:
-        if lo is not None and lo == hi:
-            raise PatternNotFoundError("the image is constant: no lattice to measure")
         # integer images: an exact integer sum; the mean only centres the data (a0 is fitted)
-        if lo is None:
+        if not integer:
             total = region.sum(dtype=np.float64)
         else:  # a 32-bit accumulator is twice as fast where it cannot overflow
             wide = lo < 0 or float(hi) * region.size >= 2.0**32
             total = region.sum(dtype=np.int64 if wide else np.uint32)
+            # every pixel at the maximum (unsigned), or minimum == maximum (signed): constant
+            if lo == hi or int(total) == int(hi) * region.size:
+                raise PatternNotFoundError("the image is constant: no lattice to measure")
         img = np.subtract(region, np.float32(float(total) / n_used), dtype=np.float32)
     else:
         img = np.array(region, dtype=np.float32)
         mean = float((img * weights).sum(dtype=np.float64)) / n_used
         img -= np.float32(mean)
         img *= weights
-    if (lo is None or weights is not None) and not np.any(img):
+    if (not integer or weights is not None) and not np.any(img):
         raise PatternNotFoundError("the image is constant: no lattice to measure")
     return Prepared(arr.shape, rows, cols, img, weights, _coords(arr.shape, rows, cols))
 
