@@ -180,9 +180,20 @@ def test_uint8_saturated_pixels_are_ignored_but_mostly_saturated_refused():
 PAT = PeriodicPattern(period_um=9.0)
 
 
-def test_constant_image():
+@pytest.mark.parametrize("value, dtype", [(7, np.uint8), (0, np.uint16), (-3, np.int16), (1000, np.int32),
+                                          (2.5, np.float32), (0.0, np.float64)])
+def test_constant_image(value, dtype):
     with pytest.raises(PatternNotFoundError, match="constant"):
-        phasepose.measure(np.full((128, 128), 7, np.uint8), PAT)
+        phasepose.measure(np.full((128, 128), value, dtype), PAT)
+
+
+def test_nearly_constant_unsigned_image_is_not_called_constant():
+    # one pixel below the rest: not constant (the sum test must not round it away)
+    img = np.full((128, 128), 200, np.uint16)
+    img[5, 7] = 199
+    with pytest.raises(PatternNotFoundError) as err:
+        phasepose.measure(img, PAT)
+    assert "constant" not in str(err.value)
 
 
 def test_pure_noise_false_alarm_rate():
