@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .lattice_fit import _Grid
+from .lattice_fit import _Grid, _residual_rows
 from .spectrum import hann_window
 
 __all__ = ["AffineCarrierFit", "fit_affine_carriers"]
@@ -126,16 +126,14 @@ def fit_affine_carriers(
     for it in range(1, max_iter + 1):
         ex = np.exp(1j * np.outer(x, k[:, 0]))  # (W, 2)
         ey = np.exp(1j * (np.outer(y, k[:, 1]) + phi[None, :]))  # (H, 2)
-        # model: a0 + sum_a A_a Re(ey_a ex_a) = left @ right.T (rank 5)
-        left = np.concatenate([ey.real * amps, -ey.imag * amps, np.full((H, 1), a0)], axis=1)
-        right = np.concatenate([ex.real, ex.imag, np.ones((W, 1))], axis=1)
-        D = img - (left.astype(np.float32) @ right.T.astype(np.float32))
-        if mask is not None:
-            D *= mask
-        # projections of w D on e^{-i psi}, x e^{-i psi} (columns) and the mean (ones)
+        # model: a0 + sum_a A_a Re(ey_a ex_a) = left @ right_t (rank 5)
+        left = np.concatenate([ey.real * amps, -ey.imag * amps, np.full((H, 1), a0)], axis=1).astype(np.float32)
+        right_t = np.concatenate([ex.real.T, ex.imag.T, np.ones((1, W))], axis=0).astype(np.float32)
+        # projections of w D on e^{-i psi}, x e^{-i psi} (columns) and the mean (ones), with the
+        # residual D synthesised block by block of rows (the lattice fit's pass)
         cols = np.concatenate([ex.conj(), x[:, None] * ex.conj()], axis=1) * wx[:, None]  # (W, 4) complex
         cols_r = np.concatenate([cols.real, cols.imag, wx[:, None]], axis=1).astype(np.float32)  # (W, 9)
-        Z = (D @ cols_r).astype(float)  # (H, 9)
+        Z, _ = _residual_rows(img, mask, left, right_t, cols_r, None, 0.0)  # (H, 9)
         z = Z[:, :4] + 1j * Z[:, 4:8]  # sum_x w_x D e^{-i k_x x} (and times x), per row
         eyc = ey.conj() * wy[:, None]
         S = np.sum(eyc * z[:, :2], axis=0)  # sum w D e^{-i psi_a}

@@ -391,7 +391,7 @@ def measure_megarena(
     present = cells.score >= 0.5  # unread (NaN) cells are masked too: they may be missing dots
     w = _missing_dot_weights(prep, fit, cells.m1, cells.m2, present, window=crop.window)
     crop = fit_crop(prep, fit.kappa, fit.theta, harmonics=harmonics, weighting=weighting,
-                    phi=fit.phi, weights=w, window=crop.window, finish=False)
+                    phi=fit.phi, crop_weights=w, window=crop.window, finish=False)
     fit = crop.fit
     check_fit(fit, min_snr)
     bright_dot_gauge(fit)

@@ -131,8 +131,11 @@ class _Grid:
         tapers = [(tx, ty)] if taper is None else [(tx, ty), (tx**2, ty**2)]
         if weights is None:
             self.n = float(H * W)
-            moments = [self._moments(lambda a, b, t=t: (t[0] * self.xi_x**a).sum() * (t[1] * self.xi_y**b).sum())
-                       for t in tapers]
+            moments = []
+            for tx_, ty_ in tapers:
+                sx = [float((tx_ * self.xi_x**a).sum()) for a in range(3)]
+                sy = [float((ty_ * self.xi_y**b).sum()) for b in range(3)]
+                moments.append(self._moments(lambda a, b, sx=sx, sy=sy: sx[a] * sy[b]))
         else:
             # one pass over the mask for its count and the moments with every taper:
             # T[i, j] = sum_rows row_i (w @ cols)_j
@@ -328,21 +331,23 @@ def _model_rows(a0, amps, Phi, bases: _Bases) -> np.ndarray:
             + a0 * bases.columns().sum(axis=0)[None, :])
 
 
+def _row_sums(row_cs: np.ndarray, Zr: np.ndarray) -> np.ndarray:
+    """``sum_r (cy + i sy)(C + i S)`` per component for each pair ``[C, S]`` of ``Zr``
+    (H, 2K, M), in real sums: (K, M) complex."""
+    M = Zr.shape[2]
+    c = np.einsum("rm,rkm->km", row_cs[:, :M], Zr)
+    s = np.einsum("rm,rkm->km", row_cs[:, M:], Zr)
+    return (c[0::2] - s[1::2]) + 1j * (s[0::2] + c[1::2])
+
+
 def _reduce_rows(Z: np.ndarray, Phi, bases: _Bases, grid: _Grid):
     """Sums ``S = sum D e^{i Psi}``, ``Sx = sum D xi_x e^{i Psi}``, ``Sy = sum D xi_y e^{i Psi}``
     and ``sum D`` from the row projections ``Z = D @ cols``."""
     H, M = Z.shape[0], bases.M
-    # Z = [C, S, xC, xS, 1] per row; sum_r (cy + i sy)(C + i S) and the like, in real sums
-    Zr = Z[:, :4 * M].reshape(H, 4, M)
-    row, row_y = bases.row_cs, bases.row_y()
-    c = np.einsum("rm,rkm->km", row[:, :M], Zr)
-    s = np.einsum("rm,rkm->km", row[:, M:], Zr)
-    cY = np.einsum("rm,rkm->km", row_y[:, :M], Zr[:, :2])
-    sY = np.einsum("rm,rkm->km", row_y[:, M:], Zr[:, :2])
+    Zr = Z[:, :4 * M].reshape(H, 4, M)  # [C, S, xC, xS] per row
     ph = np.exp(1j * Phi)
-    S = ph * ((c[0] - s[1]) + 1j * (s[0] + c[1]))
-    Sx = ph * ((c[2] - s[3]) + 1j * (s[2] + c[3]))
-    Sy = ph * ((cY[0] - sY[1]) + 1j * (sY[0] + cY[1]))
+    S, Sx = ph * _row_sums(bases.row_cs, Zr)
+    Sy = ph * _row_sums(bases.row_y(), Zr[:, :2])[0]
     return S, Sx, Sy, float(Z[:, 4 * M].sum())
 
 
@@ -354,20 +359,11 @@ def _image_rows(D: np.ndarray, bases: _Bases, grid: _Grid) -> np.ndarray:
     return _tapered_rows(Z.astype(float), grid)
 
 
-def _project(D: np.ndarray, Phi, bases: _Bases, grid: _Grid):
-    """Projections of an image ``D`` (tapered) on the components: one matrix product."""
-    return _reduce_rows(_image_rows(D, bases, grid), Phi, bases, grid)
-
-
 def _component_sums(D: np.ndarray, Phi, bases: _Bases) -> np.ndarray:
     """``S = sum D e^{i Psi}`` alone (untapered), e.g. for judging amplitudes: half the
-    columns of :func:`_project`, which also gives the coordinate moments."""
-    M = bases.M
+    columns of a full projection, which also gives the coordinate moments."""
     Z = (D @ bases.col_cs.astype(np.float32)).astype(float)  # (H, 2M): [C, S] per row
-    row = bases.row_cs
-    re = np.einsum("rm,rm->m", row[:, :M], Z[:, :M]) - np.einsum("rm,rm->m", row[:, M:], Z[:, M:])
-    im = np.einsum("rm,rm->m", row[:, M:], Z[:, :M]) + np.einsum("rm,rm->m", row[:, :M], Z[:, M:])
-    return np.exp(1j * Phi) * (re + 1j * im)
+    return np.exp(1j * Phi) * _row_sums(bases.row_cs, Z.reshape(Z.shape[0], 2, bases.M))[0]
 
 
 def _residual_projection(image, a0, amps, Phi, bases: _Bases, grid: _Grid, image_rows=None):
@@ -615,7 +611,6 @@ def _hessians(amps, G, moments, cells):
     AG = (A @ G.reshape(M, 12)).reshape(M, 4, 3)  # sum_n A_mn G_n
     Hp = GM.transpose(1, 0, 2).reshape(4, 3 * M) @ AG.transpose(1, 0, 2).reshape(4, 3 * M).T
     n = moments[0, 0]  # sum of the spatial weights
-    M = len(amps)
     Ha = np.empty((M + 1, M + 1))
     Ha[0, 0] = w
     Ha[0, 1:] = Ha[1:, 0] = c1

@@ -191,23 +191,20 @@ def crop_window(prep: Prepared, period: float) -> tuple[slice, slice]:
 
 
 def fit_crop(prep: Prepared, kappa: float, theta: float, *, harmonics: bool, weighting: str,
-             phi=None, weights=None, window=None, finish: bool = True) -> CropFit:
+             phi=None, crop_weights=None, window=None, finish: bool = True) -> CropFit:
     """Fit the central crop (fundamentals and first cross terms), then choose the harmonics.
 
-    ``weights`` (over the prepared region, or over the crop ``window`` alone) replaces the
-    prepared weights, e.g. to mask the missing dots of a coded target. ``finish=False``:
-    when the crop is smaller than the region, skip its final synthesising pass
-    (:func:`fit_lattice`); the whole-field fit that follows makes its own.
+    ``crop_weights`` (over the crop ``window`` alone) replaces the prepared weights there,
+    e.g. to mask the missing dots of a coded target. ``finish=False``: when the crop is
+    smaller than the region, skip its final synthesising pass (:func:`fit_lattice`); the
+    whole-field fit that follows makes its own.
     """
     period = 2 * math.pi / kappa
     rs, cs = window if window is not None else crop_window(prep, period)
-    w_all = prep.weights if weights is None else weights
-    if w_all is None:
-        sub_w = None
-    elif w_all.shape == (rs.stop - rs.start, cs.stop - cs.start) and w_all.shape != prep.img.shape:
-        sub_w = w_all  # weights of the window alone
+    if crop_weights is not None:
+        sub_w = crop_weights
     else:
-        sub_w = w_all[rs, cs]
+        sub_w = None if prep.weights is None else prep.weights[rs, cs]
     sub = prep.img[rs, cs] if sub_w is None else prep.img[rs, cs] * sub_w
     xi = (prep.xi[0][cs], prep.xi[1][rs])
     H, W = prep.img.shape

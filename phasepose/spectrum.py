@@ -58,8 +58,11 @@ class CarrierEstimate:
 
 @lru_cache(maxsize=16)
 def hann_window(n: int) -> np.ndarray:
-    """Hann window over ``n`` samples (float64), zero half a sample outside both ends."""
-    return 0.5 - 0.5 * np.cos(2 * np.pi * (np.arange(n) + 0.5) / n)
+    """Hann window over ``n`` samples (float64, read-only: cached), zero half a sample
+    outside both ends."""
+    w = 0.5 - 0.5 * np.cos(2 * np.pi * (np.arange(n) + 0.5) / n)
+    w.setflags(write=False)
+    return w
 
 
 def _hann(n: int) -> np.ndarray:
