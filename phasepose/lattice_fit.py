@@ -211,34 +211,48 @@ class _Bases:
         return self._row_y
 
 
-def _bases(orders: np.ndarray, kappa: float, theta: float, grid: _Grid) -> _Bases:
-    """Row and column plane-wave factors (cos, sin) of the components of ``orders`` (M, 2).
+# Block length of the plane-wave tables (:func:`_plane_waves`).
+_WAVE_BLOCK = 32
 
-    A component's wave is ``e1^n1 e2^n2`` with ``e1``, ``e2`` the fundamentals' waves, so
-    two complex exponentials per axis and a few products replace M of them (several
-    times cheaper; the products lose only a few ulp).
+
+def _plane_waves(coord: np.ndarray, freqs: np.ndarray) -> np.ndarray:
+    """``exp(i freqs x)`` (N, K) at the coordinates ``x = coord`` (N,).
+
+    Pixel coordinates are evenly spaced, ``x_j = x_0 + j d``: then
+    ``e^{i f x_j} = e^{i f (x_0 + r d)} e^{i f q B d}`` for ``j = q B + r``, the product of
+    two small tables of ``B`` and ``N / B`` rows, which is several times cheaper than N K
+    complex exponentials and as exact (each factor is one exponential; the product adds
+    one rounding).
     """
-    c, s = math.cos(theta), math.sin(theta)
-    w1 = (kappa * c, kappa * s)  # frequency of order (1, 0), rad/px
-    w2 = (-kappa * s, kappa * c)  # order (0, 1)
-    orders = np.asarray(orders)
-    n_max = int(np.abs(orders).max())
-    M = orders.shape[0]
+    n = coord.size
+    d = float(coord[1] - coord[0]) if n > 1 else 1.0
+    j = np.arange(n)
+    if n < 4 * _WAVE_BLOCK or not np.array_equal(coord, coord[0] + d * j):
+        return np.exp(1j * np.multiply.outer(coord, freqs))
+    B = _WAVE_BLOCK
+    nb = -(-n // B)
+    lo = np.exp(1j * np.multiply.outer(coord[0] + d * j[:B], freqs))  # (B, K)
+    hi = np.exp(1j * np.multiply.outer((B * d) * j[:nb], freqs))  # (nb, K)
+    return (hi[:, None, :] * lo[None, :, :]).reshape(nb * B, -1)[:n]
 
-    def factors(coord, f1, f2):
-        e = np.exp(1j * np.outer(np.array([f1, f2]), coord))  # (2, N)
-        powers = np.empty((2, 2 * n_max + 1, coord.size), dtype=complex)
-        powers[:, n_max] = 1.0
-        for n in range(1, n_max + 1):
-            powers[:, n_max + n] = powers[:, n_max + n - 1] * e
-        powers[:, :n_max] = np.conj(powers[:, :n_max:-1])  # e^-n, for n = n_max .. 1
-        wave = (powers[0, orders[:, 0] + n_max] * powers[1, orders[:, 1] + n_max]).T  # (N, M)
+
+def _bases(orders: np.ndarray, kappa: float, theta: float, grid: _Grid) -> _Bases:
+    """Row and column plane-wave factors (cos, sin) of the components of ``orders`` (M, 2)."""
+    c, s = math.cos(theta), math.sin(theta)
+    orders = np.asarray(orders)
+    M = orders.shape[0]
+    # frequencies of the components along x (columns) and y (rows), rad/px
+    wx = kappa * (orders[:, 0] * c - orders[:, 1] * s)
+    wy = kappa * (orders[:, 0] * s + orders[:, 1] * c)
+
+    def factors(coord, freqs):
+        wave = _plane_waves(coord, freqs)
         cs = np.empty((coord.size, 2 * M))
         cs[:, :M] = wave.real
         cs[:, M:] = wave.imag
         return cs
 
-    return _Bases(factors(grid.xi_x, w1[0], w2[0]), factors(grid.xi_y, w1[1], w2[1]), grid)
+    return _Bases(factors(grid.xi_x, wx), factors(grid.xi_y, wy), grid)
 
 
 def _phase_rotation(amps, Phi) -> np.ndarray:
@@ -322,13 +336,17 @@ def _residual_rows(image, weights, left, right_t, cols_t, variance, mu_min: floa
 
 
 def _tapered_rows(Z: np.ndarray, grid: _Grid) -> np.ndarray:
-    return Z if grid.taper is None else Z * grid.ty[:, None]
+    """Row projections times the row taper, in place (the callers own ``Z``)."""
+    if grid.taper is not None:
+        Z *= grid.ty[:, None]
+    return Z
 
 
 def _model_rows(a0, amps, Phi, bases: _Bases) -> np.ndarray:
     """Row projections ``mu @ columns`` of the model, from its low-rank form (no pixel pass)."""
-    return (bases.row_cs @ (_phase_rotation(amps, Phi) @ bases.gram())
-            + a0 * bases.columns().sum(axis=0)[None, :])
+    Z = bases.row_cs @ (_phase_rotation(amps, Phi) @ bases.gram())
+    Z += a0 * bases.columns().sum(axis=0)
+    return Z
 
 
 def _row_sums(row_cs: np.ndarray, Zr: np.ndarray) -> np.ndarray:
@@ -377,7 +395,8 @@ def _residual_projection(image, a0, amps, Phi, bases: _Bases, grid: _Grid, image
     if grid.weights is None:
         if image_rows is None:
             image_rows = _image_rows(image, bases, grid)
-        Z = image_rows - _tapered_rows(_model_rows(a0, amps, Phi, bases), grid)
+        Z = _tapered_rows(_model_rows(a0, amps, Phi, bases), grid)
+        np.subtract(image_rows, Z, out=Z)
         return _reduce_rows(Z, Phi, bases, grid)
     left, right_t = _synthesis_factors(a0, amps, Phi, bases)
     Z, _ = _residual_rows(image, grid.weights, left, right_t, bases.columns32(), None, 0.0)
@@ -414,7 +433,8 @@ def _phase_bins(xs, ys, p, n: int) -> np.ndarray:
 
     Each phase is the outer sum of a column and a row part, both offset by a whole number
     of cells so that truncation is the floor, and taken modulo ``n`` by a mask. float32
-    and int32: a rounding at a bin edge only moves a pixel to the neighbouring bin.
+    and int32: a rounding at a bin edge only moves a pixel to the neighbouring bin. The
+    result is ``intp``, which ``bincount`` and ``take`` use without a conversion of their own.
     """
     c, s = math.cos(p[2]), math.sin(p[2])
     f = n / (2 * math.pi)
@@ -429,7 +449,7 @@ def _phase_bins(xs, ys, p, n: int) -> np.ndarray:
     b2 = bins((-p[3] * s * xs + p[1]) * f, p[3] * c * ys * f)
     b1 *= n
     b1 += b2
-    return b1.ravel()
+    return b1.ravel().astype(np.intp)
 
 
 def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, target: int = 30_000):
@@ -466,7 +486,7 @@ def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, targ
         cnt = np.bincount(idx, weights=ws, minlength=n_bins * n_bins)
         tot = np.bincount(idx, weights=Ds * ws, minlength=n_bins * n_bins)
     mean = np.divide(tot, cnt, out=np.zeros_like(tot), where=cnt > 0)
-    r = Ds - mean[idx]
+    r = Ds - mean.take(idx)
     if ws is None:
         n_w = float(Ds.size)
         ss_rate = float(np.dot(Ds, Ds)) / max(n_w, 1.0)
@@ -743,6 +763,21 @@ def fit_lattice(
     rho = None if contraction is None else max(float(contraction), _MIN_CONTRACTION)
     observed = []
     it = 0
+
+    def noise_at(a0, amps, Phi, p, bases):
+        """The noise sample of the model at these parameters (:func:`_noise_sample`)."""
+        nonlocal ss, variance, noise_rms
+        left, right_t = _synthesis_factors(a0, amps, Phi, bases)
+        # The noise alone: the residual minus its lattice-periodic part (what the
+        # harmonics left unmodelled), on a pixel subsample; the residual's mean square
+        # from the same subsample (a quality figure: 0.4 % precision is plenty).
+        r_n, mu_n, w_n, n_eff, ss_rate = _noise_sample(image, left, right_t, grid, p)
+        ss = ss_rate * grid.n
+        if variance is None and weighting != "none":
+            variance = _variance_model_from(r_n, mu_n, w_n, n_eff, a0, amps)
+        noise_rms = math.sqrt(float(np.sum(r_n**2)) / max(n_eff, 1.0))
+        return left, right_t, r_n, mu_n, n_eff
+
     while it < max_iter:
         it += 1
         if bases is None:
@@ -751,20 +786,7 @@ def fit_lattice(
             S, Sx, Sy, Ssum = _residual_projection(image, a0, amps, Phi, bases, grid,
                                                    image_rows=image_rows if it == 1 else None)
         else:
-            left, right_t = _synthesis_factors(a0, amps, Phi, bases)
-            # The noise alone: the residual minus its lattice-periodic part (what the
-            # harmonics left unmodelled), on a pixel subsample; the residual's mean square
-            # from the same subsample (a quality figure: 0.4 % precision is plenty).
-            r_n, mu_n, w_n, n_eff, ss_rate = _noise_sample(image, left, right_t, grid, p)
-            ss = ss_rate * grid.n
-            if variance is None and weighting != "none":
-                variance = _variance_model_from(r_n, mu_n, w_n, n_eff, a0, amps)
-            noise_rms = math.sqrt(float(np.sum(r_n**2)) / max(n_eff, 1.0))
-            if not finish:
-                # a starting point for a larger fit: the noise level is all it needs from here
-                scale = noise_rms**2 * grid.n / dof
-                converged = True
-                break
+            left, right_t, r_n, mu_n, n_eff = noise_at(a0, amps, Phi, p, bases)
             use_weights = weighting == "auto" and variance is not None
             if use_weights:
                 one_step = not weighted
@@ -778,7 +800,9 @@ def fit_lattice(
             scale = chi2_rate * grid.n / dof
             Z, factor = _residual_rows(image, weights, left, right_t, bases.columns32(), variance if use_weights else None,
                                        _model_minimum(a0, amps, orders))
-            S, Sx, Sy, Ssum = _reduce_rows(_tapered_rows(Z * factor, grid), Phi, bases, grid)
+            if factor != 1.0:
+                Z *= factor
+            S, Sx, Sy, Ssum = _reduce_rows(_tapered_rows(Z, grid), Phi, bases, grid)
         g = _pose_gradient(amps, orders, omega, p[3], S, Sx, Sy)
         G = _pose_design(orders, omega, p[3])
         cells = _cell_averages(a0, amps, orders, variance if weighted else None, occupancy)
@@ -786,6 +810,7 @@ def fit_lattice(
         Hinv = np.linalg.inv(Hp)
         dp = Hinv @ g
         da = np.linalg.solve(Ha, np.concatenate([[Ssum], S.real]))
+        before = (a0, amps.copy(), Phi, p.copy(), bases)  # this pass's parameters and factors
         p += dp
         a0 += da[0]
         amps += da[1:]
@@ -819,6 +844,15 @@ def fit_lattice(
                 # the next step is predicted to be small beside the noise: the final step
                 # takes it along (what it leaves is rho times smaller again)
                 final = True
+            if final and not finish:
+                # A starting point for a larger fit: the noise level is all it needs from
+                # here, and this pass's parameters give it as well as the new ones would (a
+                # step this small is a periodic misfit, which the noise sample removes, or
+                # one of under 1e-4 rad at the edges), without new factors.
+                noise_at(*before)
+                scale = noise_rms**2 * grid.n / dof
+                converged = True
+                break
         prev_step = step
 
     scale = scale if scale is not None else 0.0

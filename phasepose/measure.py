@@ -6,6 +6,7 @@ import logging
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from ._threads import limited_blas
@@ -81,20 +82,21 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
     wc = wrapped[cands]
     diff = np.hypot(*_wrap_freq(wc[:, None, :] - wc[None, :, :]).transpose(2, 0, 1))
     summ = np.hypot(*_wrap_freq(wc[:, None, :] + wc[None, :, :]).transpose(2, 0, 1))
-    near = np.minimum(diff, summ) < min_sep
-    high = np.max(np.abs(cand[cands]), axis=1) >= 4
+    near = (np.minimum(diff, summ) < min_sep).tolist()  # lists: the loop below is short
+    high = (np.max(np.abs(cand[cands]), axis=1) >= 4).tolist()
     kept = [0, 1]  # indices into cands
     for j in range(2, len(cands)):
         if high[j]:
             complete = False  # significant high orders: still higher ones may matter
-        if near[j, kept].any():
+        if any(near[j][k] for k in kept):
             complete = False  # collides with a lower order already kept
         else:
             kept.append(j)
     keep = cands[kept].tolist()
     info = amp[keep] ** 2 * np.sum(cand[keep] ** 2, axis=1)  # position information ~ a^2 |n|^2
     rank = np.argsort(-info[2:]) + 2
-    chosen = [k for k in rank[: _MAX_COMPONENTS - 2] if info[k] >= _MIN_INFO_SHARE * info.sum()]
+    floor = _MIN_INFO_SHARE * float(info.sum())
+    chosen = [k for k in rank[: _MAX_COMPONENTS - 2] if info[k] >= floor]
     if len(chosen) < len(keep) - 2:
         complete = False
     keep = [0, 1] + sorted(np.array(keep)[chosen].tolist())
@@ -125,6 +127,20 @@ class Prepared:
     xi: tuple[np.ndarray, np.ndarray]  # pixel coordinates (columns, rows) from the image centre
 
 
+def _integer_sum(region: np.ndarray, lo, hi) -> int:
+    """Exact sum of an integer image.
+
+    8- and 16-bit unsigned images with contiguous rows: OpenCV's sum (a double
+    accumulator of integers, exact below 2^53, which no image reaches: 2^37 pixels of
+    65535), ten times faster than numpy's converting reduction. Else numpy, with a 32-bit
+    accumulator where it cannot overflow (twice as fast as a 64-bit one).
+    """
+    if region.dtype in (np.uint8, np.uint16) and region.strides[1] == region.itemsize:
+        return int(cv2.sumElems(region)[0])
+    wide = lo < 0 or float(hi) * region.size >= 2.0**32
+    return int(region.sum(dtype=np.int64 if wide else np.uint32))
+
+
 def prepare_image(image, roi=None, mask=None) -> Prepared:
     """Validate an image, apply ``roi``/``mask``, ignore saturated pixels, subtract the mean."""
     arr = as_grey_image(image)
@@ -152,9 +168,8 @@ def prepare_image(image, roi=None, mask=None) -> Prepared:
         # integer images: an exact integer sum; the mean only centres the data (a0 is fitted)
         if not integer:
             total = region.sum(dtype=np.float64)
-        else:  # a 32-bit accumulator is twice as fast where it cannot overflow
-            wide = lo < 0 or float(hi) * region.size >= 2.0**32
-            total = region.sum(dtype=np.int64 if wide else np.uint32)
+        else:
+            total = _integer_sum(region, lo, hi)
             # every pixel at the maximum (unsigned), or minimum == maximum (signed): constant
             if lo == hi or int(total) == int(hi) * region.size:
                 raise PatternNotFoundError("the image is constant: no lattice to measure")

@@ -35,6 +35,26 @@ def _setup(H=150, W=170, taper=True, seed=0):
                 xi=(xi_x, xi_y), kappa=kappa, theta=theta)
 
 
+@pytest.mark.parametrize("n, x0, d", [(1024, -511.5, 1.0), (2048, -1023.5, 1.0), (333, 17.0, 3.0), (90, -44.5, 1.0)])
+def test_plane_waves_match_extended_precision(n, x0, d):
+    # the two-table product against cos/sin evaluated in long double: within a few 1e-13 at
+    # the largest arguments here (5th harmonic of a 3-px lattice over 2048 px, ~1e4 rad), the
+    # rounding of the float64 arguments themselves
+    coord = x0 + d * np.arange(n)
+    freqs = np.array([0.0, 0.3, -1.7, 2.094, 5 * 2.094])
+    got = lf._plane_waves(coord, freqs)
+    arg = np.multiply.outer(coord.astype(np.longdouble), freqs.astype(np.longdouble))
+    limit = 4e-16 * float(np.abs(arg).max()) + 1e-15
+    assert np.abs(got.real - np.cos(arg)).max() < limit
+    assert np.abs(got.imag - np.sin(arg)).max() < limit
+
+
+def test_plane_waves_of_uneven_coordinates():
+    coord = np.array([0.0, 1.0, 3.0, 4.5] * 40)
+    freqs = np.array([0.7, -2.0])
+    np.testing.assert_allclose(lf._plane_waves(coord, freqs), np.exp(1j * np.outer(coord, freqs)), rtol=0, atol=1e-15)
+
+
 def test_columns_and_synthesis_match_the_plane_waves():
     s = _setup()
     left, right_t = lf._synthesis_factors(s["a0"], s["amps"], s["Phi"], s["bases"])

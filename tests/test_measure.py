@@ -196,6 +196,22 @@ def test_nearly_constant_unsigned_image_is_not_called_constant():
     assert "constant" not in str(err.value)
 
 
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int16, np.int32])
+def test_integer_sum_is_exact(dtype):
+    # the fast sum of the prepared image's mean must equal the exact integer sum, on whole
+    # images and on roi views (rows with a stride), up to the dtype's extremes
+    import sys
+
+    prep = sys.modules["phasepose.measure"]
+    info = np.iinfo(dtype)
+    rng = np.random.default_rng(3)
+    img = rng.integers(info.min, int(info.max) + 1, size=(301, 517), dtype=dtype)
+    img[0, :] = info.max
+    for region in (img, img[3:290, 11:500], img[::2, 5:]):
+        lo, hi = region.min(), region.max()
+        assert prep._integer_sum(region, lo, hi) == int(region.sum(dtype=np.int64))
+
+
 def test_pure_noise_false_alarm_rate():
     # 200 white-noise images at the default false-alarm probability 1e-6: none may pass.
     rng = np.random.default_rng(1)
