@@ -536,6 +536,9 @@ _CELL_BINS = 32
 # Smallest contraction (ratio of successive steps) assumed when predicting the next step: the
 # large-field Hessian is exact only to about the inverse number of periods.
 _MIN_CONTRACTION = 1e-3
+# Largest error (in sigma) that the accepted one-step estimate may leave by the contraction
+# seen in the cheap iterations (square dots: ~5e-4 x 3 sigma; the real image: ~1 x 3 sigma).
+_ONE_STEP_LEFT = 0.1
 # Steps (rad) below which a stalled iteration has reached the float32 rounding floor of the
 # synthesised model: 1e-6 rad of phase is ~1e-7 period.
 _ROUNDING_FLOOR = 1e-6
@@ -688,8 +691,10 @@ def fit_lattice(
         ``"auto"``: when a variance model is given or found (estimated from the residual at
         the uniform-weight optimum when the variance follows the signal, as shot noise
         does), the last iterations are weighted by its inverse: the first weighted Newton
-        step from the uniform optimum is an efficient one-step estimator, and the
-        covariance is that of the weighted fit. ``"uniform"``: uniform weights, but the
+        step from the uniform optimum is an efficient one-step estimator (taken as the
+        result when it is under 3 sigma and no cheap iteration has contracted slowly; else
+        the weighted iterations go on to ``noise_tol``), and the covariance is that of
+        the weighted fit. ``"uniform"``: uniform weights, but the
         variance model is still estimated and returned. ``"none"``: neither.
     taper : (tx (W,), ty (H,)) or None
         Separable apodisation of the fitted field (:func:`edge_taper`); the covariance is
@@ -821,7 +826,13 @@ def fit_lattice(
         sigma_phi = math.sqrt(scale * min(Hinv[0, 0], Hinv[1, 1])) if scale is not None else 0.0
         log.debug("iteration %d (%s): step %.3g, sigma %.3g", it, "final" if final else "cheap", step, sigma_phi)
         if final:
-            if step < max(tol, noise_tol * sigma_phi) or (weighted and one_step and step < 3 * sigma_phi):
+            # The one-step estimator leaves the weighted iteration's contraction times its step:
+            # trusted only where no cheap iteration of this fit (or of the fit it starts from)
+            # has contracted slowly (a lower bound of that contraction): a large structured
+            # residual (uneven illumination) makes it ~0.4, and 3 sigma would leave 1 sigma.
+            slow = max(observed + ([] if contraction is None else [float(contraction)]), default=0.0)
+            trusted = slow * step < _ONE_STEP_LEFT * sigma_phi
+            if step < max(tol, noise_tol * sigma_phi) or (weighted and one_step and trusted and step < 3 * sigma_phi):
                 converged = True
                 break
             # At the float32 rounding floor (steps of ~1e-8 rad that no longer shrink): done.

@@ -7,6 +7,7 @@ must be at the float32 rounding level (~1e-8 px), far below the 1e-5 px requirem
 """
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -388,3 +389,28 @@ def _split_rows_parts(n_rows, row_size):
 
     threads.split_rows(work, n_rows, row_size)
     return len(parts)
+
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+@pytest.mark.skipif(not (DATA / "megarena-12bit-9um.jpg").exists(), reason="shared/data is not present")
+@pytest.mark.parametrize("window", [(0, 0, 600, 700), (256, 0, 600, 700), (356, 524, 500, 500)])
+def test_one_step_is_not_trusted_where_the_fit_contracts_slowly(window, monkeypatch):
+    # Windows of the real image, whose uneven illumination leaves a structured residual:
+    # the iterations contract by ~0.4 per step, and the weighted one-step estimate that a
+    # first step under 3 sigma used to be accepted as left 0.5-1.1 sigma of error there.
+    # The estimate must agree with the fit iterated to convergence without the shortcut.
+    cv2 = pytest.importorskip("cv2")
+    import sys
+
+    lattice_fit = sys.modules["phasepose.lattice_fit"]
+    fit_periodic = sys.modules["phasepose.measure"].fit_periodic
+    r0, c0, h, w = window
+    img = cv2.imread(str(DATA / "megarena-12bit-9um.jpg"), cv2.IMREAD_GRAYSCALE)[r0:r0 + h, c0:c0 + w]
+    fit = fit_periodic(img)[0]
+    monkeypatch.setattr(lattice_fit, "_ONE_STEP_LEFT", -1.0)  # never the shortcut
+    ref = fit_periodic(img)[0]
+    sigma = np.sqrt(np.diag(ref.cov))
+    assert np.all(np.abs(fit.phi - ref.phi) < 0.1 * sigma[:2])
+    assert abs(fit.theta - ref.theta) < 0.1 * sigma[2]
