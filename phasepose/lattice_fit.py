@@ -857,9 +857,10 @@ def fit_lattice(
                 final = True
             if final and not finish:
                 # A starting point for a larger fit: the noise level is all it needs from
-                # here, and this pass's parameters give it as well as the new ones would (a
-                # step this small is a periodic misfit, which the noise sample removes, or
-                # one of under 1e-4 rad at the edges), without new factors.
+                # here, and this pass's parameters give it as well as the new ones would,
+                # without new factors: the step that ends the cheap iterations is under
+                # 1e-4 rad (or sigma), and of it a phase offset is a periodic misfit, which
+                # the noise sample removes, and the rest is small beside the noise.
                 noise_at(*before)
                 scale = noise_rms**2 * grid.n / dof
                 converged = True
