@@ -815,7 +815,8 @@ def fit_lattice(
         Hinv = np.linalg.inv(Hp)
         dp = Hinv @ g
         da = np.linalg.solve(Ha, np.concatenate([[Ssum], S.real]))
-        before = (a0, amps.copy(), Phi, p.copy(), bases)  # this pass's parameters and factors
+        if not finish:  # this pass's parameters and factors, for the noise sample of a start
+            before = (a0, amps.copy(), Phi, p.copy(), bases)
         p += dp
         a0 += da[0]
         amps += da[1:]
