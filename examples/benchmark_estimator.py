@@ -419,11 +419,17 @@ def speed(args):
         import cv2
 
         real = cv2.imread(str(REAL_IMAGE), cv2.IMREAD_GRAYSCALE)
+        coded = phasepose.MegarenaPattern(P_UM, 12)
         try:
             m = phasepose.measure(real, pat)
-            t_r, t_r_min = median_time(lambda: phasepose.measure(real, pat), args.reps)
-            say(f"  real image {real.shape[0]}x{real.shape[1]} (Megarena, measured as a periodic lattice): "
-                f"median {1e3 * t_r:.2f} ms (min {1e3 * t_r_min:.2f}); pixel {m.pixel_size_um:.6f} um, "
+            t = interleaved_times({"periodic": lambda: phasepose.measure(real, pat),
+                                   "coded": lambda: phasepose.measure(real, coded)}, args.reps)
+            (t_r, t_r_min), (t_c, t_c_min) = t["periodic"], t["coded"]
+            say(f"  real image {real.shape[0]}x{real.shape[1]} (Megarena), measured as a periodic lattice "
+                f"(its missing dots left in the residual): median {1e3 * t_r:.2f} ms (min {1e3 * t_r_min:.2f}); "
+                f"decoded as the 12-bit Megarena target (missing dots masked): median {1e3 * t_c:.2f} ms "
+                f"(min {1e3 * t_c_min:.2f})")
+            say(f"    periodic: pixel {m.pixel_size_um:.6f} um, "
                 f"theta {m.theta_rad:+.6f} rad, period {m.period_px:.4f} px (the reference library's output in "
                 f"the data README: pixel {REAL_PIXEL_UM} um, theta {REAL_THETA_RAD - math.pi:+.6f} rad modulo pi/2)")
         except phasepose.MeasurementError as exc:

@@ -18,7 +18,10 @@ a column factor). A cheap iteration projects the image and subtracts the model's
 projection, known in closed form; a final one synthesises the model and projects the
 (inverse-variance weighted) residual block by block of rows, which also gives the noise.
 The gradient is exact; the Hessian uses the large-field approximation (components
-orthogonal), which only affects the convergence rate, never the fixed point.
+orthogonal), which only affects the convergence rate, never the fixed point. Where the
+model leaves a large structured residual (a real lens's distortion) and Gauss-Newton
+contracts slowly, Newton's residual-curvature terms join near the optimum
+(:mod:`phasepose.lattice_newton`): two more projection columns per component.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._threads import split_rows
+from .lattice_newton import newton_step, residual_curvature
 
 __all__ = ["LatticeFit", "fit_lattice", "component_frequencies", "carrier_snr", "edge_taper"]
 
@@ -82,7 +86,7 @@ class LatticeFit:
     variance: tuple[float, float, float] | None = None
     weighted: bool = False
     noise_rms: float = math.nan  # RMS of the residual's noise part (lattice-periodic misfit removed)
-    contraction: float = math.nan  # largest ratio of successive cheap steps seen (nan: none)
+    contraction: float = math.nan  # largest ratio of successive cheap Gauss-Newton steps seen (nan: none)
 
 
 def carrier_snr(fit: "LatticeFit") -> float:
@@ -166,49 +170,65 @@ class _Bases:
 
     ``row_cs = [cos, sin]`` (H, 2M) of the row parts ``wy y`` and ``col_cs`` (W, 2M) of the
     column parts ``wx x``; the projection columns and the Gram matrix are made once per
-    parameter set, when first needed.
+    parameter set, when first needed. ``curvature=True`` appends the columns of the
+    second ``x`` moment that Newton's residual-curvature terms need
+    (:mod:`phasepose.lattice_newton`).
     """
 
     def __init__(self, col_cs: np.ndarray, row_cs: np.ndarray, grid: _Grid):
         self.col_cs, self.row_cs, self.grid = col_cs, row_cs, grid
         self.M = col_cs.shape[1] // 2
-        self._cols = self._cols32 = self._gram = self._row_y = None
+        self._cols, self._cols32, self._gram = {}, {}, {}
+        self._row_y = self._row_y2 = None
 
-    def columns(self) -> np.ndarray:
-        """Tapered column factors ``tx [cos, sin, x cos, x sin, 1]`` (W, 4M+1), float64.
+    def columns(self, curvature: bool = False) -> np.ndarray:
+        """Tapered column factors ``tx [cos, sin, x cos, x sin, 1]`` (W, 4M+1), float64;
+        with ``curvature``, ``tx [x^2 cos, x^2 sin]`` follow (W, 6M+1).
 
         ``(D * ty tx^T) @ cols = ty * (D @ (tx cols))``: the separable taper never costs a
         pass over the pixels.
         """
-        if self._cols is None:
+        if curvature not in self._cols:
             g, M = self.grid, self.M
-            cols = np.empty((self.col_cs.shape[0], 4 * M + 1))
-            if g.taper is None:
-                cols[:, :2 * M] = self.col_cs
+            if curvature:
+                base = self.columns()
+                cols = np.empty((base.shape[0], 6 * M + 1))
+                cols[:, :4 * M + 1] = base
+                np.multiply(base[:, 2 * M:4 * M], g.xi_x[:, None], out=cols[:, 4 * M + 1:])
             else:
-                np.multiply(self.col_cs, g.tx[:, None], out=cols[:, :2 * M])
-            np.multiply(cols[:, :2 * M], g.xi_x[:, None], out=cols[:, 2 * M:4 * M])
-            cols[:, 4 * M] = g.tx
-            self._cols = cols
-        return self._cols
+                cols = np.empty((self.col_cs.shape[0], 4 * M + 1))
+                if g.taper is None:
+                    cols[:, :2 * M] = self.col_cs
+                else:
+                    np.multiply(self.col_cs, g.tx[:, None], out=cols[:, :2 * M])
+                np.multiply(cols[:, :2 * M], g.xi_x[:, None], out=cols[:, 2 * M:4 * M])
+                cols[:, 4 * M] = g.tx
+            self._cols[curvature] = cols
+        return self._cols[curvature]
 
-    def columns32(self) -> np.ndarray:
+    def columns32(self, curvature: bool = False) -> np.ndarray:
         """:meth:`columns` in float32, for the products with the image."""
-        if self._cols32 is None:
-            self._cols32 = self.columns().astype(np.float32)
-        return self._cols32
+        if curvature not in self._cols32:
+            self._cols32[curvature] = self.columns(curvature).astype(np.float32)
+        return self._cols32[curvature]
 
-    def gram(self) -> np.ndarray:
-        """``col_cs^T @ columns`` (2M, 4M+1): the model's row projections in closed form."""
-        if self._gram is None:
-            self._gram = self.col_cs.T @ self.columns()
-        return self._gram
+    def gram(self, curvature: bool = False) -> np.ndarray:
+        """``col_cs^T @ columns`` (2M, 4M+1 or 6M+1): the model's row projections in closed form."""
+        if curvature not in self._gram:
+            self._gram[curvature] = self.col_cs.T @ self.columns(curvature)
+        return self._gram[curvature]
 
     def row_y(self) -> np.ndarray:
         """``row_cs`` times the row coordinates (H, 2M), for the ``xi_y`` moments."""
         if self._row_y is None:
             self._row_y = self.row_cs * self.grid.xi_y[:, None]
         return self._row_y
+
+    def row_y2(self) -> np.ndarray:
+        """``row_cs`` times the squared row coordinates (H, 2M), for the ``xi_y^2`` moments."""
+        if self._row_y2 is None:
+            self._row_y2 = self.row_y() * self.grid.xi_y[:, None]
+        return self._row_y2
 
 
 # Block length of the plane-wave tables (:func:`_plane_waves`).
@@ -342,10 +362,10 @@ def _tapered_rows(Z: np.ndarray, grid: _Grid) -> np.ndarray:
     return Z
 
 
-def _model_rows(a0, amps, Phi, bases: _Bases) -> np.ndarray:
+def _model_rows(a0, amps, Phi, bases: _Bases, curvature: bool = False) -> np.ndarray:
     """Row projections ``mu @ columns`` of the model, from its low-rank form (no pixel pass)."""
-    Z = bases.row_cs @ (_phase_rotation(amps, Phi) @ bases.gram())
-    Z += a0 * bases.columns().sum(axis=0)
+    Z = bases.row_cs @ (_phase_rotation(amps, Phi) @ bases.gram(curvature))
+    Z += a0 * bases.columns(curvature).sum(axis=0)
     return Z
 
 
@@ -369,9 +389,20 @@ def _reduce_rows(Z: np.ndarray, Phi, bases: _Bases, grid: _Grid):
     return S, Sx, Sy, float(Z[:, 4 * M].sum())
 
 
-def _image_rows(D: np.ndarray, bases: _Bases, grid: _Grid) -> np.ndarray:
+def _curvature_sums(Z: np.ndarray, Phi, bases: _Bases):
+    """``Sxx, Sxy, Syy = sum D xi_x^2 e^{i Psi}, sum D xi_x xi_y e^{i Psi}, sum D xi_y^2
+    e^{i Psi}`` from tapered row projections ``Z`` with the curvature columns."""
+    H, M = Z.shape[0], bases.M
+    ph = np.exp(1j * Phi)
+    Sxx = ph * _row_sums(bases.row_cs, Z[:, 4 * M + 1:6 * M + 1].reshape(H, 2, M))[0]
+    Sxy = ph * _row_sums(bases.row_y(), Z[:, 2 * M:4 * M].reshape(H, 2, M))[0]
+    Syy = ph * _row_sums(bases.row_y2(), Z[:, :2 * M].reshape(H, 2, M))[0]
+    return Sxx, Sxy, Syy
+
+
+def _image_rows(D: np.ndarray, bases: _Bases, grid: _Grid, curvature: bool = False) -> np.ndarray:
     """Tapered row projections ``D @ columns`` of an image (one float32 matrix product)."""
-    cols = bases.columns32()
+    cols = bases.columns32(curvature)
     Z = np.empty((D.shape[0], cols.shape[1]), dtype=np.float32)
     split_rows(lambda r0, r1: np.matmul(D[r0:r1], cols, out=Z[r0:r1]), D.shape[0], D.shape[1])
     return _tapered_rows(Z.astype(float), grid)
@@ -384,23 +415,25 @@ def _component_sums(D: np.ndarray, Phi, bases: _Bases) -> np.ndarray:
     return np.exp(1j * Phi) * _row_sums(bases.row_cs, Z.reshape(Z.shape[0], 2, bases.M))[0]
 
 
-def _residual_projection(image, a0, amps, Phi, bases: _Bases, grid: _Grid, image_rows=None):
+def _residual_projection(image, a0, amps, Phi, bases: _Bases, grid: _Grid, image_rows=None, curvature: bool = False):
     """Projections of the weighted residual ``w (image - mu)``, ``w = mask * taper``.
 
     ``image`` is already masked. Unmasked: the image is projected (or its projections
     ``image_rows`` at these bases are given) and the model's projection, known in closed
     form from its low-rank structure, is subtracted in float64. Masked: the model is
-    synthesised and the residual projected.
+    synthesised and the residual projected. Returns ``S, Sx, Sy, sum D`` of
+    :func:`_reduce_rows` and, with ``curvature``, :func:`_curvature_sums` (else None).
     """
     if grid.weights is None:
         if image_rows is None:
-            image_rows = _image_rows(image, bases, grid)
-        Z = _tapered_rows(_model_rows(a0, amps, Phi, bases), grid)
+            image_rows = _image_rows(image, bases, grid, curvature)
+        Z = _tapered_rows(_model_rows(a0, amps, Phi, bases, curvature), grid)
         np.subtract(image_rows, Z, out=Z)
-        return _reduce_rows(Z, Phi, bases, grid)
-    left, right_t = _synthesis_factors(a0, amps, Phi, bases)
-    Z, _ = _residual_rows(image, grid.weights, left, right_t, bases.columns32(), None, 0.0)
-    return _reduce_rows(_tapered_rows(Z, grid), Phi, bases, grid)
+    else:
+        left, right_t = _synthesis_factors(a0, amps, Phi, bases)
+        Z, _ = _residual_rows(image, grid.weights, left, right_t, bases.columns32(curvature), None, 0.0)
+        Z = _tapered_rows(Z, grid)
+    return _reduce_rows(Z, Phi, bases, grid), (_curvature_sums(Z, Phi, bases) if curvature else None)
 
 
 def _pose_design(orders, omega, kappa):
@@ -542,6 +575,21 @@ _ONE_STEP_LEFT = 0.1
 # Steps (rad) below which a stalled iteration has reached the float32 rounding floor of the
 # synthesised model: 1e-6 rad of phase is ~1e-7 period.
 _ROUNDING_FLOOR = 1e-6
+# Newton's residual-curvature terms (:mod:`phasepose.lattice_newton`) join once a
+# Gauss-Newton contraction above this has been seen (synthetic images: <= 1e-2; the real
+# image of shared/data: 0.15-0.4) and the last step is below _NEWTON_STEP rad (there the
+# real image's field fit converges quadratically; from 0.06-0.1 rad away its first Newton
+# step went 0.9 rad astray). A Newton step more than _NEWTON_TRUST times the Gauss-Newton
+# one (a contraction above 0.75) is not taken.
+_NEWTON_CONTRACTION = 0.05
+_NEWTON_STEP = 0.02
+_NEWTON_TRUST = 4.0
+
+
+def _step_size(dp, p, grid: "_Grid") -> float:
+    """The largest phase change a parameter step makes (rad): the phases, the rotation at
+    the field's edge, and kappa relative."""
+    return max(abs(dp[0]), abs(dp[1]), abs(dp[2]) * float(np.abs(grid.xi_x).max()), abs(dp[3] / p[3]))
 
 
 def _phase_occupancy(grid: "_Grid", kappa, theta, phi, n: int = _CELL_BINS) -> np.ndarray | None:
@@ -714,6 +762,8 @@ def fit_lattice(
         standard uncertainty, saving the cheap iteration that would only confirm it: the
         final step takes it along with the shift to the weighted optimum (about one sigma),
         within the 3 sigma of the one-step acceptance, and leaves the contraction times that.
+        Above 0.05 (here or in this fit's own Gauss-Newton steps), the unweighted passes
+        take Newton steps once the last step is under 0.02 rad.
     finish : bool
         False: stop once the cheap (non-synthesising) iterations have converged, with the
         noise level and variance model taken from a pixel subsample there, instead of the
@@ -766,7 +816,9 @@ def fit_lattice(
     converged = False
     prev_step = math.inf
     rho = None if contraction is None else max(float(contraction), _MIN_CONTRACTION)
-    observed = []
+    observed = []  # ratios of successive Gauss-Newton steps
+    newton_prev = False
+    last_final = None  # (step, whether a Newton step) of the last synthesising pass
     it = 0
 
     def noise_at(a0, amps, Phi, p, bases):
@@ -787,9 +839,15 @@ def fit_lattice(
         it += 1
         if bases is None:
             bases = _bases(orders, p[3], p[2], grid)
+        # Newton's residual-curvature terms where Gauss-Newton has contracted slowly (a large
+        # structured residual), once close enough for Newton's quadratic model to hold.
+        slow_gn = max(observed + ([] if contraction is None else [float(contraction)]), default=0.0)
+        # (Not at the float32 rounding floor, where steps stall without any structure.)
+        newton = _ROUNDING_FLOOR < prev_step < _NEWTON_STEP and slow_gn > _NEWTON_CONTRACTION
         if not final:
-            S, Sx, Sy, Ssum = _residual_projection(image, a0, amps, Phi, bases, grid,
-                                                   image_rows=image_rows if it == 1 else None)
+            (S, Sx, Sy, Ssum), curv = _residual_projection(image, a0, amps, Phi, bases, grid,
+                                                           image_rows=image_rows if it == 1 else None,
+                                                           curvature=newton)
         else:
             left, right_t, r_n, mu_n, n_eff = noise_at(a0, amps, Phi, p, bases)
             use_weights = weighting == "auto" and variance is not None
@@ -803,18 +861,31 @@ def fit_lattice(
             else:
                 chi2_rate = float(np.sum(r_n**2)) / max(n_eff, 1.0)
             scale = chi2_rate * grid.n / dof
-            Z, factor = _residual_rows(image, weights, left, right_t, bases.columns32(), variance if use_weights else None,
-                                       _model_minimum(a0, amps, orders))
+            # not with the weights: their dependence on the pose is not in those terms
+            newton = newton and not use_weights
+            Z, factor = _residual_rows(image, weights, left, right_t, bases.columns32(newton),
+                                       variance if use_weights else None, _model_minimum(a0, amps, orders))
             if factor != 1.0:
                 Z *= factor
-            S, Sx, Sy, Ssum = _reduce_rows(_tapered_rows(Z, grid), Phi, bases, grid)
+            Z = _tapered_rows(Z, grid)
+            S, Sx, Sy, Ssum = _reduce_rows(Z, Phi, bases, grid)
+            curv = _curvature_sums(Z, Phi, bases) if newton else None
         g = _pose_gradient(amps, orders, omega, p[3], S, Sx, Sy)
         G = _pose_design(orders, omega, p[3])
         cells = _cell_averages(a0, amps, orders, variance if weighted else None, occupancy)
         Hp, Ha = _hessians(amps, G, grid.moments, cells)
         Hinv = np.linalg.inv(Hp)
         dp = Hinv @ g
-        da = np.linalg.solve(Ha, np.concatenate([[Ssum], S.real]))
+        ga = np.concatenate([[Ssum], S.real])
+        da = np.linalg.solve(Ha, ga)
+        used_newton = False
+        if curv is not None:
+            R, C = residual_curvature(amps, orders, omega, p[3], G, S, Sx, Sy, *curv)
+            nt = newton_step(Hp, Ha, R, C, g, ga)
+            # near the optimum the Newton step is the Gauss-Newton one over (1 - contraction)
+            if nt is not None and _step_size(nt[0], p, grid) <= _NEWTON_TRUST * _step_size(dp, p, grid):
+                dp, da = nt
+                used_newton = True
         if not finish:  # this pass's parameters and factors, for the noise sample of a start
             before = (a0, amps.copy(), Phi, p.copy(), bases)
         p += dp
@@ -823,9 +894,10 @@ def fit_lattice(
         omega = component_frequencies(orders, p[3], p[2])
         bases = None  # the factors at the new parameters, made when the next pass needs them
         Phi = orders @ p[:2]
-        step = max(abs(dp[0]), abs(dp[1]), abs(dp[2]) * np.abs(grid.xi_x).max(), abs(dp[3] / p[3]))
+        step = _step_size(dp, p, grid)
         sigma_phi = math.sqrt(scale * min(Hinv[0, 0], Hinv[1, 1])) if scale is not None else 0.0
-        log.debug("iteration %d (%s): step %.3g, sigma %.3g", it, "final" if final else "cheap", step, sigma_phi)
+        log.debug("iteration %d (%s%s): step %.3g, sigma %.3g", it, "final" if final else "cheap",
+                  ", newton" if used_newton else "", step, sigma_phi)
         if final:
             # The one-step estimator leaves the weighted iteration's contraction times its step:
             # trusted only where no cheap iteration of this fit (or of the fit it starts from)
@@ -836,13 +908,22 @@ def fit_lattice(
             if step < max(tol, noise_tol * sigma_phi) or (weighted and one_step and trusted and step < 3 * sigma_phi):
                 converged = True
                 break
+            # After two Newton passes that contracted by rho < 1/2, what is left is below
+            # rho step / (1 - rho): Newton's convergence only speeds up. (Not so for
+            # Gauss-Newton, whose steps can alternate between pose and amplitudes.)
+            if used_newton and last_final is not None and last_final[1] and last_final[0] > 0:
+                rho_f = step / last_final[0]
+                if rho_f < 0.5 and rho_f * step / (1.0 - rho_f) < max(tol, noise_tol * sigma_phi):
+                    converged = True
+                    break
+            last_final = (step, used_newton)
             # At the float32 rounding floor (steps of ~1e-8 rad that no longer shrink): done.
             if step < _ROUNDING_FLOOR and step > 0.3 * prev_step:
                 converged = True
                 break
             one_step = False
         else:
-            if prev_step < math.inf and prev_step > 0:
+            if prev_step < math.inf and prev_step > 0 and not (used_newton or newton_prev):
                 observed.append(step / prev_step)
                 rho = max(observed[-1], _MIN_CONTRACTION)
             if step < tol or (scale is not None and step < sigma_phi) or (scale is None and step < 1e-4):
@@ -867,6 +948,7 @@ def fit_lattice(
                 converged = True
                 break
         prev_step = step
+        newton_prev = used_newton
 
     scale = scale if scale is not None else 0.0
     G = _pose_design(orders, omega, p[3])

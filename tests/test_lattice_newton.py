@@ -1,0 +1,177 @@
+"""Newton's residual-curvature terms of the lattice fit against finite differences, and
+Newton's convergence where Gauss-Newton's is slow (a lattice whose period varies over the
+field, as a real lens's distortion makes it)."""
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from phasepose import lattice_fit as lf
+from phasepose.lattice_newton import newton_step, residual_curvature
+
+ORDERS = np.array([(1, 0), (0, 1), (1, 1), (1, -1)])
+KAPPA, THETA = 2 * math.pi / 9.3, 0.31
+AMPS = np.array([20.0, 18.0, 6.0, 5.0])
+A0 = 60.0
+PHI = np.array([0.4, -1.1])
+
+
+def _model(xi_x, xi_y, p, amps=AMPS):
+    om = lf.component_frequencies(ORDERS, p[3], p[2])
+    psi = (om[:, 0, None, None] * xi_x[None, None, :] + om[:, 1, None, None] * xi_y[None, :, None]
+           + (ORDERS @ p[:2])[:, None, None])
+    return A0 + np.tensordot(amps, np.cos(psi), axes=1)
+
+
+def _misfit_image(H=150, W=170, seed=0):
+    # the model at a shifted pose times a contrast ramp: a large structured residual
+    rng = np.random.default_rng(seed)
+    xi_x = np.arange(W) - (W - 1) / 2
+    xi_y = np.arange(H) - (H - 1) / 2
+    p0 = np.array([PHI[0], PHI[1], THETA, KAPPA])
+    ramp = 0.4 + 1.2 * (np.arange(W) / W)[None, :]
+    img = A0 + (_model(xi_x, xi_y, p0 + np.array([0.05, -0.03, 2e-4, 1e-4])) - A0) * ramp + rng.normal(0, 1, (H, W))
+    return img, xi_x, xi_y, p0
+
+
+@pytest.mark.parametrize("taper", [False, True])
+def test_residual_curvature_matches_finite_differences(taper):
+    # F = 1/2 sum w r^2 with w the separable taper; its exact Hessian minus J^T W J is the
+    # residual term. Central differences (steps 1e-4 rad in the phases, 1e-6 in theta and
+    # kappa) are exact to ~1e-8 relative here; the code's terms agree to ~1e-6 (float64
+    # sums of 25k pixels), so 1e-4 of each block's largest entry is a clear margin.
+    img, xi_x, xi_y, p0 = _misfit_image()
+    H, W = img.shape
+    tp = (lf.edge_taper(W, 12.0), lf.edge_taper(H, 12.0)) if taper else None
+    w = np.outer(tp[1], tp[0]) if taper else np.ones((H, W))
+
+    def F(p, amps=AMPS):
+        r = img - _model(xi_x, xi_y, p, amps)
+        return 0.5 * np.sum(w * r * r)
+
+    h = np.array([1e-4, 1e-4, 1e-6, 1e-6])
+    E = np.diag(h)
+    Hnum = np.array([[(F(p0 + E[i] + E[j]) - F(p0 + E[i] - E[j]) - F(p0 - E[i] + E[j]) + F(p0 - E[i] - E[j]))
+                      / (4 * h[i] * h[j]) for j in range(4)] for i in range(4)])
+    J = np.stack([(_model(xi_x, xi_y, p0 + E[k]) - _model(xi_x, xi_y, p0 - E[k])) / (2 * h[k]) for k in range(4)])
+    JWJ = np.einsum("kij,ij,lij->kl", J, w, J)
+    da = 1e-3
+    Cnum = np.empty((4, len(AMPS)))
+    for i in range(4):
+        for m in range(len(AMPS)):
+            a = np.zeros(len(AMPS))
+            a[m] = da
+            Cnum[i, m] = (F(p0 + E[i], AMPS + a) - F(p0 + E[i], AMPS - a) - F(p0 - E[i], AMPS + a)
+                          + F(p0 - E[i], AMPS - a)) / (4 * h[i] * da)
+    psi0 = np.stack([_model(xi_x, xi_y, p0, np.eye(len(AMPS))[m]) - A0 for m in range(len(AMPS))])  # cos(Psi_m)
+    JWa = np.einsum("kij,ij,mij->km", J, w, psi0)
+
+    grid = lf._Grid(xi_x, xi_y, None, tp)
+    bases = lf._bases(ORDERS, KAPPA, THETA, grid)
+    Phi = ORDERS @ p0[:2]
+    D = img - _model(xi_x, xi_y, p0)
+    Z = lf._tapered_rows(D @ bases.columns(curvature=True), grid)
+    S, Sx, Sy, _ = lf._reduce_rows(Z, Phi, bases, grid)
+    omega = lf.component_frequencies(ORDERS, KAPPA, THETA)
+    R, C = residual_curvature(AMPS, ORDERS, omega, KAPPA, lf._pose_design(ORDERS, omega, KAPPA), S, Sx, Sy,
+                              *lf._curvature_sums(Z, Phi, bases))
+    ref_R, ref_C = Hnum - JWJ, Cnum - JWa
+    assert np.abs(ref_R).max() > 1e-3 * np.abs(JWJ).max()  # the misfit makes the term matter
+    assert np.abs(R - ref_R).max() < 1e-4 * np.abs(ref_R).max()
+    assert np.abs(C - ref_C).max() < 1e-4 * np.abs(ref_C).max()
+
+
+def test_curvature_columns_extend_the_plain_ones():
+    img, xi_x, xi_y, _ = _misfit_image()
+    grid = lf._Grid(xi_x, xi_y, None, (lf.edge_taper(xi_x.size, 9.0), lf.edge_taper(xi_y.size, 9.0)))
+    bases = lf._bases(ORDERS, KAPPA, THETA, grid)
+    plain, full = bases.columns(), bases.columns(curvature=True)
+    M = len(ORDERS)
+    assert np.array_equal(full[:, :4 * M + 1], plain)
+    np.testing.assert_allclose(full[:, 4 * M + 1:], plain[:, :2 * M] * (xi_x**2)[:, None], rtol=1e-15)
+    np.testing.assert_allclose(bases.gram(curvature=True), bases.col_cs.T @ full, rtol=1e-13, atol=1e-9)
+    assert bases.columns32(curvature=True).dtype == np.float32
+
+
+def test_newton_step_solves_the_joint_system_and_refuses_an_indefinite_one():
+    rng = np.random.default_rng(1)
+    M = 3
+    A = rng.normal(size=(4 + 1 + M, 4 + 1 + M))
+    H = A @ A.T + 0.5 * np.eye(4 + 1 + M)
+    H[:4, 4] = H[4, :4] = 0.0  # no pose-a0 coupling, as in the model
+    scale = np.sqrt([1e6, 1e6, 1e9, 1e12, 1.0, 1.0, 1.0, 1.0])  # the blocks' scales differ widely
+    H = H * scale[:, None] * scale[None, :]
+    g = rng.normal(size=4)
+    ga = rng.normal(size=1 + M)
+    R = np.zeros((4, 4))
+    dp, da = newton_step(H[:4, :4], H[4:, 4:], R, H[:4, 5:], g, ga)
+    np.testing.assert_allclose(np.concatenate([dp, da]), np.linalg.solve(H, np.concatenate([g, ga])), rtol=1e-9)
+    R_bad = -2.0 * H[:4, :4]  # a residual term that makes the pose block negative definite
+    assert newton_step(H[:4, :4], H[4:, 4:], R_bad, H[:4, 5:], g, ga) is None
+
+
+def _distorted_lattice(H=400, W=460, period=14.7, theta=-0.14, growth=0.02, noise=1.0, seed=0):
+    """A lattice whose local period grows radially by ``growth`` (relative) at the corners."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:H, 0:W].astype(float)
+    x -= (W - 1) / 2
+    y -= (H - 1) / 2
+    s = 1.0 / (1.0 + growth * (x**2 + y**2) / ((W / 2) ** 2 + (H / 2) ** 2))
+    k, c, sn = 2 * math.pi / period, math.cos(theta), math.sin(theta)
+    u, v = (c * x + sn * y) * s, (-sn * x + c * y) * s
+    img = 100 + 30 * np.cos(k * u + 0.3) + 30 * np.cos(k * v - 0.7) + 8 * np.cos(k * (u + v) + 0.1) + 8 * np.cos(k * (u - v) - 0.2)
+    return (img + rng.normal(0, noise, img.shape)).astype(np.float32)
+
+
+def test_newton_converges_in_fewer_passes_to_the_same_fit(monkeypatch):
+    # Gauss-Newton contracts slowly here (ratios of successive steps up to ~1). Both fits stop
+    # once a step is below 1 % of sigma; Gauss-Newton's steps can alternate (growing by up to
+    # ~1.5 between passes), so it may stop ~0.015 sigma short, Newton far less: they must
+    # agree within 0.03 sigma.
+    fit_periodic = sys.modules["phasepose.measure"].fit_periodic
+    img = _distorted_lattice()
+    fit = fit_periodic(img, weighting="uniform")[0]
+    monkeypatch.setattr(lf, "_NEWTON_CONTRACTION", math.inf)  # Gauss-Newton only
+    ref = fit_periodic(img, weighting="uniform")[0]
+    assert ref.contraction > 0.05  # slow enough for Newton to join
+    assert fit.iterations < ref.iterations
+    sigma = np.sqrt(np.diag(fit.cov))
+    d = np.r_[fit.phi - ref.phi, fit.theta - ref.theta, fit.kappa - ref.kappa]
+    assert np.all(np.abs(d) < 0.03 * sigma)
+
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+@pytest.mark.skipif(not (DATA / "megarena-12bit-9um.jpg").exists(), reason="shared/data is not present")
+def test_real_coded_image_takes_fewer_passes_for_the_same_pose(monkeypatch):
+    # On the real image (lens distortion), Gauss-Newton contracts by ~0.4 per pass in the
+    # final, synthesising passes (7 of them); Newton needs 2 (9 passes over the pixels in
+    # all instead of 14). Gauss-Newton stops once a step is below 0.01 sigma, which with a
+    # contraction of 0.4 leaves at most 0.007 sigma; Newton's error is far smaller. So the
+    # two agree within 0.02 sigma (measured: 0.005 sigma for the centre, 3e-4 for theta).
+    cv2 = pytest.importorskip("cv2")
+    import phasepose
+
+    img = cv2.imread(str(DATA / "megarena-12bit-9um.jpg"), cv2.IMREAD_GRAYSCALE)
+    pattern = phasepose.MegarenaPattern(9.0, 12)
+    passes = []
+    real_rows = lf._residual_rows
+
+    def counting(*args, **kwargs):
+        passes[-1] += 1
+        return real_rows(*args, **kwargs)
+
+    monkeypatch.setattr(lf, "_residual_rows", counting)
+    passes.append(0)
+    m = phasepose.measure(img, pattern)
+    monkeypatch.setattr(lf, "_NEWTON_CONTRACTION", math.inf)
+    passes.append(0)
+    ref = phasepose.measure(img, pattern)
+    assert passes[0] < passes[1] - 2
+    assert abs(m.center_um[0] - ref.center_um[0]) < 0.02 * m.sigma_center_u_um
+    assert abs(m.center_um[1] - ref.center_um[1]) < 0.02 * m.sigma_center_v_um
+    assert abs(m.theta_rad - ref.theta_rad) < 0.02 * m.sigma_theta_rad
