@@ -762,8 +762,8 @@ def fit_lattice(
         standard uncertainty, saving the cheap iteration that would only confirm it: the
         final step takes it along with the shift to the weighted optimum (about one sigma),
         within the 3 sigma of the one-step acceptance, and leaves the contraction times that.
-        Above 0.05 (here or in this fit's own Gauss-Newton steps), the unweighted passes
-        take Newton steps once the last step is under 0.02 rad.
+        Above 0.05 (here or in this fit's own Gauss-Newton steps, cheap or final), the
+        unweighted passes take Newton steps once the last step is under 0.02 rad.
     finish : bool
         False: stop once the cheap (non-synthesising) iterations have converged, with the
         noise level and variance model taken from a pixel subsample there, instead of the
@@ -816,7 +816,8 @@ def fit_lattice(
     converged = False
     prev_step = math.inf
     rho = None if contraction is None else max(float(contraction), _MIN_CONTRACTION)
-    observed = []  # ratios of successive Gauss-Newton steps
+    observed = []  # ratios of successive cheap Gauss-Newton steps
+    observed_final = []  # the same of the synthesising passes (for Newton's terms alone)
     newton_prev = False
     last_final = None  # (step, whether a Newton step) of the last synthesising pass
     it = 0
@@ -841,7 +842,7 @@ def fit_lattice(
             bases = _bases(orders, p[3], p[2], grid)
         # Newton's residual-curvature terms where Gauss-Newton has contracted slowly (a large
         # structured residual), once close enough for Newton's quadratic model to hold.
-        slow_gn = max(observed + ([] if contraction is None else [float(contraction)]), default=0.0)
+        slow_gn = max(observed + observed_final + ([] if contraction is None else [float(contraction)]), default=0.0)
         # (Not at the float32 rounding floor, where steps stall without any structure.)
         newton = _ROUNDING_FLOOR < prev_step < _NEWTON_STEP and slow_gn > _NEWTON_CONTRACTION
         if not final:
@@ -911,11 +912,13 @@ def fit_lattice(
             # After two Newton passes that contracted by rho < 1/2, what is left is below
             # rho step / (1 - rho): Newton's convergence only speeds up. (Not so for
             # Gauss-Newton, whose steps can alternate between pose and amplitudes.)
-            if used_newton and last_final is not None and last_final[1] and last_final[0] > 0:
+            if last_final is not None and last_final[0] > 0 and last_final[1] == used_newton:
                 rho_f = step / last_final[0]
-                if rho_f < 0.5 and rho_f * step / (1.0 - rho_f) < max(tol, noise_tol * sigma_phi):
+                if used_newton and rho_f < 0.5 and rho_f * step / (1.0 - rho_f) < max(tol, noise_tol * sigma_phi):
                     converged = True
                     break
+                if not used_newton:
+                    observed_final.append(rho_f)
             last_final = (step, used_newton)
             # At the float32 rounding floor (steps of ~1e-8 rad that no longer shrink): done.
             if step < _ROUNDING_FLOOR and step > 0.3 * prev_step:

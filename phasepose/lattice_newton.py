@@ -4,9 +4,11 @@ Gauss-Newton approximates the Hessian of ``F = 1/2 sum w r^2`` (``r = image - mu
 ``J^T W J``; the exact Hessian adds ``-sum w r d2mu/dp dq``. Where the model fits to the
 noise, that term is of the order of the noise and Gauss-Newton converges in one or two
 steps. Where it does not (a real lens's distortion makes the local period vary by a few
-per cent over the field), the residual is large and structured, the term is not small,
+per cent over the field; dots that are not symmetric give harmonics whose phases are not
+tied to the fundamentals'), the residual is large and structured, the term is not small,
 and Gauss-Newton contracts only linearly (a ratio of 0.15-0.4 per step on the real image
-of ``shared/data``), while Newton converges quadratically once near the optimum.
+of ``shared/data``; its steps alternate between the pose and the amplitudes on asymmetric
+dots), while Newton converges quadratically once near the optimum.
 
 Every term comes from sums ``S_ab = sum w r x^a y^b e^{i Psi_m}`` (a + b <= 2) of the
 residual's projections, which the passes over the pixels already make (and, for ``x^2``,

@@ -113,8 +113,10 @@ def test_newton_step_solves_the_joint_system_and_refuses_an_indefinite_one():
     assert newton_step(H[:4, :4], H[4:, 4:], R_bad, H[:4, 5:], g, ga) is None
 
 
-def _distorted_lattice(H=400, W=460, period=14.7, theta=-0.14, growth=0.02, noise=1.0, seed=0):
-    """A lattice whose local period grows radially by ``growth`` (relative) at the corners."""
+def _misfit_lattice(H=400, W=460, period=14.7, theta=-0.14, growth=0.0, cross=(-0.4, 1.0), noise=1.0, seed=0):
+    """A cosine lattice whose local period grows radially by ``growth`` (relative) at the
+    corners, with cross harmonics of phases ``cross`` (the model ties them to the
+    fundamentals': -0.4 and 1.0 here; other values are dots that are not symmetric)."""
     rng = np.random.default_rng(seed)
     y, x = np.mgrid[0:H, 0:W].astype(float)
     x -= (W - 1) / 2
@@ -122,25 +124,41 @@ def _distorted_lattice(H=400, W=460, period=14.7, theta=-0.14, growth=0.02, nois
     s = 1.0 / (1.0 + growth * (x**2 + y**2) / ((W / 2) ** 2 + (H / 2) ** 2))
     k, c, sn = 2 * math.pi / period, math.cos(theta), math.sin(theta)
     u, v = (c * x + sn * y) * s, (-sn * x + c * y) * s
-    img = 100 + 30 * np.cos(k * u + 0.3) + 30 * np.cos(k * v - 0.7) + 8 * np.cos(k * (u + v) + 0.1) + 8 * np.cos(k * (u - v) - 0.2)
+    img = (100 + 30 * np.cos(k * u + 0.3) + 30 * np.cos(k * v - 0.7) + 8 * np.cos(k * (u + v) + cross[0])
+           + 8 * np.cos(k * (u - v) + cross[1]))
     return (img + rng.normal(0, noise, img.shape)).astype(np.float32)
 
 
-def test_newton_converges_in_fewer_passes_to_the_same_fit(monkeypatch):
-    # Gauss-Newton contracts slowly here (ratios of successive steps up to ~1). Both fits stop
-    # once a step is below 1 % of sigma; Gauss-Newton's steps can alternate (growing by up to
-    # ~1.5 between passes), so it may stop ~0.015 sigma short, Newton far less: they must
-    # agree within 0.03 sigma.
+@pytest.mark.parametrize("growth, cross", [(0.0, (0.1, -0.2)), (0.02, (0.1, -0.2))],
+                         ids=["asymmetric dots", "asymmetric dots, distorted"])
+def test_newton_converges_in_fewer_passes_to_the_same_fit(growth, cross, monkeypatch):
+    # Misfits the model cannot absorb: Gauss-Newton's steps alternate between the pose and
+    # the amplitudes and contract slowly (measured: 8 and 6 passes; Newton 5 and 4). Both
+    # fits stop once a step is below 1 % of sigma; Gauss-Newton's alternating steps (two
+    # alike, then ten times smaller) may leave as much again, 0.01 sigma, Newton far less:
+    # they must agree within 0.03 sigma.
     fit_periodic = sys.modules["phasepose.measure"].fit_periodic
-    img = _distorted_lattice()
+    img = _misfit_lattice(growth=growth, cross=cross)
     fit = fit_periodic(img, weighting="uniform")[0]
     monkeypatch.setattr(lf, "_NEWTON_CONTRACTION", math.inf)  # Gauss-Newton only
     ref = fit_periodic(img, weighting="uniform")[0]
-    assert ref.contraction > 0.05  # slow enough for Newton to join
     assert fit.iterations < ref.iterations
     sigma = np.sqrt(np.diag(fit.cov))
     d = np.r_[fit.phi - ref.phi, fit.theta - ref.theta, fit.kappa - ref.kappa]
     assert np.all(np.abs(d) < 0.03 * sigma)
+
+
+def test_newton_stays_out_of_fits_that_converge_fast(monkeypatch):
+    # Lattices the model fits well enough (symmetric dots; the period varying by up to 2 %
+    # over this 400 x 460 field): Gauss-Newton converges fast and Newton's terms are never
+    # computed (so such fits are exactly what they were without them).
+    calls = []
+    real = lf._curvature_sums
+    monkeypatch.setattr(lf, "_curvature_sums", lambda *a: calls.append(1) or real(*a))
+    fit_periodic = sys.modules["phasepose.measure"].fit_periodic
+    for growth in (0.0, 0.02):
+        fit_periodic(_misfit_lattice(growth=growth), weighting="uniform")
+    assert not calls
 
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
