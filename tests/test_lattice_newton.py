@@ -136,7 +136,7 @@ def test_newton_converges_in_fewer_passes_to_the_same_fit(growth, cross, monkeyp
     # the amplitudes and contract slowly (measured: 8 and 6 passes; Newton 5 and 4). Both
     # fits stop once a step is below 1 % of sigma; Gauss-Newton's alternating steps (two
     # alike, then ten times smaller) may leave as much again, 0.01 sigma, Newton far less:
-    # they must agree within 0.03 sigma.
+    # they must agree within 0.03 sigma (measured: 0.007 sigma).
     fit_periodic = sys.modules["phasepose.measure"].fit_periodic
     img = _misfit_lattice(growth=growth, cross=cross)
     fit = fit_periodic(img, weighting="uniform")[0]
