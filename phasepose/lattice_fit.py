@@ -576,8 +576,9 @@ _ONE_STEP_LEFT = 0.1
 # synthesised model: 1e-6 rad of phase is ~1e-7 period.
 _ROUNDING_FLOOR = 1e-6
 # Newton's residual-curvature terms (:mod:`phasepose.lattice_newton`) join once a
-# Gauss-Newton contraction above this has been seen (synthetic images: <= 1e-2; the real
-# image of shared/data: 0.15-0.4) and the last step is below _NEWTON_STEP rad (there the
+# Gauss-Newton contraction above this has been seen (lattices the model describes: <= 1e-2;
+# a coded target's first, unmasked crop, with the missing dots in its residual: 0.14; the
+# real image of shared/data: 0.15-0.4) and the last step is below _NEWTON_STEP rad (there the
 # real image's field fit converges quadratically; from 0.06-0.1 rad away its first Newton
 # step went 0.9 rad astray). A Newton step more than _NEWTON_TRUST times the Gauss-Newton
 # one (a contraction above 0.75) is not taken.
