@@ -127,6 +127,7 @@ class _Grid:
     def __init__(self, xi_x: np.ndarray, xi_y: np.ndarray, weights: np.ndarray | None, taper=None):
         self.xi_x = xi_x.astype(float)
         self.xi_y = xi_y.astype(float)
+        self.half_width = float(np.abs(self.xi_x).max())  # px: the lever arm of a rotation
         self.weights = weights
         H, W = self.xi_y.size, self.xi_x.size
         tx, ty = (np.ones(W), np.ones(H)) if taper is None else (np.asarray(taper[0], float), np.asarray(taper[1], float))
@@ -590,7 +591,7 @@ _NEWTON_TRUST = 4.0
 def _step_size(dp, p, grid: "_Grid") -> float:
     """The largest phase change a parameter step makes (rad): the phases, the rotation at
     the field's edge, and kappa relative."""
-    return max(abs(dp[0]), abs(dp[1]), abs(dp[2]) * float(np.abs(grid.xi_x).max()), abs(dp[3] / p[3]))
+    return max(abs(dp[0]), abs(dp[1]), abs(dp[2]) * grid.half_width, abs(dp[3] / p[3]))
 
 
 def _phase_occupancy(grid: "_Grid", kappa, theta, phi, n: int = _CELL_BINS) -> np.ndarray | None:
@@ -841,9 +842,11 @@ def fit_lattice(
         it += 1
         if bases is None:
             bases = _bases(orders, p[3], p[2], grid)
+        # The slowest contraction of the cheap Gauss-Newton steps (this fit's or its start's).
+        slow = max(observed + ([] if contraction is None else [float(contraction)]), default=0.0)
         # Newton's residual-curvature terms where Gauss-Newton has contracted slowly (a large
         # structured residual), once close enough for Newton's quadratic model to hold.
-        slow_gn = max(observed + observed_final + ([] if contraction is None else [float(contraction)]), default=0.0)
+        slow_gn = max([slow] + observed_final)
         # (Not at the float32 rounding floor, where steps stall without any structure.)
         newton = _ROUNDING_FLOOR < prev_step < _NEWTON_STEP and slow_gn > _NEWTON_CONTRACTION
         if not final:
@@ -903,9 +906,9 @@ def fit_lattice(
         if final:
             # The one-step estimator leaves the weighted iteration's contraction times its step:
             # trusted only where no cheap iteration of this fit (or of the fit it starts from)
-            # has contracted slowly (a lower bound of that contraction): a large structured
-            # residual (uneven illumination) makes it ~0.4, and 3 sigma would leave 1 sigma.
-            slow = max(observed + ([] if contraction is None else [float(contraction)]), default=0.0)
+            # has contracted slowly (``slow``, a lower bound of that contraction): a large
+            # structured residual (a real lens's distortion) makes it ~0.4, and 3 sigma would
+            # leave 1 sigma.
             trusted = slow * step < _ONE_STEP_LEFT * sigma_phi
             if step < max(tol, noise_tol * sigma_phi) or (weighted and one_step and trusted and step < 3 * sigma_phi):
                 converged = True

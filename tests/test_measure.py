@@ -397,7 +397,7 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 @pytest.mark.skipif(not (DATA / "megarena-12bit-9um.jpg").exists(), reason="shared/data is not present")
 @pytest.mark.parametrize("window", [(0, 0, 600, 700), (256, 0, 600, 700), (356, 524, 500, 500)])
 def test_one_step_is_not_trusted_where_the_fit_contracts_slowly(window, monkeypatch):
-    # Windows of the real image, whose uneven illumination leaves a structured residual:
+    # Windows of the real image, whose distortion leaves a structured residual:
     # the iterations contract by ~0.4 per step, and the weighted one-step estimate that a
     # first step under 3 sigma used to be accepted as left 0.5-1.1 sigma of error there.
     # The estimate must agree with the fit iterated to convergence without the shortcut.
