@@ -46,13 +46,23 @@ def _limit():
     return _controller.limit(limits=BLAS_THREADS, user_api="blas")
 
 
+_limited = threading.local()  # whether this thread is inside a limited_blas call already
+
+
 def limited_blas(fun):
-    """Decorator: run ``fun`` with at most ``BLAS_THREADS`` BLAS threads."""
+    """Decorator: run ``fun`` with at most ``BLAS_THREADS`` BLAS threads (nested calls
+    keep the outer limit: setting it again costs ~20 us a time)."""
 
     @functools.wraps(fun)
     def wrapper(*args, **kwargs):
-        with _limit():
+        if getattr(_limited, "active", False):
             return fun(*args, **kwargs)
+        _limited.active = True
+        try:
+            with _limit():
+                return fun(*args, **kwargs)
+        finally:
+            _limited.active = False
 
     return wrapper
 

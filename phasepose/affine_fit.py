@@ -133,7 +133,8 @@ def fit_affine_carriers(
         # residual D synthesised block by block of rows (the lattice fit's pass)
         cols = np.concatenate([ex.conj(), x[:, None] * ex.conj()], axis=1) * wx[:, None]  # (W, 4) complex
         cols_r = np.concatenate([cols.real, cols.imag, wx[:, None]], axis=1).astype(np.float32)  # (W, 9)
-        Z, _ = _residual_rows(img, mask, left, right_t, cols_r, None, 0.0)  # (H, 9)
+        Z, _ = _residual_rows(img, mask, left, right_t, cols_r, None, 0.0)
+        Z = Z.astype(float)  # (H, 9)
         z = Z[:, :4] + 1j * Z[:, 4:8]  # sum_x w_x D e^{-i k_x x} (and times x), per row
         eyc = ey.conj() * wy[:, None]
         S = np.sum(eyc * z[:, :2], axis=0)  # sum w D e^{-i psi_a}

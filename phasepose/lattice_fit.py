@@ -98,23 +98,31 @@ def carrier_snr(fit: "LatticeFit") -> float:
 
 def component_frequencies(orders: np.ndarray, kappa: float, theta: float) -> np.ndarray:
     """Camera-frame angular frequencies ``(w_x, w_y)`` (rad/px) of harmonic orders ``(n1, n2)``."""
-    c, s = np.cos(theta), np.sin(theta)
-    n1 = orders[:, 0].astype(float)
-    n2 = orders[:, 1].astype(float)
-    return kappa * np.stack([n1 * c - n2 * s, n1 * s + n2 * c], axis=1)
+    c, s = kappa * math.cos(theta), kappa * math.sin(theta)
+    return np.asarray(orders, dtype=float) @ np.array([[c, s], [-s, c]])
 
 
+@functools.lru_cache(maxsize=32)
 def edge_taper(n: int, width: float) -> np.ndarray:
     """Raised-cosine apodisation of ``n`` samples, rising over ``width`` samples at each end.
 
     Multiplying the residual by it suppresses the spectral leakage of unmodelled harmonics
     (the Dirichlet side lobes of a bare rectangular field), at a small cost in variance when
-    ``width`` is short beside ``n``.
+    ``width`` is short beside ``n``. (Cached: read-only.)
     """
     d = np.minimum(np.arange(n) + 0.5, n - 0.5 - np.arange(n))  # distance to the nearer edge
-    if width <= 0:
-        return np.ones(n)
-    return np.where(d < width, 0.5 - 0.5 * np.cos(np.pi * d / width), 1.0)
+    t = np.ones(n) if width <= 0 else np.where(d < width, 0.5 - 0.5 * np.cos(np.pi * d / width), 1.0)
+    t.setflags(write=False)
+    return t
+
+
+def _powers(x: np.ndarray) -> np.ndarray:
+    """``(1, x, x^2)`` as the rows of a (3, N) array."""
+    out = np.empty((3, x.size))
+    out[0] = 1.0
+    out[1] = x
+    np.multiply(x, x, out=out[2])
+    return out
 
 
 class _Grid:
@@ -128,6 +136,7 @@ class _Grid:
         self.xi_x = xi_x.astype(float)
         self.xi_y = xi_y.astype(float)
         self.half_width = float(np.abs(self.xi_x).max())  # px: the lever arm of a rotation
+        self.spacing_x, self.spacing_y = even_spacing(self.xi_x), even_spacing(self.xi_y)
         self.weights = weights
         H, W = self.xi_y.size, self.xi_x.size
         tx, ty = (np.ones(W), np.ones(H)) if taper is None else (np.asarray(taper[0], float), np.asarray(taper[1], float))
@@ -137,9 +146,9 @@ class _Grid:
         if weights is None:
             self.n = float(H * W)
             moments = []
+            powers_x, powers_y = _powers(self.xi_x), _powers(self.xi_y)  # (3, W), (3, H)
             for tx_, ty_ in tapers:
-                sx = [float((tx_ * self.xi_x**a).sum()) for a in range(3)]
-                sy = [float((ty_ * self.xi_y**b).sum()) for b in range(3)]
+                sx, sy = powers_x @ tx_, powers_y @ ty_
                 moments.append(self._moments(lambda a, b, sx=sx, sy=sy: sx[a] * sy[b]))
         else:
             # one pass over the mask for its count and the moments with every taper:
@@ -208,9 +217,19 @@ class _Bases:
         return self._cols[curvature]
 
     def columns32(self, curvature: bool = False) -> np.ndarray:
-        """:meth:`columns` in float32, for the products with the image."""
+        """:meth:`columns` in float32, for the products with the image (made from the float64
+        ones when those exist, else straight from the factors: the same roundings)."""
         if curvature not in self._cols32:
-            self._cols32[curvature] = self.columns(curvature).astype(np.float32)
+            if curvature in self._cols or curvature:
+                self._cols32[curvature] = self.columns(curvature).astype(np.float32)
+            else:
+                g, M = self.grid, self.M
+                cols = np.empty((self.col_cs.shape[0], 4 * M + 1), dtype=np.float32)
+                tapered = self.col_cs if g.taper is None else self.col_cs * g.tx[:, None]
+                cols[:, :2 * M] = tapered
+                np.multiply(tapered, g.xi_x[:, None], out=cols[:, 2 * M:4 * M])
+                cols[:, 4 * M] = g.tx
+                self._cols32[curvature] = cols
         return self._cols32[curvature]
 
     def gram(self, curvature: bool = False) -> np.ndarray:
@@ -236,25 +255,38 @@ class _Bases:
 _WAVE_BLOCK = 32
 
 
-def _plane_waves(coord: np.ndarray, freqs: np.ndarray) -> np.ndarray:
+def even_spacing(coord: np.ndarray) -> float | None:
+    """The step ``d`` of evenly spaced coordinates ``x_j = x_0 + j d`` (None: not evenly
+    spaced, or too few for :func:`_plane_waves`' tables)."""
+    n = coord.size
+    if n < 4 * _WAVE_BLOCK:
+        return None
+    d = float(coord[1] - coord[0])
+    return d if np.array_equal(coord, coord[0] + d * np.arange(n)) else None
+
+
+def _plane_waves(coord: np.ndarray, freqs: np.ndarray, spacing: float | None | bool = True) -> np.ndarray:
     """``exp(i freqs x)`` (N, K) at the coordinates ``x = coord`` (N,).
 
     Pixel coordinates are evenly spaced, ``x_j = x_0 + j d``: then
     ``e^{i f x_j} = e^{i f (x_0 + r d)} e^{i f q B d}`` for ``j = q B + r``, the product of
     two small tables of ``B`` and ``N / B`` rows, which is several times cheaper than N K
     complex exponentials and as exact (each factor is one exponential; the product adds
-    one rounding).
+    one rounding). ``spacing``: that step ``d`` if known (:func:`even_spacing`), None if
+    the coordinates are not evenly spaced, True to check.
     """
-    n = coord.size
-    d = float(coord[1] - coord[0]) if n > 1 else 1.0
-    j = np.arange(n)
-    if n < 4 * _WAVE_BLOCK or not np.array_equal(coord, coord[0] + d * j):
+    if spacing is True:
+        spacing = even_spacing(coord)
+    if spacing is None:
         return np.exp(1j * np.multiply.outer(coord, freqs))
-    B = _WAVE_BLOCK
+    n, d, B = coord.size, spacing, _WAVE_BLOCK
     nb = -(-n // B)
+    j = np.arange(max(B, nb))
     lo = np.exp(1j * np.multiply.outer(coord[0] + d * j[:B], freqs))  # (B, K)
     hi = np.exp(1j * np.multiply.outer((B * d) * j[:nb], freqs))  # (nb, K)
-    return (hi[:, None, :] * lo[None, :, :]).reshape(nb * B, -1)[:n]
+    out = np.empty((nb, B, len(freqs)), dtype=complex)
+    np.multiply(hi[:, None, :], lo[None, :, :], out=out)
+    return out.reshape(nb * B, -1)[:n]
 
 
 def _bases(orders: np.ndarray, kappa: float, theta: float, grid: _Grid) -> _Bases:
@@ -266,14 +298,14 @@ def _bases(orders: np.ndarray, kappa: float, theta: float, grid: _Grid) -> _Base
     wx = kappa * (orders[:, 0] * c - orders[:, 1] * s)
     wy = kappa * (orders[:, 0] * s + orders[:, 1] * c)
 
-    def factors(coord, freqs):
-        wave = _plane_waves(coord, freqs)
+    def factors(coord, freqs, spacing):
+        wave = _plane_waves(coord, freqs, spacing)
         cs = np.empty((coord.size, 2 * M))
         cs[:, :M] = wave.real
         cs[:, M:] = wave.imag
         return cs
 
-    return _Bases(factors(grid.xi_x, wx), factors(grid.xi_y, wy), grid)
+    return _Bases(factors(grid.xi_x, wx, grid.spacing_x), factors(grid.xi_y, wy, grid.spacing_y), grid)
 
 
 def _phase_rotation(amps, Phi) -> np.ndarray:
@@ -316,8 +348,9 @@ def _residual_rows(image, weights, left, right_t, cols_t, variance, mu_min: floa
 
     ``mu = left @ right_t`` is synthesised block by block; ``w`` are the 0/1 ``weights``
     (None: all); ``v`` is the variance model ``max(alpha + beta mu, floor)`` up to the
-    scalar ``beta`` (None: no weighting). Returns ``Z`` (float64) and the factor that the
-    caller applies to it (``1 / beta``, or 1), which saves a pass over the pixels.
+    scalar ``beta`` (None: no weighting). Returns ``Z`` (float32; :func:`_tapered_rows`
+    makes it float64) and the factor that the caller applies to it (``1 / beta``, or 1),
+    which saves a pass over the pixels.
     """
     H, W = image.shape
     rows = max(8, _BLOCK_BYTES // (4 * W))
@@ -353,14 +386,19 @@ def _residual_rows(image, weights, left, right_t, cols_t, variance, mu_min: floa
             np.matmul(d, cols_t, out=Z[r0:r1])
 
     split_rows(work, H, W, align=rows)
-    return Z.astype(float), factor
+    return Z, factor
 
 
-def _tapered_rows(Z: np.ndarray, grid: _Grid) -> np.ndarray:
-    """Row projections times the row taper, in place (the callers own ``Z``)."""
-    if grid.taper is not None:
-        Z *= grid.ty[:, None]
-    return Z
+def _tapered_rows(Z: np.ndarray, grid: _Grid, factor: float = 1.0) -> np.ndarray:
+    """Row projections times ``factor`` and the row taper, as float64: in place when ``Z``
+    is float64 (the callers own it), else in the cast."""
+    if grid.taper is None and factor == 1.0:
+        return Z if Z.dtype == np.float64 else Z.astype(float)
+    rows = grid.ty if factor == 1.0 else factor * grid.ty
+    if Z.dtype == np.float64:
+        Z *= rows[:, None]
+        return Z
+    return np.multiply(Z, rows[:, None], dtype=np.float64)
 
 
 def _model_rows(a0, amps, Phi, bases: _Bases, curvature: bool = False) -> np.ndarray:
@@ -406,7 +444,7 @@ def _image_rows(D: np.ndarray, bases: _Bases, grid: _Grid, curvature: bool = Fal
     cols = bases.columns32(curvature)
     Z = np.empty((D.shape[0], cols.shape[1]), dtype=np.float32)
     split_rows(lambda r0, r1: np.matmul(D[r0:r1], cols, out=Z[r0:r1]), D.shape[0], D.shape[1])
-    return _tapered_rows(Z.astype(float), grid)
+    return _tapered_rows(Z, grid)
 
 
 def _component_sums(D: np.ndarray, Phi, bases: _Bases) -> np.ndarray:
@@ -450,14 +488,14 @@ def _pose_design(orders, omega, kappa):
     return G
 
 
-def _pose_gradient(amps, orders, omega, kappa, S, Sx, Sy) -> np.ndarray:
-    """Exact ``sum D dmu/dp`` for p = (phi1, phi2, theta, kappa) from the projections of D."""
-    g = np.empty(4)
-    g[0] = -np.sum(amps * orders[:, 0] * S.imag)
-    g[1] = -np.sum(amps * orders[:, 1] * S.imag)
-    g[2] = -np.sum(amps * (-omega[:, 1] * Sx + omega[:, 0] * Sy).imag)
-    g[3] = -np.sum(amps * (omega[:, 0] * Sx + omega[:, 1] * Sy).imag) / kappa
-    return g
+def _pose_gradient(amps, G, S, Sx, Sy) -> np.ndarray:
+    """Exact ``sum D dmu/dp`` for p = (phi1, phi2, theta, kappa) from the projections of D:
+    ``-sum_m a_m G_m Im(S, Sx, Sy)_m`` with the pose design ``G`` (:func:`_pose_design`)."""
+    M = len(amps)
+    im = np.empty((M, 3))
+    im[:, 0], im[:, 1], im[:, 2] = S.imag, Sx.imag, Sy.imag
+    im *= -amps[:, None]
+    return G.transpose(1, 0, 2).reshape(4, 3 * M) @ im.ravel()
 
 
 def _phase_bins(xs, ys, p, n: int) -> np.ndarray:
@@ -465,28 +503,32 @@ def _phase_bins(xs, ys, p, n: int) -> np.ndarray:
     ``ys`` x ``xs`` (rows x columns): ``i_k = floor(psi_k n / 2 pi) mod n`` for the two
     carrier phases at the parameters ``p = (phi1, phi2, theta, kappa)``; ``n`` a power of two.
 
-    Each phase is the outer sum of a column and a row part, both offset by a whole number
-    of cells so that truncation is the floor, and taken modulo ``n`` by a mask. float32
-    and int32: a rounding at a bin edge only moves a pixel to the neighbouring bin. The
-    result is ``intp``, which ``bincount`` and ``take`` use without a conversion of their own.
+    Each phase is the outer sum of a column and a row part, in turns as 32-bit fixed point:
+    the unsigned sum wraps modulo one turn by itself, and its top ``log2 n`` bits are the
+    bin. Each part is rounded to 2^-32 turn, so only a pixel within ~1e-9 bin of an edge
+    can fall in the neighbour. The result is ``intp``, which ``bincount`` and ``take`` use
+    without a conversion of their own.
     """
     c, s = math.cos(p[2]), math.sin(p[2])
-    f = n / (2 * math.pi)
+    bits = int(n).bit_length() - 1
+    turns = 2.0**32 / (2 * math.pi)  # fixed-point units per radian
+
+    def fixed(phase):  # rad -> uint32 turns (modulo one turn)
+        return (np.rint(phase * turns).astype(np.int64) & 0xFFFFFFFF).astype(np.uint32)
 
     def bins(col_part, row_part):
-        shift = n * math.ceil(1.0 + (np.abs(col_part).max() + np.abs(row_part).max()) / n)
-        b = np.add.outer(row_part.astype(np.float32), (col_part + shift).astype(np.float32)).astype(np.int32)
-        b &= n - 1
+        b = np.add.outer(fixed(row_part), fixed(col_part))
+        b >>= 32 - bits
         return b
 
-    b1 = bins((p[3] * c * xs + p[0]) * f, p[3] * s * ys * f)
-    b2 = bins((-p[3] * s * xs + p[1]) * f, p[3] * c * ys * f)
-    b1 *= n
-    b1 += b2
+    b1 = bins(p[3] * c * xs + p[0], p[3] * s * ys)
+    b2 = bins(-p[3] * s * xs + p[1], p[3] * c * ys)
+    b1 <<= bits
+    b1 |= b2
     return b1.ravel().astype(np.intp)
 
 
-def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, target: int = 30_000):
+def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, target: int = 15_000):
     """The residual without its lattice-periodic part, on a subsample of pixels.
 
     A deterministic misfit of the model (harmonics left out) is a periodic function of the
@@ -494,9 +536,11 @@ def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, targ
     (``n_bins`` x ``n_bins`` over one cell) leaves the noise, whose variance then sets the
     uncertainty honestly even where the model is incomplete.
 
-    The subsample is a regular grid of about ``target`` pixels: 30,000 fix the noise level
-    to 0.4 % (one standard deviation), far below what the stated uncertainty needs. The
-    model ``left @ right_t`` (:func:`_synthesis_factors`) is synthesised on it alone.
+    The subsample is a regular grid of about ``target`` pixels: 15,000 fix the noise level
+    to 0.7 % (one standard deviation; measured against all the pixels over 20 renders of
+    square dots, 856 x 1024: 0.72 %, and 0.53 % with 30,000, which take twice the time),
+    far below what the stated uncertainty needs. The model ``left @ right_t``
+    (:func:`_synthesis_factors`) is synthesised on it alone.
 
     Returns (residual, model, weights) on the subsample (flat; weights None when all
     count), the degrees of freedom left after the bin means, and the mean square of the
@@ -586,6 +630,10 @@ _ROUNDING_FLOOR = 1e-6
 _NEWTON_CONTRACTION = 0.05
 _NEWTON_STEP = 0.02
 _NEWTON_TRUST = 4.0
+# Two successive final Gauss-Newton passes contracting by less than this predict what is
+# left (weighted passes on square dots: 0.001-0.04; the alternating steps of asymmetric
+# dots: ~1 and ~0.1).
+_FINAL_CONTRACTION = 0.05
 
 
 def _step_size(dp, p, grid: "_Grid") -> float:
@@ -638,7 +686,10 @@ def _cell_averages(a0, amps, orders, variance, occupancy=None, n: int = _CELL_BI
     if occupancy is not None:
         wf = wf * occupancy.ravel()
     k = wf.size
-    return (Sf * wf) @ Sf.T / k, (Cf * wf) @ Cf.T / k, Cf @ wf / k, wf.mean()
+    SC = _cell_trig_stacked(np.asarray(orders, dtype=np.int64).tobytes(), n)  # (2M, k): [S; C]
+    X = SC * (wf / k)
+    P = X @ SC.T  # one product for both blocks
+    return P[:M, :M], P[M:, M:], X[M:].sum(axis=1), wf.mean()
 
 
 @functools.lru_cache(maxsize=32)
@@ -653,6 +704,15 @@ def _cell_trig(orders_key: bytes, n: int):
     C.setflags(write=False)
     S.setflags(write=False)
     return C, S
+
+
+@functools.lru_cache(maxsize=32)
+def _cell_trig_stacked(orders_key: bytes, n: int) -> np.ndarray:
+    """:func:`_cell_trig`'s sin over its cos, (2M, n*n) (cached, read-only)."""
+    C, S = _cell_trig(orders_key, n)
+    SC = np.concatenate([S, C])
+    SC.setflags(write=False)
+    return SC
 
 
 def _model_minimum(a0, amps, orders) -> float:
@@ -711,6 +771,8 @@ def fit_lattice(
     noise_tol: float = 0.01,
     contraction: float | None = None,
     finish: bool = True,
+    sample_noise: bool = True,
+    first_final: bool = False,
 ) -> LatticeFit:
     """Gauss-Newton fit of the lattice model to ``image`` (float32, mean-subtracted preferred).
 
@@ -770,7 +832,12 @@ def fit_lattice(
         False: stop once the cheap (non-synthesising) iterations have converged, with the
         noise level and variance model taken from a pixel subsample there, instead of the
         final synthesising passes: a starting point for a fit of a larger field, which
-        makes those passes itself.
+        makes those passes itself. With ``sample_noise=False`` as well, not even the noise
+        sample: the start of a fit that samples the noise itself (the noise level used is
+        then ``noise_var``); its covariance and amplitude uncertainties are then NaN.
+    first_final : bool
+        Make the first pass a final (synthesising) one: the start is already within the
+        noise of the optimum (e.g. from a fit of a binned copy of the image).
 
     Returns
     -------
@@ -810,7 +877,7 @@ def fit_lattice(
     # last ones synthesise it, which also gives the residual variance, the noise model for
     # the weighting and the chi-square for the covariance.
     weighted = False
-    final = False
+    final = first_final
     one_step = False
     scale = noise_var
     ss = math.nan
@@ -830,7 +897,7 @@ def fit_lattice(
         left, right_t = _synthesis_factors(a0, amps, Phi, bases)
         # The noise alone: the residual minus its lattice-periodic part (what the
         # harmonics left unmodelled), on a pixel subsample; the residual's mean square
-        # from the same subsample (a quality figure: 0.4 % precision is plenty).
+        # from the same subsample (a quality figure: 0.7 % precision is plenty).
         r_n, mu_n, w_n, n_eff, ss_rate = _noise_sample(image, left, right_t, grid, p)
         ss = ss_rate * grid.n
         if variance is None and weighting != "none":
@@ -870,13 +937,11 @@ def fit_lattice(
             newton = newton and not use_weights
             Z, factor = _residual_rows(image, weights, left, right_t, bases.columns32(newton),
                                        variance if use_weights else None, _model_minimum(a0, amps, orders))
-            if factor != 1.0:
-                Z *= factor
-            Z = _tapered_rows(Z, grid)
+            Z = _tapered_rows(Z, grid, factor)
             S, Sx, Sy, Ssum = _reduce_rows(Z, Phi, bases, grid)
             curv = _curvature_sums(Z, Phi, bases) if newton else None
-        g = _pose_gradient(amps, orders, omega, p[3], S, Sx, Sy)
         G = _pose_design(orders, omega, p[3])
+        g = _pose_gradient(amps, G, S, Sx, Sy)
         cells = _cell_averages(a0, amps, orders, variance if weighted else None, occupancy)
         Hp, Ha = _hessians(amps, G, grid.moments, cells)
         Hinv = np.linalg.inv(Hp)
@@ -914,11 +979,14 @@ def fit_lattice(
                 converged = True
                 break
             # After two Newton passes that contracted by rho < 1/2, what is left is below
-            # rho step / (1 - rho): Newton's convergence only speeds up. (Not so for
-            # Gauss-Newton, whose steps can alternate between pose and amplitudes.)
+            # rho step / (1 - rho): Newton's convergence only speeds up. Gauss-Newton's steps
+            # can alternate between pose and amplitudes (asymmetric dots: two alike, then ten
+            # times smaller), so for two of its passes only a contraction below
+            # _FINAL_CONTRACTION, which such a sequence never shows, is trusted the same way.
             if last_final is not None and last_final[0] > 0 and last_final[1] == used_newton:
                 rho_f = step / last_final[0]
-                if used_newton and rho_f < 0.5 and rho_f * step / (1.0 - rho_f) < max(tol, noise_tol * sigma_phi):
+                left = rho_f * step / (1.0 - rho_f) if rho_f < 1.0 else math.inf
+                if rho_f < (0.5 if used_newton else _FINAL_CONTRACTION) and left < max(tol, noise_tol * sigma_phi):
                     converged = True
                     break
                 if not used_newton:
@@ -944,6 +1012,9 @@ def fit_lattice(
                 # the next step is predicted to be small beside the noise: the final step
                 # takes it along (what it leaves is rho times smaller again)
                 final = True
+            if final and not finish and not sample_noise:
+                converged = True
+                break
             if final and not finish:
                 # A starting point for a larger fit: the noise level is all it needs from
                 # here, and this pass's parameters give it as well as the new ones would,
@@ -958,6 +1029,14 @@ def fit_lattice(
         newton_prev = used_newton
 
     scale = scale if scale is not None else 0.0
+    if not finish and not sample_noise:  # a start alone: no covariance (NaN)
+        M_nan = np.full(M, math.nan)
+        return LatticeFit(
+            phi=p[:2].copy(), theta=float(p[2]), kappa=float(p[3]), a0=float(a0), orders=orders, amps=amps,
+            cov=np.full((4, 4), math.nan), sigma_amps=M_nan, residual_rms=math.nan, n_pixels=grid.n, iterations=it,
+            converged=converged, variance=variance, weighted=weighted, noise_rms=math.nan,
+            contraction=max(observed) if observed else math.nan,
+        )
     G = _pose_design(orders, omega, p[3])
     cells = _cell_averages(a0, amps, orders, variance if weighted else None, occupancy)
     Hp, Ha = _hessians(amps, G, grid.moments, cells)

@@ -11,8 +11,10 @@ import numpy as np
 
 from ._threads import limited_blas
 from ._validate import as_grey_image, region_weights, saturation_level
+from .binned_start import binned_start
 from .errors import PatternNotFoundError
-from .lattice_fit import LatticeFit, carrier_snr, component_frequencies, edge_taper, fit_lattice
+from .lattice_fit import (LatticeFit, _bases, _component_sums, _Grid, carrier_snr, component_frequencies, edge_taper,
+                          fit_lattice)
 from .measurement import Measurement
 from .patterns import MegarenaPattern, PeriodicPattern
 from .spectrum import DEFAULT_FALSE_ALARM, find_carriers
@@ -31,6 +33,8 @@ _CANDIDATES = [(1, 1), (1, -1), (2, 0), (0, 2), (2, 1), (1, 2), (2, -1), (1, -2)
                (3, 0), (0, 3), (3, 1), (1, 3), (3, -1), (1, -3), (3, 2), (2, 3), (3, -2), (2, -3),
                (4, 0), (0, 4), (4, 1), (1, 4), (4, -1), (1, -4), (3, 3), (3, -3),
                (5, 0), (0, 5), (5, 1), (1, 5), (5, -1), (1, -5)]
+_CANDIDATE_ORDERS = np.array(_FUNDAMENTALS + _CANDIDATES)
+_CANDIDATE_ORDERS.setflags(write=False)
 # Most components modelled (fundamentals included): beyond, the least informative (~ a^2
 # |n|^2) are dropped and the edge taper keeps them from biasing the fit. Every significant
 # harmonic is kept below that: leaving out weak ones costs more in bias than it saves in
@@ -39,6 +43,9 @@ _CANDIDATES = [(1, 1), (1, -1), (2, 0), (0, 2), (2, 1), (1, 2), (2, -1), (1, -2)
 _MAX_COMPONENTS = 20
 _MIN_INFO_SHARE = 0.0
 _MAX_SATURATED = 0.25
+# Fields of at least this many pixels start their fit on a 2 x 2 binned copy
+# (:mod:`phasepose.binned_start`).
+_BIN_MIN_PIXELS = 512 * 512
 
 
 def _coords(shape, rows: slice, cols: slice):
@@ -56,10 +63,8 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
     """Orders worth modelling (significant amplitude, no alias collision with another), their
     amplitudes, and whether the model is complete (nothing significant left out, and nothing
     significant at the highest candidate orders, beyond which more may hide)."""
-    cand = np.array(_FUNDAMENTALS + _CANDIDATES)
+    cand = _CANDIDATE_ORDERS
     omega = component_frequencies(cand, fit.kappa, fit.theta)
-    from .lattice_fit import _bases, _component_sums, _Grid  # local: private helpers of the fit
-
     grid = _Grid(xi[0], xi[1], weights)
     # image is mean-subtracted (and weighted): the projection is the amplitude of each order,
     # up to leakage of order 1/periods from the others, enough to judge significance.
@@ -141,6 +146,15 @@ def _integer_sum(region: np.ndarray, lo, hi) -> int:
     return int(region.sum(dtype=np.int64 if wide else np.uint32))
 
 
+def _minus_mean(region: np.ndarray, mean: np.float32) -> np.ndarray:
+    """``region - mean`` as float32. 8- and 16-bit images with contiguous rows: by OpenCV,
+    2.3x faster than numpy's converting subtraction and the same to the bit (each pixel is
+    an integer below 2^24 less one float32, rounded once)."""
+    if region.dtype in (np.uint8, np.uint16) and region.strides[1] == region.itemsize:
+        return cv2.subtract(region, float(mean), dtype=cv2.CV_32F)
+    return np.subtract(region, mean, dtype=np.float32)
+
+
 def prepare_image(image, roi=None, mask=None) -> Prepared:
     """Validate an image, apply ``roi``/``mask``, ignore saturated pixels, subtract the mean."""
     arr = as_grey_image(image)
@@ -173,7 +187,7 @@ def prepare_image(image, roi=None, mask=None) -> Prepared:
             # every pixel at the maximum (unsigned), or minimum == maximum (signed): constant
             if lo == hi or int(total) == int(hi) * region.size:
                 raise PatternNotFoundError("the image is constant: no lattice to measure")
-        img = np.subtract(region, np.float32(float(total) / n_used), dtype=np.float32)
+        img = _minus_mean(region, np.float32(float(total) / n_used))
     else:
         img = np.array(region, dtype=np.float32)
         mean = float((img * weights).sum(dtype=np.float64)) / n_used
@@ -260,13 +274,23 @@ def fit_field(prep: Prepared, crop: CropFit, *, weighting: str, weights=None, ma
     same = len(crop.orders) == len(orders1) and np.array_equal(crop.orders, orders1)
     if (H, W) == fit_shape(crop) and same and fit.variance is None and w_all is prep.weights and not crop.complete:
         return fit
-    return fit_lattice(img, prep.xi, w_all, kappa=fit.kappa, theta=fit.theta,
-                       phi=fit.phi, orders=crop.orders, amps=fit.amps if same else crop.amps,
-                       a0=fit.a0, noise_var=(fit.noise_rms if math.isfinite(fit.noise_rms) else fit.residual_rms) ** 2,
-                       variance=fit.variance,
-                       weighting=weighting,
-                       contraction=fit.contraction if math.isfinite(fit.contraction) else None,
-                       taper=None if crop.complete else (edge_taper(W, crop.taper_px), edge_taper(H, crop.taper_px)))
+    noise_var = (fit.noise_rms if math.isfinite(fit.noise_rms) else fit.residual_rms) ** 2
+    contraction = fit.contraction if math.isfinite(fit.contraction) else None
+    start = dict(kappa=fit.kappa, theta=fit.theta, phi=fit.phi, amps=fit.amps if same else crop.amps, a0=fit.a0)
+    first_final = False
+    if H * W >= _BIN_MIN_PIXELS:
+        binned = binned_start(img, w_all, prep.xi, orders=crop.orders, noise_var=noise_var,
+                              taper_px=None if crop.complete else crop.taper_px, contraction=contraction, **start)
+        if binned is not None:
+            b, amps = binned
+            start = dict(kappa=b.kappa, theta=b.theta, phi=b.phi, amps=amps, a0=b.a0)
+            if math.isfinite(b.contraction):
+                contraction = max(contraction or 0.0, b.contraction)
+            first_final = True
+    return fit_lattice(img, prep.xi, w_all, orders=crop.orders, noise_var=noise_var, variance=fit.variance,
+                       weighting=weighting, contraction=contraction, first_final=first_final,
+                       taper=None if crop.complete else (edge_taper(W, crop.taper_px), edge_taper(H, crop.taper_px)),
+                       **start)
 
 
 def fit_shape(crop: CropFit) -> tuple[int, int]:

@@ -25,8 +25,10 @@ from .errors import PatternNotFoundError
 
 __all__ = ["CarrierEstimate", "find_carriers", "DEFAULT_FALSE_ALARM"]
 
-#: Threads of the carrier-search FFT (-1: all cores); worker processes set 1.
-FFT_WORKERS = -1
+#: Threads of the carrier-search FFT (-1: all cores). One: at the crop sizes searched
+#: (at most 512 px) a second thread made the FFT slower here (300^2: 307 vs 255 us; 512^2:
+#: 1009 vs 809 us).
+FFT_WORKERS = 1
 
 #: Default probability that pure white noise passes the peak test.
 DEFAULT_FALSE_ALARM = 1e-6
@@ -194,19 +196,25 @@ def find_carriers(
         hi = np.searchsorted(fr_sorted, min(1.25 * f0, f_hi), side="right")
         return int(lo), int(hi)
 
+    noise_at = {}  # the rings' noise levels, by frequency: the partner's ring is often the peak's
+
     def local_noise(f0: float) -> float:
         # median of an exponential distribution is ln 2 times its mean
+        if f0 in noise_at:
+            return noise_at[f0]
         lo, hi = ring_range(f0)
         if hi - lo < 16:
             lo, hi = ring_range(1.0 / pmax)[0], ring_range(1.0 / pmin)[1]
-        return float(np.median(power_flat[order[lo:hi]])) / math.log(2.0)
+        noise_at[f0] = float(np.median(power_flat[order[lo:hi]])) / math.log(2.0)
+        return noise_at[f0]
 
     def lattice_from(rr: float, cc: float):
         fyy = fy[int(round(rr)) % ch, 0] + (rr - round(rr)) / ch
         fxx = cc / cw
         return fxx, fyy
 
-    rr, cc = _refine_peak(power, r, c)
+    refined = {(r, c): _refine_peak(power, r, c)}  # the first fundamental's peak is usually found again below
+    rr, cc = refined[(r, c)]
     f1x, f1y = lattice_from(rr, cc)
     f0 = math.hypot(f1x, f1y)
     noise = local_noise(f0)
@@ -283,7 +291,7 @@ def find_carriers(
             f"{snr2:.1f} < {thr2:.1f}): the image is not a square lattice"
         )
     # Refine both fundamentals and average them into one rotation and scale.
-    a_r, a_c = _refine_peak(power, r1, c1)
+    a_r, a_c = refined[(r1, c1)] if (r1, c1) in refined else _refine_peak(power, r1, c1)
     b_r, b_c = _refine_peak(power, r2, c2)
     ax, ay = lattice_from(a_r, a_c)
     bx, by = lattice_from(b_r, b_c)
