@@ -686,10 +686,7 @@ def _cell_averages(a0, amps, orders, variance, occupancy=None, n: int = _CELL_BI
     if occupancy is not None:
         wf = wf * occupancy.ravel()
     k = wf.size
-    SC = _cell_trig_stacked(np.asarray(orders, dtype=np.int64).tobytes(), n)  # (2M, k): [S; C]
-    X = SC * (wf / k)
-    P = X @ SC.T  # one product for both blocks
-    return P[:M, :M], P[M:, M:], X[M:].sum(axis=1), wf.mean()
+    return (Sf * wf) @ Sf.T / k, (Cf * wf) @ Cf.T / k, Cf @ wf / k, wf.mean()
 
 
 @functools.lru_cache(maxsize=32)
@@ -704,15 +701,6 @@ def _cell_trig(orders_key: bytes, n: int):
     C.setflags(write=False)
     S.setflags(write=False)
     return C, S
-
-
-@functools.lru_cache(maxsize=32)
-def _cell_trig_stacked(orders_key: bytes, n: int) -> np.ndarray:
-    """:func:`_cell_trig`'s sin over its cos, (2M, n*n) (cached, read-only)."""
-    C, S = _cell_trig(orders_key, n)
-    SC = np.concatenate([S, C])
-    SC.setflags(write=False)
-    return SC
 
 
 def _model_minimum(a0, amps, orders) -> float:
