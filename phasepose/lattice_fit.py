@@ -528,7 +528,14 @@ def _phase_bins(xs, ys, p, n: int) -> np.ndarray:
     return b1.ravel().astype(np.intp)
 
 
-def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, target: int = 15_000):
+# Pixels of the noise sample (:func:`_noise_sample`) of a final fit, whose noise level is
+# reported, and of a start (the central crop's fit), whose level only sets the thresholds of
+# the harmonic selection and of the stopping rules, and the starting noise model.
+_NOISE_SAMPLE = 30_000
+_START_NOISE_SAMPLE = 15_000
+
+
+def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, target: int = _NOISE_SAMPLE):
     """The residual without its lattice-periodic part, on a subsample of pixels.
 
     A deterministic misfit of the model (harmonics left out) is a periodic function of the
@@ -536,11 +543,14 @@ def _noise_sample(image, left, right_t, grid: "_Grid", p, n_bins: int = 64, targ
     (``n_bins`` x ``n_bins`` over one cell) leaves the noise, whose variance then sets the
     uncertainty honestly even where the model is incomplete.
 
-    The subsample is a regular grid of about ``target`` pixels: 15,000 fix the noise level
-    to 0.7 % (one standard deviation; measured against all the pixels over 20 renders of
-    square dots, 856 x 1024: 0.72 %, and 0.53 % with 30,000, which take twice the time),
-    far below what the stated uncertainty needs. The model ``left @ right_t``
-    (:func:`_synthesis_factors`) is synthesised on it alone.
+    The subsample is a regular grid of about ``target`` pixels. On noise, 30,000 fix its
+    level to 0.5 % (one standard deviation, against all the pixels over 20 renders of square
+    dots, 856 x 1024: 0.53 %; 15,000: 0.72 %, in half the time), far below what the stated
+    uncertainty needs. A residual with a large structured part that is not lattice-periodic
+    (the real image of ``shared/data`` measured as a plain lattice: its missing dots and its
+    distortion) makes the sample's level depend more on which pixels it holds: there 30,000
+    gave +2.8 % against all the pixels, 15,000 -5.4 %. The model ``left @ right_t``
+    (:func:`_synthesis_factors`) is synthesised on the sample alone.
 
     Returns (residual, model, weights) on the subsample (flat; weights None when all
     count), the degrees of freedom left after the bin means, and the mean square of the
@@ -879,14 +889,14 @@ def fit_lattice(
     last_final = None  # (step, whether a Newton step) of the last synthesising pass
     it = 0
 
-    def noise_at(a0, amps, Phi, p, bases):
+    def noise_at(a0, amps, Phi, p, bases, target=_NOISE_SAMPLE):
         """The noise sample of the model at these parameters (:func:`_noise_sample`)."""
         nonlocal ss, variance, noise_rms
         left, right_t = _synthesis_factors(a0, amps, Phi, bases)
         # The noise alone: the residual minus its lattice-periodic part (what the
         # harmonics left unmodelled), on a pixel subsample; the residual's mean square
-        # from the same subsample (a quality figure: 0.7 % precision is plenty).
-        r_n, mu_n, w_n, n_eff, ss_rate = _noise_sample(image, left, right_t, grid, p)
+        # from the same subsample (a quality figure: 0.5 % precision is plenty).
+        r_n, mu_n, w_n, n_eff, ss_rate = _noise_sample(image, left, right_t, grid, p, target=target)
         ss = ss_rate * grid.n
         if variance is None and weighting != "none":
             variance = _variance_model_from(r_n, mu_n, w_n, n_eff, a0, amps)
@@ -1009,7 +1019,7 @@ def fit_lattice(
                 # without new factors: the step that ends the cheap iterations is under
                 # 1e-4 rad (or sigma), and of it a phase offset is a periodic misfit, which
                 # the noise sample removes, and the rest is small beside the noise.
-                noise_at(*before)
+                noise_at(*before, target=_START_NOISE_SAMPLE)
                 scale = noise_rms**2 * grid.n / dof
                 converged = True
                 break
