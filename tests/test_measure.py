@@ -108,6 +108,8 @@ def test_noise_free_bias_sweep(size):
 @settings(max_examples=25, deadline=None)
 # found by hypothesis: the cheap iterations stalled at the float32 rounding of the projection
 @example(period=4.0, theta=0.0, tx=-4.2764396566702345, ty=0.0, h=133, w=182)
+# found by hypothesis: harmonics aliased to 0.74 bin of the fundamentals made the fit diverge
+@example(period=4.03125, theta=0.0, tx=0.0, ty=0.0, h=96, w=96)
 @given(
     period=st.floats(4.0, 20.0),
     theta=st.floats(-math.pi, math.pi),
