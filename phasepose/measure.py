@@ -41,7 +41,6 @@ _CANDIDATE_ORDERS.setflags(write=False)
 # time (square dots at 9 px/period on 128 px: 3.2 nm and 59 urad of bias with 10
 # components, 0.3 nm and 6 urad with 18).
 _MAX_COMPONENTS = 20
-_MIN_APART_BINS = 2.0
 _MIN_INFO_SHARE = 0.0
 _MAX_SATURATED = 0.25
 # Fields of at least this many pixels start their fit on a 2 x 2 binned copy
@@ -76,12 +75,6 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
     sigma = noise / math.sqrt(0.5 * grid.n)
     complete = True
     min_sep = 2 * np.pi * 0.5 / n_side  # half a bin: closer aliases cannot be told apart
-    # Two components closer than _MIN_APART_BINS bins are not modelled together: the
-    # fit's Hessian takes the components as orthogonal, which they then are far from (a
-    # 96-px cosine lattice of 4.03 px per period: its 3rd to 5th harmonics alias to 0.74
-    # bin of the fundamentals, take the fundamentals' leakage for amplitudes of a third of
-    # theirs, and the field fit diverged).
-    min_apart = 2 * np.pi * _MIN_APART_BINS / n_side
     wrapped = _wrap_freq(omega)
     a_ref = float(np.max(np.abs(amp[:2])))
     # significant against the noise, and not numerically nil (noise-free images)
@@ -94,7 +87,7 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
     wc = wrapped[cands]
     diff = np.hypot(*_wrap_freq(wc[:, None, :] - wc[None, :, :]).transpose(2, 0, 1))
     summ = np.hypot(*_wrap_freq(wc[:, None, :] + wc[None, :, :]).transpose(2, 0, 1))
-    near = (np.minimum(diff, summ) < min_apart).tolist()  # lists: the loop below is short
+    near = (np.minimum(diff, summ) < min_sep).tolist()  # lists: the loop below is short
     high = (np.max(np.abs(cand[cands]), axis=1) >= 4).tolist()
     kept = [0, 1]  # indices into cands
     for j in range(2, len(cands)):
@@ -294,10 +287,21 @@ def fit_field(prep: Prepared, crop: CropFit, *, weighting: str, weights=None, ma
             if math.isfinite(b.contraction):
                 contraction = max(contraction or 0.0, b.contraction)
             first_final = True
-    return fit_lattice(img, prep.xi, w_all, orders=crop.orders, noise_var=noise_var, variance=fit.variance,
-                       weighting=weighting, contraction=contraction, first_final=first_final,
-                       taper=None if crop.complete else (edge_taper(W, crop.taper_px), edge_taper(H, crop.taper_px)),
-                       **start)
+    field = fit_lattice(img, prep.xi, w_all, orders=crop.orders, noise_var=noise_var, variance=fit.variance,
+                        weighting=weighting, contraction=contraction, first_final=first_final,
+                        taper=None if crop.complete else (edge_taper(W, crop.taper_px), edge_taper(H, crop.taper_px)),
+                        **start)
+    if not field.converged and not same:
+        # The fit's Hessian takes the components as orthogonal. Harmonics aliased to within
+        # a bin of another component are far from it, and the iterations can diverge (found
+        # by hypothesis: a 96-px cosine lattice of 4.03 px per period, whose 3rd to 5th
+        # harmonics alias to 0.74 bin of the fundamentals and took their leakage for
+        # amplitudes). Then the crop's own components, tapered, are fitted instead.
+        log.info("the fit with %d components did not converge; fitting the crop's %d instead",
+                 len(crop.orders), len(orders1))
+        simple = CropFit(fit, crop.window, orders1, fit.amps, False, crop.taper_px)
+        return fit_field(prep, simple, weighting=weighting, weights=weights, masked_image=masked_image)
+    return field
 
 
 def fit_shape(crop: CropFit) -> tuple[int, int]:
