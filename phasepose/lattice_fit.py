@@ -641,8 +641,8 @@ _NEWTON_CONTRACTION = 0.05
 _NEWTON_STEP = 0.02
 _NEWTON_TRUST = 4.0
 # Two successive final Gauss-Newton passes contracting by less than this predict what is
-# left (weighted passes on square dots: 0.001-0.04; the alternating steps of asymmetric
-# dots: ~1 and ~0.1).
+# left (weighted passes on square dots: 0.001-0.16, mostly below 0.05; the alternating
+# steps of asymmetric dots: ~1 and ~0.1).
 _FINAL_CONTRACTION = 0.05
 
 
@@ -983,8 +983,9 @@ def fit_lattice(
             # _FINAL_CONTRACTION, which such a sequence never shows, is trusted the same way.
             if last_final is not None and last_final[0] > 0 and last_final[1] == used_newton:
                 rho_f = step / last_final[0]
-                left = rho_f * step / (1.0 - rho_f) if rho_f < 1.0 else math.inf
-                if rho_f < (0.5 if used_newton else _FINAL_CONTRACTION) and left < max(tol, noise_tol * sigma_phi):
+                still_left = rho_f * step / (1.0 - rho_f) if rho_f < 1.0 else math.inf
+                trusted_rho = 0.5 if used_newton else _FINAL_CONTRACTION
+                if rho_f < trusted_rho and still_left < max(tol, noise_tol * sigma_phi):
                     converged = True
                     break
                 if not used_newton:
