@@ -28,7 +28,8 @@ import math
 import cv2
 import numpy as np
 
-from .lattice_fit import LatticeFit, component_frequencies, edge_taper, fit_lattice
+from .lattice_fit import (LatticeFit, alias_separations, component_frequencies, edge_taper, fit_lattice,
+                          phase_identifiable, wrap_frequencies)
 
 __all__ = ["binned_start", "aliases_apart"]
 
@@ -40,10 +41,6 @@ _MIN_TRANSFER = 0.25
 MIN_RETAINED = 0.75
 
 
-def _wrap(w: np.ndarray) -> np.ndarray:
-    return (w + np.pi) % (2 * np.pi) - np.pi
-
-
 def aliases_apart(omega: np.ndarray, n_side: int) -> bool:
     """Whether components of frequencies ``omega`` (M, 2), rad/px, stay distinct on the 2 x 2
     binned grid of ``n_side`` binned pixels along its shorter side.
@@ -52,20 +49,19 @@ def aliases_apart(omega: np.ndarray, n_side: int) -> bool:
     zero, from the binned Nyquist frequency (where a phase is not identifiable), from every
     other component's and from every other component's conjugate.
     """
-    wb = _wrap(2.0 * np.asarray(omega, dtype=float))
+    wb = wrap_frequencies(2.0 * np.asarray(omega, dtype=float))
     min_sep = 2 * math.pi / n_side
-    if np.any(np.hypot(*wb.T) < min_sep) or np.any(np.hypot(*_wrap(2 * wb).T) < min_sep):
+    if not np.all(phase_identifiable(wb, min_sep)):
         return False
-    diff = np.hypot(*_wrap(wb[:, None, :] - wb[None, :, :]).transpose(2, 0, 1))
-    summ = np.hypot(*_wrap(wb[:, None, :] + wb[None, :, :]).transpose(2, 0, 1))
-    np.fill_diagonal(diff, np.inf)
-    return bool(np.min(np.minimum(diff, summ)) >= min_sep)
+    apart = alias_separations(wb)
+    np.fill_diagonal(apart, np.inf)  # (a component's distance to its own conjugate is the Nyquist test's)
+    return bool(np.min(apart) >= min_sep)
 
 
-def _transfer(orders, kappa: float, theta: float) -> np.ndarray:
-    """Amplitude factor of each component in the 2 x 2 block mean."""
-    w = component_frequencies(orders, kappa, theta)
-    return np.cos(0.5 * w[:, 0]) * np.cos(0.5 * w[:, 1])
+def _transfer(omega: np.ndarray) -> np.ndarray:
+    """Amplitude factor in the 2 x 2 block mean of each component of frequency ``omega``
+    (M, 2), rad/px."""
+    return np.cos(0.5 * omega[:, 0]) * np.cos(0.5 * omega[:, 1])
 
 
 def _bin2(a: np.ndarray) -> np.ndarray:
@@ -110,7 +106,7 @@ def binned_start(image: np.ndarray, weights: np.ndarray | None, xi, *, orders, a
     if min(Hb, Wb) < 32:
         return None
     omega = component_frequencies(orders, kappa, theta)
-    h = np.cos(0.5 * omega[:, 0]) * np.cos(0.5 * omega[:, 1])
+    h = _transfer(omega)
     info = np.asarray(amps) ** 2 * np.sum(omega**2, axis=1)  # position information ~ a^2 |w|^2
     if float(info @ h**2) < MIN_RETAINED * float(info.sum()) or not aliases_apart(omega, min(Hb, Wb)):
         return None
@@ -128,6 +124,6 @@ def binned_start(image: np.ndarray, weights: np.ndarray | None, xi, *, orders, a
                       weighting="none", taper=taper, contraction=contraction, finish=False, sample_noise=False)
     if not fit.converged:
         return None
-    h = _transfer(orders, fit.kappa, fit.theta)
+    h = _transfer(component_frequencies(orders, fit.kappa, fit.theta))
     back = np.where(np.abs(h) >= _MIN_TRANSFER, fit.amps / np.where(np.abs(h) >= _MIN_TRANSFER, h, 1.0), amps)
     return fit, back

@@ -36,7 +36,8 @@ import numpy as np
 from ._threads import split_rows
 from .lattice_newton import newton_step, residual_curvature
 
-__all__ = ["LatticeFit", "fit_lattice", "component_frequencies", "carrier_snr", "edge_taper"]
+__all__ = ["LatticeFit", "fit_lattice", "component_frequencies", "carrier_snr", "edge_taper", "wrap_frequencies",
+           "alias_separations", "phase_identifiable"]
 
 log = logging.getLogger(__name__)
 
@@ -100,6 +101,25 @@ def component_frequencies(orders: np.ndarray, kappa: float, theta: float) -> np.
     """Camera-frame angular frequencies ``(w_x, w_y)`` (rad/px) of harmonic orders ``(n1, n2)``."""
     c, s = kappa * math.cos(theta), kappa * math.sin(theta)
     return np.asarray(orders, dtype=float) @ np.array([[c, s], [-s, c]])
+
+
+def wrap_frequencies(w: np.ndarray) -> np.ndarray:
+    """Angular frequencies (rad/px) wrapped to [-pi, pi): what a pixel grid sees."""
+    return (w + np.pi) % (2 * np.pi) - np.pi
+
+
+def alias_separations(wrapped: np.ndarray) -> np.ndarray:
+    """(M, M) distances (rad/px) between wrapped frequencies (M, 2), each to the other or to
+    its conjugate, whichever is nearer (a cosine's frequency is known up to its sign)."""
+    diff = np.hypot(*wrap_frequencies(wrapped[:, None, :] - wrapped[None, :, :]).transpose(2, 0, 1))
+    summ = np.hypot(*wrap_frequencies(wrapped[:, None, :] + wrapped[None, :, :]).transpose(2, 0, 1))
+    return np.minimum(diff, summ)
+
+
+def phase_identifiable(wrapped: np.ndarray, min_sep: float) -> np.ndarray:
+    """Whether each wrapped frequency is ``min_sep`` or more from zero and from the Nyquist
+    frequency (aliased onto its own conjugate): there a phase cannot be told."""
+    return (np.hypot(*wrapped.T) >= min_sep) & (np.hypot(*wrap_frequencies(2 * wrapped).T) >= min_sep)
 
 
 @functools.lru_cache(maxsize=32)
@@ -206,13 +226,7 @@ class _Bases:
                 cols[:, :4 * M + 1] = base
                 np.multiply(base[:, 2 * M:4 * M], g.xi_x[:, None], out=cols[:, 4 * M + 1:])
             else:
-                cols = np.empty((self.col_cs.shape[0], 4 * M + 1))
-                if g.taper is None:
-                    cols[:, :2 * M] = self.col_cs
-                else:
-                    np.multiply(self.col_cs, g.tx[:, None], out=cols[:, :2 * M])
-                np.multiply(cols[:, :2 * M], g.xi_x[:, None], out=cols[:, 2 * M:4 * M])
-                cols[:, 4 * M] = g.tx
+                cols = self._plain_columns(np.float64)
             self._cols[curvature] = cols
         return self._cols[curvature]
 
@@ -223,14 +237,19 @@ class _Bases:
             if curvature in self._cols or curvature:
                 self._cols32[curvature] = self.columns(curvature).astype(np.float32)
             else:
-                g, M = self.grid, self.M
-                cols = np.empty((self.col_cs.shape[0], 4 * M + 1), dtype=np.float32)
-                tapered = self.col_cs if g.taper is None else self.col_cs * g.tx[:, None]
-                cols[:, :2 * M] = tapered
-                np.multiply(tapered, g.xi_x[:, None], out=cols[:, 2 * M:4 * M])
-                cols[:, 4 * M] = g.tx
-                self._cols32[curvature] = cols
+                self._cols32[curvature] = self._plain_columns(np.float32)
         return self._cols32[curvature]
+
+    def _plain_columns(self, dtype) -> np.ndarray:
+        """``tx [cos, sin, x cos, x sin, 1]`` (W, 4M+1) in ``dtype``, each entry one float64
+        product rounded once."""
+        g, M = self.grid, self.M
+        cols = np.empty((self.col_cs.shape[0], 4 * M + 1), dtype=dtype)
+        tapered = self.col_cs if g.taper is None else self.col_cs * g.tx[:, None]
+        cols[:, :2 * M] = tapered
+        np.multiply(tapered, g.xi_x[:, None], out=cols[:, 2 * M:4 * M])
+        cols[:, 4 * M] = g.tx
+        return cols
 
     def gram(self, curvature: bool = False) -> np.ndarray:
         """``col_cs^T @ columns`` (2M, 4M+1 or 6M+1): the model's row projections in closed form."""
@@ -1029,25 +1048,20 @@ def fit_lattice(
 
     scale = scale if scale is not None else 0.0
     if not finish and not sample_noise:  # a start alone: no covariance (NaN)
-        M_nan = np.full(M, math.nan)
-        return LatticeFit(
-            phi=p[:2].copy(), theta=float(p[2]), kappa=float(p[3]), a0=float(a0), orders=orders, amps=amps,
-            cov=np.full((4, 4), math.nan), sigma_amps=M_nan, residual_rms=math.nan, n_pixels=grid.n, iterations=it,
-            converged=converged, variance=variance, weighted=weighted, noise_rms=math.nan,
-            contraction=max(observed) if observed else math.nan,
-        )
-    G = _pose_design(orders, omega, p[3])
-    cells = _cell_averages(a0, amps, orders, variance if weighted else None, occupancy)
-    Hp, Ha = _hessians(amps, G, grid.moments, cells)
-    Hpi, Hai = np.linalg.inv(Hp), np.linalg.inv(Ha)
-    if grid.taper is None:
-        cov = scale * Hpi
-        sigma_amps = np.sqrt(scale * np.diag(Hai)[1:])
+        cov, sigma_amps = np.full((4, 4), math.nan), np.full(M, math.nan)
     else:
-        # weights that are not inverse variances (the taper): sandwich covariance
-        Hp2, Ha2 = _hessians(amps, G, grid.moments2, cells)
-        cov = scale * Hpi @ Hp2 @ Hpi
-        sigma_amps = np.sqrt(scale * np.diag(Hai @ Ha2 @ Hai)[1:])
+        G = _pose_design(orders, omega, p[3])
+        cells = _cell_averages(a0, amps, orders, variance if weighted else None, occupancy)
+        Hp, Ha = _hessians(amps, G, grid.moments, cells)
+        Hpi, Hai = np.linalg.inv(Hp), np.linalg.inv(Ha)
+        if grid.taper is None:
+            cov = scale * Hpi
+            sigma_amps = np.sqrt(scale * np.diag(Hai)[1:])
+        else:
+            # weights that are not inverse variances (the taper): sandwich covariance
+            Hp2, Ha2 = _hessians(amps, G, grid.moments2, cells)
+            cov = scale * Hpi @ Hp2 @ Hpi
+            sigma_amps = np.sqrt(scale * np.diag(Hai @ Ha2 @ Hai)[1:])
     return LatticeFit(
         phi=p[:2].copy(), theta=float(p[2]), kappa=float(p[3]), a0=float(a0), orders=orders,
         amps=amps, cov=cov, sigma_amps=sigma_amps, residual_rms=float(np.sqrt(ss / grid.n)) if ss == ss else math.nan,

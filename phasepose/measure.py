@@ -13,8 +13,8 @@ from ._threads import limited_blas
 from ._validate import as_grey_image, region_weights, saturation_level
 from .binned_start import binned_start
 from .errors import PatternNotFoundError
-from .lattice_fit import (LatticeFit, _bases, _component_sums, _Grid, carrier_snr, component_frequencies, edge_taper,
-                          fit_lattice)
+from .lattice_fit import (LatticeFit, _bases, _component_sums, _Grid, alias_separations, carrier_snr,
+                          component_frequencies, edge_taper, fit_lattice, phase_identifiable, wrap_frequencies)
 from .measurement import Measurement
 from .patterns import MegarenaPattern, PeriodicPattern
 from .spectrum import DEFAULT_FALSE_ALARM, find_carriers
@@ -55,10 +55,6 @@ def _coords(shape, rows: slice, cols: slice):
     return xi_x, xi_y
 
 
-def _wrap_freq(w: np.ndarray) -> np.ndarray:
-    return (w + np.pi) % (2 * np.pi) - np.pi
-
-
 def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple[np.ndarray, np.ndarray, bool]:
     """Orders worth modelling (significant amplitude, no alias collision with another), their
     amplitudes, and whether the model is complete (nothing significant left out, and nothing
@@ -75,19 +71,16 @@ def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple
     sigma = noise / math.sqrt(0.5 * grid.n)
     complete = True
     min_sep = 2 * np.pi * 0.5 / n_side  # half a bin: closer aliases cannot be told apart
-    wrapped = _wrap_freq(omega)
+    wrapped = wrap_frequencies(omega)
     a_ref = float(np.max(np.abs(amp[:2])))
     # significant against the noise, and not numerically nil (noise-free images)
     significant = (np.abs(amp) >= 4.0 * sigma) & (np.abs(amp) >= 1e-4 * a_ref)
     # near DC or aliased onto its own conjugate (Nyquist): phase not identifiable
-    identifiable = (np.hypot(*wrapped.T) >= min_sep) & (np.hypot(*_wrap_freq(2 * wrapped).T) >= min_sep)
+    identifiable = phase_identifiable(wrapped, min_sep)
     # the fundamentals, then the significant identifiable harmonics, lowest orders first
     cands = np.concatenate([[0, 1], 2 + np.flatnonzero((significant & identifiable)[2:])])
     # pairwise distances of their wrapped frequencies, and of one to the other's conjugate
-    wc = wrapped[cands]
-    diff = np.hypot(*_wrap_freq(wc[:, None, :] - wc[None, :, :]).transpose(2, 0, 1))
-    summ = np.hypot(*_wrap_freq(wc[:, None, :] + wc[None, :, :]).transpose(2, 0, 1))
-    near = (np.minimum(diff, summ) < min_sep).tolist()  # lists: the loop below is short
+    near = (alias_separations(wrapped[cands]) < min_sep).tolist()  # lists: the loop below is short
     high = (np.max(np.abs(cand[cands]), axis=1) >= 4).tolist()
     kept = [0, 1]  # indices into cands
     for j in range(2, len(cands)):
