@@ -467,10 +467,14 @@ def _image_rows(D: np.ndarray, bases: _Bases, grid: _Grid, curvature: bool = Fal
 
 
 def _component_sums(D: np.ndarray, Phi, bases: _Bases) -> np.ndarray:
-    """``S = sum D e^{i Psi}`` alone (untapered), e.g. for judging amplitudes: half the
-    columns of a full projection, which also gives the coordinate moments."""
-    Z = (D @ bases.col_cs.astype(np.float32)).astype(float)  # (H, 2M): [C, S] per row
-    return np.exp(1j * Phi) * _row_sums(bases.row_cs, Z.reshape(Z.shape[0], 2, bases.M))[0]
+    """``S = sum t D e^{i Psi}`` alone, ``t`` the grid's taper (if any), e.g. for judging
+    amplitudes: half the columns of a full projection, which also gives the coordinate
+    moments. The taper is applied on the factors, not on the pixels."""
+    g = bases.grid
+    cols = bases.col_cs if g.taper is None else bases.col_cs * g.tx[:, None]
+    rows = bases.row_cs if g.taper is None else bases.row_cs * g.ty[:, None]
+    Z = (D @ cols.astype(np.float32)).astype(float)  # (H, 2M): [C, S] per row
+    return np.exp(1j * Phi) * _row_sums(rows, Z.reshape(Z.shape[0], 2, bases.M))[0]
 
 
 def _residual_projection(image, a0, amps, Phi, bases: _Bases, grid: _Grid, image_rows=None, curvature: bool = False):

@@ -55,20 +55,26 @@ def _coords(shape, rows: slice, cols: slice):
     return xi_x, xi_y
 
 
-def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int) -> tuple[np.ndarray, np.ndarray, bool]:
+def _select_harmonics(fit: LatticeFit, image, xi, weights, n_side: int, taper) -> tuple[np.ndarray, np.ndarray, bool]:
     """Orders worth modelling (significant amplitude, no alias collision with another), their
     amplitudes, and whether the model is complete (nothing significant left out, and nothing
-    significant at the highest candidate orders, beyond which more may hide)."""
+    significant at the highest candidate orders, beyond which more may hide).
+
+    ``taper``: the crop fit's edge taper ``(tx, ty)``, which the projections are weighted by.
+    """
     cand = _CANDIDATE_ORDERS
     omega = component_frequencies(cand, fit.kappa, fit.theta)
-    grid = _Grid(xi[0], xi[1], weights)
-    # image is mean-subtracted (and weighted): the projection is the amplitude of each order,
-    # up to leakage of order 1/periods from the others, enough to judge significance.
+    grid = _Grid(xi[0], xi[1], weights, taper)
+    # image is mean-subtracted (and weighted): the tapered projection is the amplitude of each
+    # order. A bare rectangle's leakage of the strong components (~a / (pi * bins away)) made
+    # absent ones "significant": (2, 0) and (1, -4) of square dots of 50 % fill at 14.7
+    # px/period, whose fitted amplitudes are then 4e-4 and 6e-4 of the fundamentals'.
     S = _component_sums(image, cand @ fit.phi, _bases(cand, fit.kappa, fit.theta, grid))
-    amp = S.real / (0.5 * grid.n)
+    m1, m2 = grid.moments[0, 0], grid.moments2[0, 0]  # sums of t and t^2 over the pixels
+    amp = S.real / (0.5 * m1)
     # the noise alone: a large misfit from the harmonics not yet modelled must not hide them
     noise = fit.noise_rms if math.isfinite(fit.noise_rms) else fit.residual_rms
-    sigma = noise / math.sqrt(0.5 * grid.n)
+    sigma = noise * math.sqrt(2.0 * m2) / m1
     complete = True
     min_sep = 2 * np.pi * 0.5 / n_side  # half a bin: closer aliases cannot be told apart
     wrapped = wrap_frequencies(omega)
@@ -237,14 +243,14 @@ def fit_crop(prep: Prepared, kappa: float, theta: float, *, harmonics: bool, wei
     # with two periods), for a few % of variance. The crop fit is always tapered.
     taper_px = min(2.0 * period, min(H, W) / 8.0)
     ch, cw = sub.shape
+    taper = (edge_taper(cw, taper_px), edge_taper(ch, taper_px))
     # The noise model is estimated on the crop; the crop fit itself stays uniform-weighted.
     fit = fit_lattice(sub, xi, sub_w, kappa=kappa, theta=theta, phi=phi, orders=orders1,
-                      weighting="uniform" if weighting == "auto" else "none",
-                      taper=(edge_taper(cw, taper_px), edge_taper(ch, taper_px)),
+                      weighting="uniform" if weighting == "auto" else "none", taper=taper,
                       finish=finish or (ch, cw) == (H, W))
     if harmonics:
         # Judged on the crop (cheap); what is insignificant there adds little on the whole field.
-        orders, amps, complete = _select_harmonics(fit, sub, xi, sub_w, min(ch, cw))
+        orders, amps, complete = _select_harmonics(fit, sub, xi, sub_w, min(ch, cw), taper)
     else:
         orders, amps, complete = orders1[:2], fit.amps[:2], False
     return CropFit(fit, (rs, cs), orders, amps, complete, taper_px)

@@ -129,14 +129,14 @@ def _misfit_lattice(H=400, W=460, period=14.7, theta=-0.14, growth=0.0, cross=(-
     return (img + rng.normal(0, noise, img.shape)).astype(np.float32)
 
 
-@pytest.mark.parametrize("growth, cross", [(0.0, (0.1, -0.2)), (0.02, (0.1, -0.2))],
-                         ids=["asymmetric dots", "asymmetric dots, distorted"])
+@pytest.mark.parametrize("growth, cross", [(0.02, (0.1, -0.2))], ids=["asymmetric dots, distorted"])
 def test_newton_converges_in_fewer_passes_to_the_same_fit(growth, cross, monkeypatch):
     # Misfits the model cannot absorb: Gauss-Newton's steps alternate between the pose and
-    # the amplitudes and contract slowly (measured: 8 and 6 passes; Newton 5 and 4). Both
-    # fits stop once a step is below 1 % of sigma; Gauss-Newton's alternating steps (two
-    # alike, then ten times smaller) may leave as much again, 0.01 sigma, Newton far less:
-    # they must agree within 0.03 sigma (measured: 0.007 sigma).
+    # the amplitudes and contract slowly (measured: 6 passes; Newton 4). Both fits stop once
+    # a step is below 1 % of sigma; Gauss-Newton's alternating steps (two alike, then ten
+    # times smaller) may leave as much again, 0.01 sigma, Newton far less: they must agree
+    # within 0.03 sigma (measured: 0.007 sigma). (Without the distortion, the asymmetric
+    # dots alone converge in 4 Gauss-Newton passes: tests/test_harmonic_selection.py.)
     fit_periodic = sys.modules["phasepose.measure"].fit_periodic
     img = _misfit_lattice(growth=growth, cross=cross)
     fit = fit_periodic(img, weighting="uniform")[0]
