@@ -103,25 +103,34 @@ def _frame(fit: LatticeFit):
     return np.array([[c, s], [-s, c]])  # rows: unit vectors of the two carriers (pixels)
 
 
-def _sample(img: np.ndarray, x: np.ndarray, y: np.ndarray, border: int, value: float = 0.0) -> np.ndarray:
-    """Bilinear samples of ``img`` at float pixel positions ``x``, ``y`` (any shape).
+_MAP_WIDTH = 4096
+
+
+def _offset_maps(x: np.ndarray, y: np.ndarray, offs: np.ndarray) -> np.ndarray:
+    """``cv2.remap`` maps (2, rows, 4096) float32 of the positions ``(x_i + ox_j, y_i + oy_j)``
+    for points ``x, y`` (any shape) and offsets ``offs`` (k, 2), point-major, zero-padded.
 
     ``cv2.remap`` is several times faster on wide maps than on maps of a few columns, and
-    takes maps below 32767 rows and columns: the positions are laid out in rows of 4096.
+    takes maps below 32767 rows and columns: the positions are laid out in rows of 4096,
+    written there directly (no intermediate (points, k) arrays).
     """
-    shape = x.shape
-    n = x.size
-    width = 4096
-    rows = -(-n // width)
-    maps = np.zeros((2, rows * width), np.float32)
-    maps[0, :n] = x.ravel()
-    maps[1, :n] = y.ravel()
-    mx, my = maps[0].reshape(rows, width), maps[1].reshape(rows, width)
-    out = np.empty((rows, width), np.float32)
+    k = offs.shape[0]
+    n = x.size * k
+    rows = -(-n // _MAP_WIDTH)
+    maps = np.zeros((2, rows * _MAP_WIDTH), np.float32)
+    for axis, coord in enumerate((x, y)):
+        np.add(coord.astype(np.float32).reshape(-1, 1), offs[None, :, axis], out=maps[axis, :n].reshape(-1, k))
+    return maps.reshape(2, rows, _MAP_WIDTH)
+
+
+def _sample(img: np.ndarray, maps: np.ndarray, n: int, border: int, value: float = 0.0) -> np.ndarray:
+    """Bilinear samples (n,) of ``img`` at the first ``n`` positions of ``maps`` (:func:`_offset_maps`)."""
+    rows = maps.shape[1]
+    out = np.empty((rows, _MAP_WIDTH), np.float32)
     for r0 in range(0, rows, 32000):
-        out[r0:r0 + 32000] = cv2.remap(img, mx[r0:r0 + 32000], my[r0:r0 + 32000], cv2.INTER_LINEAR,
+        out[r0:r0 + 32000] = cv2.remap(img, maps[0, r0:r0 + 32000], maps[1, r0:r0 + 32000], cv2.INTER_LINEAR,
                                        borderMode=border, borderValue=value)
-    return out.ravel()[:n].reshape(shape)
+    return out.ravel()[:n]
 
 
 def _cell_indices(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice):
@@ -169,15 +178,15 @@ def _sample_cells(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice, dot
     h = 0.5 * period
     offs_bg = [(-h, -h), (-h, h), (h, -h), (h, h)]
     offs = (np.array(offs_in + offs_bg) @ Q).astype(np.float32)  # pattern-frame offsets -> pixel offsets
-    mx = col.astype(np.float32).ravel()[:, None] + offs[None, :, 0]
-    my = row.astype(np.float32).ravel()[:, None] + offs[None, :, 1]
-    vals = _sample(prep.img, mx, my, cv2.BORDER_REPLICATE)
+    maps = _offset_maps(col, row, offs)
+    n = col.size * len(offs)
+    vals = _sample(prep.img, maps, n, cv2.BORDER_REPLICATE).reshape(col.size, len(offs))
     # mean of the dot samples minus mean of the corners, as one product
     diff = np.concatenate([np.full(len(offs_in), 1.0 / len(offs_in)), np.full(len(offs_bg), -1.0 / len(offs_bg))])
     contrast = (vals @ diff.astype(np.float32)).reshape(M1.shape).astype(float)
     ok = inside
     if prep.weights is not None:
-        wv = _sample(prep.weights, mx, my, cv2.BORDER_CONSTANT, 0.0)
+        wv = _sample(prep.weights, maps, n, cv2.BORDER_CONSTANT, 0.0).reshape(col.size, len(offs))
         ok = ok & (wv.min(axis=1).reshape(M1.shape) > 0.999)
     contrast[~ok] = np.nan
     if not np.isfinite(contrast).any():
@@ -217,25 +226,23 @@ def _orientation(cells: _Cells):
     T = _class_table(cells)
     if not np.isfinite(T).all():
         raise DecodingError("too few lattice cells in view to see the 3x3 super-cell of the code")
-    fits = []
-    for r1 in range(3):
-        for r2 in range(3):
-            for d1 in (1, -1):
-                for d2 in (1, -1):
-                    c1 = ((np.arange(3) - r1) * d1) % 3
-                    c2 = ((np.arange(3) - r2) * d2) % 3
-                    C1, C2 = np.meshgrid(c1, c2, indexing="ij")  # class of table entry [a, b]
-                    sel1 = (C1 == 1) & (C2 != 1)
-                    sel2 = (C2 == 1) & (C1 != 1)
-                    p1 = float(np.clip(T[sel1].mean(), 0, 1))
-                    p2 = float(np.clip(T[sel2].mean(), 0, 1))
-                    E = np.ones((3, 3))
-                    E[(C1 == 0) & (C2 == 0)] = 0.0
-                    E[sel1] = p1
-                    E[sel2] = p2
-                    E[(C1 == 1) & (C2 == 1)] = p1 * p2
-                    fits.append((float(np.sum((T - E) ** 2)), r1, r2, d1, d2, p1, p2))
-    fits.sort(key=lambda f: f[0])
+    # The 36 hypotheses (r1, r2, d1, d2) at once, in the order of the nested loops r1, r2, d1,
+    # d2 (ties keep that order): the class of table entry [a, b] is (c1[a], c2[b]).
+    r1, r2, d1, d2 = (g.ravel() for g in np.meshgrid(range(3), range(3), (1, -1), (1, -1), indexing="ij"))
+    base = np.arange(3)
+    C1 = (((base[None, :] - r1[:, None]) * d1[:, None]) % 3)[:, :, None]  # (36, 3, 1)
+    C2 = (((base[None, :] - r2[:, None]) * d2[:, None]) % 3)[:, None, :]  # (36, 1, 3)
+    sel1 = (C1 == 1) & (C2 != 1)  # two entries each
+    sel2 = (C2 == 1) & (C1 != 1)
+    p1 = np.clip(np.where(sel1, T, 0.0).sum(axis=(1, 2)) / 2.0, 0, 1)
+    p2 = np.clip(np.where(sel2, T, 0.0).sum(axis=(1, 2)) / 2.0, 0, 1)
+    E = np.where((C1 == 0) & (C2 == 0), 0.0, 1.0)
+    E = np.where(sel1, p1[:, None, None], E)
+    E = np.where(sel2, p2[:, None, None], E)
+    E = np.where((C1 == 1) & (C2 == 1), (p1 * p2)[:, None, None], E)
+    misfit = ((T[None] - E) ** 2).reshape(36, 9).sum(axis=1)
+    order = np.argsort(misfit, kind="stable")
+    fits = [(float(misfit[i]), int(r1[i]), int(r2[i]), int(d1[i]), int(d2[i])) for i in order[:2]]
     best, second = fits[0], fits[1]
     rms = math.sqrt(best[0] / 9)
     if rms > 0.2:
@@ -415,9 +422,9 @@ def measure_megarena(
 
     # 6. fine fit of the whole field with the missing dots masked
     m1, m2 = _cell_indices(prep, fit, slice(0, H), slice(0, W))  # every cell of the field
-    M1, M2 = np.meshgrid(m1, m2)
-    I1 = ax1.index0 + d1 * M1
-    I2 = ax2.index0 + d2 * M2
+    # target indices of the cells [m2 - m2[0], m1 - m1[0]]: a row and a column, broadcast
+    I1 = (ax1.index0 + d1 * m1)[None, :]
+    I2 = (ax2.index0 + d2 * m2)[:, None]
     jj, ii = (I1, I2) if j_axis == 0 else (I2, I1)
     present = pattern.dot_present(ii, jj)
     w = _missing_dot_weights(prep, fit, m1, m2, present)

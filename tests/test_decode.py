@@ -188,3 +188,28 @@ def test_estimator_argument_is_checked():
         phasepose.measure(img, MegarenaPattern(period_um=9.0, code_depth=8), estimator="best")
     with pytest.raises(ValueError, match="coded targets"):
         phasepose.measure(img, phasepose.PeriodicPattern(period_um=9.0), estimator="vernier")
+
+
+@pytest.mark.parametrize("p1, p2", [(0.6, 0.3), (0.45, 0.5), (0.7, 0.1)])
+def test_orientation_finds_each_of_the_36_super_cell_hypotheses(p1, p2, monkeypatch):
+    # Oracle: the class table that each hypothesis (r1, r2, d1, d2) predicts, written from the
+    # documented model (class ((m - r) d) mod 3 per axis; (0, 0): no dot; a coding line's
+    # class 1: the share p of 1-bits; the rest: 1). Its own table must select it.
+    decode = __import__("phasepose.decode", fromlist=["_orientation"])
+    found = []
+    for r1 in range(3):
+        for r2 in range(3):
+            for d1 in (1, -1):
+                for d2 in (1, -1):
+                    c1 = ((np.arange(3) - r1) * d1) % 3
+                    c2 = ((np.arange(3) - r2) * d2) % 3
+                    T = np.ones((3, 3))
+                    for a in range(3):
+                        for b in range(3):
+                            if c1[a] == 0 and c2[b] == 0:
+                                T[a, b] = 0.0
+                            elif c1[a] == 1 or c2[b] == 1:
+                                T[a, b] = (p1 if c1[a] == 1 else 1.0) * (p2 if c2[b] == 1 else 1.0)
+                    monkeypatch.setattr(decode, "_class_table", lambda cells, T=T: T)
+                    found.append(decode._orientation(None) == (r1, r2, d1, d2))
+    assert all(found)
