@@ -125,5 +125,6 @@ def binned_start(image: np.ndarray, weights: np.ndarray | None, xi, *, orders, a
     if not fit.converged:
         return None
     h = _transfer(component_frequencies(orders, fit.kappa, fit.theta))
-    back = np.where(np.abs(h) >= _MIN_TRANSFER, fit.amps / np.where(np.abs(h) >= _MIN_TRANSFER, h, 1.0), amps)
+    ok = np.abs(h) >= _MIN_TRANSFER
+    back = np.where(ok, fit.amps / np.where(ok, h, 1.0), amps)
     return fit, back

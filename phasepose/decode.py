@@ -123,14 +123,15 @@ def _offset_maps(x: np.ndarray, y: np.ndarray, offs: np.ndarray) -> np.ndarray:
     return maps.reshape(2, rows, _MAP_WIDTH)
 
 
-def _sample(img: np.ndarray, maps: np.ndarray, n: int, border: int, value: float = 0.0) -> np.ndarray:
-    """Bilinear samples (n,) of ``img`` at the first ``n`` positions of ``maps`` (:func:`_offset_maps`)."""
+def _sample(img: np.ndarray, maps: np.ndarray, shape: tuple[int, int], border: int, value: float = 0.0) -> np.ndarray:
+    """Bilinear samples of ``img`` at the positions of ``maps`` (:func:`_offset_maps`), as
+    (points, offsets) = ``shape``."""
     rows = maps.shape[1]
     out = np.empty((rows, _MAP_WIDTH), np.float32)
     for r0 in range(0, rows, 32000):
         out[r0:r0 + 32000] = cv2.remap(img, maps[0, r0:r0 + 32000], maps[1, r0:r0 + 32000], cv2.INTER_LINEAR,
                                        borderMode=border, borderValue=value)
-    return out.ravel()[:n]
+    return out.ravel()[:shape[0] * shape[1]].reshape(shape)
 
 
 def _cell_indices(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice):
@@ -178,15 +179,14 @@ def _sample_cells(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice, dot
     h = 0.5 * period
     offs_bg = [(-h, -h), (-h, h), (h, -h), (h, h)]
     offs = (np.array(offs_in + offs_bg) @ Q).astype(np.float32)  # pattern-frame offsets -> pixel offsets
-    maps = _offset_maps(col, row, offs)
-    n = col.size * len(offs)
-    vals = _sample(prep.img, maps, n, cv2.BORDER_REPLICATE).reshape(col.size, len(offs))
+    maps, shape = _offset_maps(col, row, offs), (col.size, len(offs))
+    vals = _sample(prep.img, maps, shape, cv2.BORDER_REPLICATE)
     # mean of the dot samples minus mean of the corners, as one product
     diff = np.concatenate([np.full(len(offs_in), 1.0 / len(offs_in)), np.full(len(offs_bg), -1.0 / len(offs_bg))])
     contrast = (vals @ diff.astype(np.float32)).reshape(M1.shape).astype(float)
     ok = inside
     if prep.weights is not None:
-        wv = _sample(prep.weights, maps, n, cv2.BORDER_CONSTANT, 0.0).reshape(col.size, len(offs))
+        wv = _sample(prep.weights, maps, shape, cv2.BORDER_CONSTANT, 0.0)
         ok = ok & (wv.min(axis=1).reshape(M1.shape) > 0.999)
     contrast[~ok] = np.nan
     if not np.isfinite(contrast).any():

@@ -213,8 +213,7 @@ def find_carriers(
         fxx = cc / cw
         return fxx, fyy
 
-    refined = {(r, c): _refine_peak(power, r, c)}  # the first fundamental's peak is usually found again below
-    rr, cc = refined[(r, c)]
+    rr, cc = first = _refine_peak(power, r, c)  # usually found again below, as a fundamental
     f1x, f1y = lattice_from(rr, cc)
     f0 = math.hypot(f1x, f1y)
     noise = local_noise(f0)
@@ -291,7 +290,7 @@ def find_carriers(
             f"{snr2:.1f} < {thr2:.1f}): the image is not a square lattice"
         )
     # Refine both fundamentals and average them into one rotation and scale.
-    a_r, a_c = refined[(r1, c1)] if (r1, c1) in refined else _refine_peak(power, r1, c1)
+    a_r, a_c = first if (r1, c1) == (r, c) else _refine_peak(power, r1, c1)
     b_r, b_c = _refine_peak(power, r2, c2)
     ax, ay = lattice_from(a_r, a_c)
     bx, by = lattice_from(b_r, b_c)
