@@ -32,19 +32,25 @@ from importlib import import_module
 from phasepose import __version__
 
 from ._camera import Camera
+from ._field import Distortion, LocalPose, check_tilt, tilt_projection
 from ._optics import transfer
-from ._render import check_pose, expected_electrons, intensity, render, render_with_expected
+from ._render import check_pose, expected_electrons, intensity, local_pose, render, render_with_expected
 from ._scene import Scene, apply_drift, random_walk_drift
 from ._sensor import expose, fixed_pattern_maps, mean_electrons
 
 __all__ = [
     "__version__",
     "Camera",
+    "Distortion",
     "render",
     "render_with_expected",
     "intensity",
     "expected_electrons",
     "check_pose",
+    "local_pose",
+    "LocalPose",
+    "check_tilt",
+    "tilt_projection",
     "mean_electrons",
     "expose",
     "fixed_pattern_maps",

@@ -41,6 +41,8 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from ._field import Distortion
+
 __all__ = ["Camera", "PSF_KINDS"]
 
 #: Point-spread function models.
@@ -155,6 +157,16 @@ class Camera:
     seed : int
         Seed of the fixed-pattern maps (PRNU, DSNU), ``>= 0``; the same seed gives the
         same maps in every frame.
+    distortion : Distortion or dict, optional
+        Radial lens distortion (:class:`synth.Distortion`; a dict as written by its
+        ``to_dict``). Its ``radius_px`` is resolved here to the frame's half-diagonal when
+        unset and then kept (also by :meth:`replace` with another shape). Default ``None``:
+        no distortion.
+    pixel_aspect : float
+        Row pitch over column pitch of the pixels, in ``[0.5, 2]``; ``pixel_size_um`` is
+        their geometric mean (column pitch ``pixel_size_um / sqrt(a)``, row pitch
+        ``pixel_size_um * sqrt(a)``). The PSF stays round in object space. Default 1
+        (square pixels).
 
     Raises
     ------
@@ -197,6 +209,8 @@ class Camera:
     prnu: float = 0.005
     dsnu_e: float = 1.0
     seed: int = 0
+    distortion: Distortion | None = None
+    pixel_aspect: float = 1.0
 
     def __post_init__(self):
         set_ = lambda name, v: object.__setattr__(self, name, v)  # noqa: E731 (frozen)
@@ -235,6 +249,17 @@ class Camera:
         set_("prnu", _number("prnu", self.prnu, 0, 0.2))
         set_("dsnu_e", _number("dsnu_e", self.dsnu_e, 0, 1e6, unit="e-"))
         set_("seed", _integer("seed", self.seed, 0, 2**63 - 1))
+        set_("pixel_aspect", _number("pixel_aspect", self.pixel_aspect, 0.5, 2.0,
+                                     fix="; the row pitch over the column pitch of the pixels"))
+        if self.distortion is not None:
+            lens = self.distortion
+            if isinstance(lens, dict):
+                lens = Distortion.from_dict(lens)
+            if not isinstance(lens, Distortion):
+                raise ValueError(f"distortion must be a synth.Distortion, its dict or None (got {lens!r})")
+            lens = lens.resolved(self.shape)
+            lens.check_frame(self.shape)
+            set_("distortion", lens)
 
     # ----------------------------------------------------------------- derived values
     @property
@@ -331,10 +356,12 @@ class Camera:
         Returns
         -------
         dict
-            Field name to value (``shape`` as a list), units as in the class; JSON-ready.
+            Field name to value (``shape`` as a list, ``distortion`` as its dict or
+            ``None``), units as in the class; JSON-ready (``Camera(**d)`` rebuilds it).
         """
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         d["shape"] = list(self.shape)
+        d["distortion"] = None if self.distortion is None else self.distortion.to_dict()
         return d
 
     # ----------------------------------------------------------------- presets

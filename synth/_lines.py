@@ -50,6 +50,11 @@ __all__ = [
     "profile_ft",
     "line_kernel",
     "quadrature_order",
+    "line_table",
+    "lagrange4",
+    "interp_step",
+    "line_spectrum",
+    "axis_lines",
     "QUAD_TOL",
     "INTERP_TOL",
 ]
@@ -119,7 +124,7 @@ def quadrature_order(sigma_px: float, side_px: float = 1.0, tol: float = QUAD_TO
     return S_MAX
 
 
-def _axis_lines(pattern, axis: str):
+def axis_lines(pattern, axis: str):
     """Line weights ``(A, C)`` per line index along ``axis`` ("col" or "row"), and count."""
     if isinstance(pattern, MegarenaPattern):
         seq = pattern.line_sequence.astype(float)
@@ -129,14 +134,14 @@ def _axis_lines(pattern, axis: str):
     return None, None, n  # all-ones within the extent (None: unbounded), no C part
 
 
-def _table(pattern, axis, sign, w0, h, n_tab, sigma_px, period_px, dot_px):
+def line_table(pattern, axis, sign, w0, h, n_tab, sigma_px, period_px, dot_px):
     """Complex table ``Z(w0 + k h) = A + i C`` of the axis function ``w -> Z(sign * w)``."""
     reach = (dot_px if pattern.profile == "square" else period_px) / 2.0 + REACH_SIGMAS * sigma_px
     wk = w0 + h * np.arange(n_tab)
     x = sign * wk  # argument of the unmirrored line sum
     j_lo = int(math.floor((x.min() - reach) / period_px))
     j_hi = int(math.ceil((x.max() + reach) / period_px))
-    a_w, c_w, n_lines = _axis_lines(pattern, axis)
+    a_w, c_w, n_lines = axis_lines(pattern, axis)
     lo = j_lo if n_lines is None else max(j_lo, 0)
     hi = j_hi if n_lines is None else min(j_hi, n_lines - 1)
     z = np.zeros(n_tab, dtype=complex)
@@ -157,7 +162,7 @@ def _table(pattern, axis, sign, w0, h, n_tab, sigma_px, period_px, dot_px):
     return z
 
 
-def _lagrange4(f):
+def lagrange4(f):
     """Weights of the 4-point Lagrange interpolation at nodes -1, 0, 1, 2 for frac ``f``."""
     f = np.asarray(f)
     return np.stack(
@@ -170,7 +175,7 @@ def _lagrange4(f):
 def _strided_rows(table, base, stride: int, n: int, out: np.ndarray, tmp: np.ndarray):
     """``out[r, j] = interp(table, base[r] + stride * j)``, 4-point Lagrange, per-row weights."""
     i0 = np.floor(base).astype(np.int64)
-    wts = _lagrange4(base - i0)
+    wts = lagrange4(base - i0)
     span = stride * n
     for r in range(out.shape[0]):
         k = i0[r] - 1
@@ -182,7 +187,7 @@ def _strided_rows(table, base, stride: int, n: int, out: np.ndarray, tmp: np.nda
             row += tmp
 
 
-def _interp_step(pattern, sigma_px, period_px):
+def interp_step(pattern, sigma_px, period_px):
     """Table step (px) meeting INTERP_TOL with the 4-point Lagrange bound."""
     # |Z''''| <= (edges within reach) * max|G'''| = 4 * 0.5525 / sigma^4 (two edges per line,
     # A and C parts); Lagrange-4 error <= (9/16)/24 h^4 |f''''|.
@@ -328,7 +333,13 @@ def profile_ft(profile: str, kappa, dot_px: float, period_px: float) -> np.ndarr
 
 
 def _transfer_2d(camera, view, kap, lam):
-    """Optics OTF x pixel aperture at primed-pattern-frame frequencies (rad/px)."""
+    """Optics OTF x pixel aperture at primed-pattern-frame frequencies (rad/px).
+
+    A view with its own ``transfer_2d(kap, lam)`` (a non-rigid local map) supplies it.
+    """
+    own = getattr(view, "transfer_2d", None)
+    if own is not None:
+        return own(kap, lam)
 
     kx = view.c * kap - view.s * lam
     ky = view.s * kap + view.c * lam
@@ -397,9 +408,9 @@ def separable_transfer(camera, view, k_band: float, tol: float, kappa_u, kappa_v
     return phi, psi, residual
 
 
-def _line_spectrum(pattern, axis, sign, kappa, t0, w_lo, w_hi, reach, period_px, dot_px):
+def line_spectrum(pattern, axis, sign, kappa, t0, w_lo, w_hi, reach, period_px, dot_px):
     """``p^(kappa) sum_j (a_j + i c_j) exp(-i kappa (x_j - t0))`` over lines near the range."""
-    a_w, c_w, n_lines = _axis_lines(pattern, axis)
+    a_w, c_w, n_lines = axis_lines(pattern, axis)
     # Lines x_j = sign * j * P with x_j in [w_lo - reach, w_hi + reach].
     lo_x, hi_x = w_lo - reach, w_hi + reach
     if sign > 0:
@@ -444,7 +455,7 @@ def spectral_intensity(pattern, pose, camera, *, tol: float | None = None, grid=
     sig = camera.psf_sigma_px
     k_band = otf_radius(camera, BAND_EPS)
     reach = (dot_px if pattern.profile == "square" else period_px) / 2 + REACH_SIGMAS * sig + camera.aperture_px
-    h_target = _interp_step(pattern, sig, period_px)
+    h_target = interp_step(pattern, sig, period_px)
     tol = TRANSFER_TOL[camera.psf] if tol is None else tol
     plans = _plans(view, h_target)
     pad = camera.aperture_px + 1.0
@@ -459,7 +470,7 @@ def spectral_intensity(pattern, pose, camera, *, tol: float | None = None, grid=
         n = sfft.next_fast_len(int(math.ceil((hi - lo + 2 * margin) / plan.step)) + 1)
         kap = 2 * np.pi * sfft.fftfreq(n, d=plan.step)
         band = np.abs(kap) <= k_band
-        spec = _line_spectrum(pattern, axis, sign, kap[band], t0, lo, hi, reach, period_px, dot_px)
+        spec = line_spectrum(pattern, axis, sign, kap[band], t0, lo, hi, reach, period_px, dot_px)
         tables.append((t0, n, kap[band], band, spec, plan.step))
     phi, psi, residual = separable_transfer(camera, view, k_band, tol, tables[0][2], tables[1][2])
     log.debug("spectral render: rank %d (residual %.2g), table steps %.4g/%.4g px, tables %d + %d",
@@ -539,7 +550,7 @@ def quadrature_intensity(pattern, pose, camera, s: int | None = None, sigma_px: 
     nodes, wq = np.polynomial.legendre.leggauss(s)
     nodes = nodes * side / 2.0
     wq = wq / 2.0
-    h_target = _interp_step(pattern, sig, period_px)
+    h_target = interp_step(pattern, sig, period_px)
     plans = _plans(view, h_target)
     pad = side + 1.0 + 4 * max(p.step for p in plans)
     (u_lo, u_hi), (v_lo, v_hi) = view.ranges(pad)
@@ -547,7 +558,7 @@ def quadrature_intensity(pattern, pose, camera, s: int | None = None, sigma_px: 
     for plan, axis, sign, lo, hi in ((plans[0], view.u_axis, view.u_sign, u_lo, u_hi),
                                      (plans[1], view.v_axis, view.v_sign, v_lo, v_hi)):
         n = int(math.ceil((hi - lo) / plan.step)) + 4
-        tabs.append(_table(pattern, axis, sign, lo, plan.step, n, sig, period_px, dot_px))
+        tabs.append(line_table(pattern, axis, sign, lo, plan.step, n, sig, period_px, dot_px))
     out = np.zeros((view.h, view.w))
     bufs = _buffers(view, plans)
     for a, xa in enumerate(nodes):

@@ -42,11 +42,14 @@ from phasepose import MegarenaPattern, PeriodicPattern
 
 from ._area import square_dots_intensity
 from ._camera import Camera
+from ._field import FieldMap, LocalPose
 from ._harmonic import harmonic_limit, periodic_intensity, plane_waves
 from ._lines import lines_intensity
 from ._sensor import as_generator, expose, mean_electrons
+from ._warp import warped_intensity
 
-__all__ = ["render", "render_with_expected", "intensity", "expected_electrons", "check_pose"]
+__all__ = ["render", "render_with_expected", "intensity", "expected_electrons", "check_pose", "local_pose",
+           "region_intensity"]
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +143,7 @@ def _psf_margin_um(camera) -> float:
     return 0.0
 
 
-def intensity(pattern, pose, camera) -> np.ndarray:
+def intensity(pattern, pose, camera, *, tilt=None) -> np.ndarray:
     """Optical image: the pattern intensity (0..1) blurred and averaged over each pixel.
 
     Parameters
@@ -150,7 +153,12 @@ def intensity(pattern, pose, camera) -> np.ndarray:
     pose : (x_um, y_um, theta_rad)
         Pattern point ``p`` appears at camera point ``R(theta) p + (x_um, y_um)``, um and rad.
     camera : Camera
-        Optics (PSF) and pixel grid; the sensor fields are not used.
+        Optics (PSF), pixel grid, lens distortion and pixel aspect; the sensor fields are
+        not used.
+    tilt : (float, float), optional
+        Tilt of the target plane ``(tilt_x_rad, tilt_y_rad)``: the rotation vector of the
+        plane about the camera's x and y axes, rad (orthographic projection,
+        docs/conventions.md, "The field model"). Default: no tilt.
 
     Returns
     -------
@@ -173,6 +181,9 @@ def intensity(pattern, pose, camera) -> np.ndarray:
     """
     _check(pattern, camera)
     pose = check_pose(pose)
+    field = FieldMap(pose, camera, tilt)
+    if not field.rigid:
+        return warped_intensity(pattern, field, camera, psf_margin_um=_psf_margin_um(camera))
     sharp_square = pattern.profile == "square" and (
         camera.psf == "none" or (camera.psf == "gaussian" and camera.psf_sigma_um == 0)
     )
@@ -193,7 +204,30 @@ def intensity(pattern, pose, camera) -> np.ndarray:
     return lines_intensity(pattern, pose, camera)
 
 
-def expected_electrons(pattern, pose, camera, *, fixed_pattern: bool = True) -> np.ndarray:
+def region_intensity(pattern, pose, camera, region, *, tilt=None) -> np.ndarray:
+    """Optical image of one target over a region ``(row0, row1, col0, col1)`` of the frame.
+
+    The same pixels as ``intensity(pattern, pose, camera, tilt=tilt)[row0:row1,
+    col0:col1]``: a rigid field renders the region as a camera of its own whose centre
+    is the region's centre (pose shifted accordingly); a non-rigid one (lens, tilt,
+    pixel aspect, all defined on the whole frame) samples the frame's field there.
+    """
+    _check(pattern, camera)
+    pose = check_pose(pose)
+    r0, r1, c0, c1 = region
+    field = FieldMap(pose, camera, tilt)
+    if not field.rigid:
+        return warped_intensity(pattern, field, camera, grid=(1.0, (r1 - r0, c1 - c0), (float(c0), float(r0))),
+                                psf_margin_um=_psf_margin_um(camera))
+    h, w = camera.shape
+    x, y, th = pose
+    # Camera coordinates of the region's centre: the origin of the region's own frame.
+    ox = ((c0 + c1 - 1) / 2.0 - (w - 1) / 2.0) * camera.pixel_size_um
+    oy = ((r0 + r1 - 1) / 2.0 - (h - 1) / 2.0) * camera.pixel_size_um
+    return intensity(pattern, (x - ox, y - oy, th), camera.replace(shape=(r1 - r0, c1 - c0)))
+
+
+def expected_electrons(pattern, pose, camera, *, fixed_pattern: bool = True, tilt=None) -> np.ndarray:
     """Mean electrons per pixel of a frame, before saturation and digitisation.
 
     ``eta * photons * PRNU + dark electrons + DSNU`` (EMVA 1288 linear model, see
@@ -209,6 +243,8 @@ def expected_electrons(pattern, pose, camera, *, fixed_pattern: bool = True) -> 
         Optics, pixel grid and sensor.
     fixed_pattern : bool
         Include the camera's PRNU and DSNU maps (``False``: an ideal uniform sensor).
+    tilt : (float, float), optional
+        Tilt of the target plane, rad, as for :func:`intensity`.
 
     Returns
     -------
@@ -225,10 +261,10 @@ def expected_electrons(pattern, pose, camera, *, fixed_pattern: bool = True) -> 
     EMVA Standard 1288, "Standard for Characterization of Image Sensors and Cameras",
     European Machine Vision Association (linear camera model).
     """
-    return mean_electrons(intensity(pattern, pose, camera), camera, fixed_pattern=fixed_pattern)
+    return mean_electrons(intensity(pattern, pose, camera, tilt=tilt), camera, fixed_pattern=fixed_pattern)
 
 
-def render(pattern, pose, camera=None, *, rng=None, noise: bool = True, return_expected: bool = False):
+def render(pattern, pose, camera=None, *, rng=None, noise: bool = True, return_expected: bool = False, tilt=None):
     """Render one camera frame of ``pattern`` at ``pose``.
 
     Parameters
@@ -250,6 +286,10 @@ def render(pattern, pose, camera=None, *, rng=None, noise: bool = True, return_e
     return_expected : bool
         Deprecated: use :func:`render_with_expected`, which returns ``(image,
         expected)``. ``True`` still returns that pair, with a ``FutureWarning``.
+    tilt : (float, float), optional
+        Tilt of the target plane ``(tilt_x_rad, tilt_y_rad)``, rad, as for
+        :func:`intensity`. The true local pose of a tilted or distorted view is
+        :func:`local_pose`.
 
     Returns
     -------
@@ -279,11 +319,11 @@ def render(pattern, pose, camera=None, *, rng=None, noise: bool = True, return_e
         warnings.warn("render(..., return_expected=True) is deprecated and will be removed: call "
                       "synth.render_with_expected(pattern, pose, camera, rng=..., noise=...), which returns "
                       "(image, expected)", FutureWarning, stacklevel=2)
-        return render_with_expected(pattern, pose, camera, rng=rng, noise=noise)
-    return render_with_expected(pattern, pose, camera, rng=rng, noise=noise)[0]
+        return render_with_expected(pattern, pose, camera, rng=rng, noise=noise, tilt=tilt)
+    return render_with_expected(pattern, pose, camera, rng=rng, noise=noise, tilt=tilt)[0]
 
 
-def render_with_expected(pattern, pose, camera=None, *, rng=None, noise: bool = True):
+def render_with_expected(pattern, pose, camera=None, *, rng=None, noise: bool = True, tilt=None):
     """Render one camera frame and return it with the expected electrons of its model.
 
     Parameters
@@ -298,6 +338,8 @@ def render_with_expected(pattern, pose, camera=None, *, rng=None, noise: bool = 
         Seed or generator of the per-frame noise.
     noise : bool
         ``False``: noise-free image of an ideal uniform sensor, as for :func:`render`.
+    tilt : (float, float), optional
+        Tilt of the target plane, rad, as for :func:`intensity`.
 
     Returns
     -------
@@ -311,6 +353,11 @@ def render_with_expected(pattern, pose, camera=None, *, rng=None, noise: bool = 
     ------
     ValueError
         If an argument is not valid, as for :func:`render`.
+
+    See Also
+    --------
+    local_pose : the true pose at the image centre (pattern point, local rotation and
+        scale, Jacobian) of the same ``pose``, ``camera`` and ``tilt``.
 
     Examples
     --------
@@ -328,4 +375,47 @@ def render_with_expected(pattern, pose, camera=None, *, rng=None, noise: bool = 
         gen = as_generator(rng)  # validate before the (costly) optics
     else:
         gen = None
-    return expose(intensity(pattern, pose, camera), camera, gen, noise=noise)
+    return expose(intensity(pattern, pose, camera, tilt=tilt), camera, gen, noise=noise)
+
+
+def local_pose(pose, camera, *, tilt=None) -> LocalPose:
+    """The true local pose at the image centre of a render through a non-rigid field.
+
+    Computed from the field's closed form (lens Jacobian at the image centre, tilt
+    projection, pixel pitch, pose), independently of any measurement. For a rigid field
+    (no distortion, no tilt, square pixels) it is the pose itself: ``center_um =
+    -R(theta)^T t`` (docs/conventions.md, "The centre point"), ``theta_rad`` the pose's
+    angle, ``pixel_size_um`` the camera's.
+
+    Parameters
+    ----------
+    pose : (x_um, y_um, theta_rad)
+        The pose given to :func:`synth.render`, um and rad.
+    camera : Camera
+        Its ``pixel_size_um``, ``pixel_aspect`` and ``distortion``.
+    tilt : (float, float), optional
+        The target tilt given to :func:`synth.render`, rad.
+
+    Returns
+    -------
+    LocalPose
+        ``center_um``, ``theta_rad``, ``pixel_size_um`` and the Jacobian ``dp/dx_d``.
+
+    Examples
+    --------
+    >>> import synth
+    >>> cam = synth.Camera(shape=(64, 64), pixel_size_um=0.5)
+    >>> lp = synth.local_pose((1.0, 2.0, 0.0), cam)
+    >>> lp.center_um, lp.theta_rad, lp.pixel_size_um
+    ((-1.0, -2.0), 0.0, 0.5)
+    """
+    field = FieldMap(check_pose(pose), camera, tilt)
+    u, v = field.pattern_um(0.0, 0.0)
+    j = field.jacobian(0.0, 0.0)
+    if field.rigid:  # exactly the pose's angle and the camera's pixel (no rounding of atan2, sqrt)
+        theta = (field.theta + math.pi) % (2 * math.pi) - math.pi
+        size = camera.pixel_size_um
+    else:
+        theta = math.atan2(j[0, 1] - j[1, 0], j[0, 0] + j[1, 1])
+        size = math.sqrt(np.linalg.det(j))
+    return LocalPose((float(u), float(v)), float(theta), float(size), j)

@@ -10,7 +10,10 @@ by a shift, so the pose of one target in another's frame does not change.
 
 Poses are in the camera frame of the whole image (docs/conventions.md), as
 ``phasepose.measure(image, pattern, roi=region)`` reports them: a region only says which
-pixels show the target.
+pixels show the target. With a ``tilt``, all targets lie on one tilted plane (a tilted
+stage) and the poses and the drift are motions within that plane; the camera's lens
+distortion and pixel aspect act on the whole frame (docs/conventions.md, "The field
+model"). :meth:`Scene.local_poses` gives the true local poses at the image centre.
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._camera import Camera
-from ._render import check_pose, intensity
+from ._field import check_tilt
+from ._render import check_pose, local_pose, region_intensity
 from ._sensor import as_generator, expose
 
 __all__ = ["Scene", "apply_drift", "random_walk_drift"]
@@ -121,6 +125,9 @@ class Scene:
     background : float
         Pattern intensity (0..1) of the pixels outside every region (0: the dark
         background between bright dots).
+    tilt : (float, float), optional
+        Tilt of the plane that holds every target, ``(tilt_x_rad, tilt_y_rad)``, rad
+        (:func:`synth.render`); default none.
 
     Raises
     ------
@@ -141,6 +148,7 @@ class Scene:
     targets: tuple
     camera: Camera
     background: float = 0.0
+    tilt: tuple | None = None
 
     def __post_init__(self):
         if not isinstance(self.camera, Camera):
@@ -162,6 +170,7 @@ class Scene:
         if not items:
             raise ValueError("a scene needs at least one target (pattern, pose, region)")
         object.__setattr__(self, "targets", tuple(items))
+        object.__setattr__(self, "tilt", None if self.tilt is None else check_tilt(self.tilt))
 
     def poses(self, drift=(0.0, 0.0, 0.0)) -> list:
         """Every target's pose once the view has drifted by ``drift``.
@@ -178,12 +187,27 @@ class Scene:
         """
         return [apply_drift(pose, drift) for _, pose, _ in self.targets]
 
+    def local_poses(self, drift=(0.0, 0.0, 0.0)) -> list:
+        """Every target's true local pose at the image centre (:func:`synth.local_pose`).
+
+        Parameters
+        ----------
+        drift : (dx_um, dy_um, dtheta_rad)
+            The common rigid motion, um and rad.
+
+        Returns
+        -------
+        list of LocalPose
+            One per target: the pattern point seen at the image centre, the local
+            rotation and scale and the Jacobian, through the camera's lens and the tilt.
+        """
+        return [local_pose(p, self.camera, tilt=self.tilt) for p in self.poses(drift)]
+
     def intensity(self, drift=(0.0, 0.0, 0.0)) -> np.ndarray:
         """The optical image of the whole frame (0..1): each target rendered in its region.
 
-        Each region is rendered by :func:`synth.intensity` on a camera of the region's size
-        whose centre is the region's centre, with the pose shifted accordingly: the same
-        pixels as the region of a whole-frame render of that target alone.
+        Each region holds the same pixels as the region of a whole-frame render of that
+        target alone (:func:`synth.intensity`, with the scene's tilt).
 
         Parameters
         ----------
@@ -196,14 +220,9 @@ class Scene:
             Pixel-averaged pattern intensity, dimensionless.
         """
         cam = self.camera
-        h, w = cam.shape
         out = np.full(cam.shape, float(self.background))
-        for (pattern, _, (r0, r1, c0, c1)), (x, y, th) in zip(self.targets, self.poses(drift)):
-            # Camera coordinates of the region's centre: the origin of the region's own frame.
-            ox = ((c0 + c1 - 1) / 2.0 - (w - 1) / 2.0) * cam.pixel_size_um
-            oy = ((r0 + r1 - 1) / 2.0 - (h - 1) / 2.0) * cam.pixel_size_um
-            sub = cam.replace(shape=(r1 - r0, c1 - c0))
-            out[r0:r1, c0:c1] = intensity(pattern, (x - ox, y - oy, th), sub)
+        for (pattern, _, (r0, r1, c0, c1)), pose in zip(self.targets, self.poses(drift)):
+            out[r0:r1, c0:c1] = region_intensity(pattern, pose, cam, (r0, r1, c0, c1), tilt=self.tilt)
         return out
 
     def render_with_expected(self, drift=(0.0, 0.0, 0.0), *, rng=None, noise: bool = True):

@@ -34,6 +34,11 @@ in um and rad, with the camera origin at the image centre (docs/conventions.md).
 at target point (u, v) with theta = 0, pass --pose=-u,-v,0. Default pose: a Megarena
 target's centre, or a periodic lattice's origin, at the image centre.
 
+Real optics (docs/conventions.md, "The field model"): --distortion-k1/-k2 with
+--distortion-center and --distortion-radius give the camera a radial lens distortion,
+--tilt TX,TY tilts the target plane (rad, about the camera's x and y axes), and
+--set pixel_aspect=A makes the pixels non-square.
+
 Outputs: .tif/.tiff (needs the optional tifffile; the image description holds the
 provenance as JSON: version, pattern, pose, camera, seed), .png (OpenCV, 8 or 16 bits;
 one frame) or .npy."""
@@ -44,7 +49,9 @@ examples:
       the default pattern (9 um, 12-bit Megarena target) seen at its centre
   synth render --pattern P.json --pose=-120.5,33.0,0.01 --camera paper --rng 3 -o image.png
       a pattern file at a pose (write --pose=... when the value starts with a minus sign)
-  synth render --pattern P.json --frames 100 --shape 512,512 -o stack.tif"""
+  synth render --pattern P.json --frames 100 --shape 512,512 -o stack.tif
+  synth render --distortion-k1 0.003 --distortion-center=-60,-65 --tilt 0.02,0 -o lens.tif
+      barrel distortion about an off-centre point, and a target tilted by 20 mrad"""
 
 LAYOUT_DESCRIPTION = """\
 Write a region of a dot pattern as GDSII (one rectangle per dot, um, 1 nm grid), SVG
@@ -98,6 +105,18 @@ def _setting(text: str):
     return name.strip(), parsed
 
 
+def _pair_option(flag: str, names: str):
+    def parse(text: str):
+        try:
+            a, b = (float(v) for v in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag} must be {names}, two comma-separated numbers "
+                                             f"(got {text!r}); for a negative first value write {flag}=-1,0") from None
+        return (a, b)
+
+    return parse
+
+
 def _seed(text: str):
     try:
         v = int(text)
@@ -132,6 +151,9 @@ def _region(text: str):
 
 # Library messages name Python parameters; the command line names its options instead.
 _RENDER_FLAGS = {"pixel_size_um": "--pixel-size-um", "rng": "--rng", "noise": "--no-noise"}
+_RENDER_PHRASES = {"distortion k1": "--distortion-k1", "distortion k2": "--distortion-k2",
+                   "distortion center_px": "--distortion-center", "distortion radius_px": "--distortion-radius",
+                   "tilt must": "--tilt must"}
 _LAYOUT_FLAGS = {"region_um": "--region", "pixel_um": "--pixel-um", "mode": "--png-mode", "bit_depth": "--bit-depth",
                  "max_sites": "--max-sites", "layer": "--layer", "datatype": "--datatype",
                  "cell_name": "--cell-name", "frame": "--frame"}
@@ -186,6 +208,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--pixel-size-um", type=float, metavar="UM", help="object-space pixel size, um")
     r.add_argument("--set", dest="settings", type=_setting, action="append", default=[], metavar="NAME=VALUE",
                    help="any other synth.Camera field, e.g. --set psf=airy --set fill_factor=0.8")
+    r.add_argument("--distortion-k1", type=float, default=None, metavar="K1",
+                   help="radial lens distortion k1 (dimensionless; > 0 barrel: ~k1 * radius px at the corners)")
+    r.add_argument("--distortion-k2", type=float, default=None, metavar="K2", help="radial lens distortion k2")
+    r.add_argument("--distortion-center", type=_pair_option("--distortion-center", "CX,CY in px"), default=None,
+                   metavar="CX,CY", help="distortion centre, px from the image centre (default 0,0)")
+    r.add_argument("--distortion-radius", type=float, default=None, metavar="PX",
+                   help="normalising radius of the distortion, px (default: the frame's half-diagonal)")
+    r.add_argument("--tilt", type=_pair_option("--tilt", "TX,TY in rad"), default=None, metavar="TX,TY",
+                   help="tilt of the target plane about the camera's x and y axes, rad (default none)")
     r.add_argument("--rng", type=_seed, default=None, metavar="SEED",
                    help="seed of the per-frame noise (default: random)")
     r.add_argument("--frames", type=_frames, default=1, metavar="N", help="number of frames (a stack for .tif/.npy)")
@@ -231,6 +262,14 @@ def _camera(args):
     if args.pixel_size_um is not None:
         kw["pixel_size_um"] = args.pixel_size_um
     kw.update(dict(args.settings))
+    lens = {k: v for k, v in (("k1", args.distortion_k1), ("k2", args.distortion_k2),
+                              ("center_px", args.distortion_center), ("radius_px", args.distortion_radius))
+            if v is not None}
+    if lens:
+        if "distortion" in kw:
+            raise ValueError("give the distortion by --distortion-k1/-k2/-center/-radius or by --set distortion=..., "
+                             "not both")
+        kw["distortion"] = synth.Distortion(**lens)
     known = {f.name for f in fields(synth.Camera)}
     unknown = sorted(set(kw) - known)
     if unknown:
@@ -282,19 +321,20 @@ def _render(args) -> int:
     try:
         camera = _camera(args)
     except ValueError as e:
-        raise ValueError(_in_cli_terms(str(e), _RENDER_FLAGS)) from None
+        raise ValueError(_in_cli_terms(str(e), _RENDER_FLAGS, _RENDER_PHRASES)) from None
     pose = args.pose if args.pose is not None else _default_pose(pattern)
     gen = np.random.default_rng(args.rng)
     try:
-        stack = np.array([synth.render(pattern, pose, camera, rng=gen, noise=not args.no_noise)
+        stack = np.array([synth.render(pattern, pose, camera, rng=gen, noise=not args.no_noise, tilt=args.tilt)
                           for _ in range(args.frames)])
     except ValueError as e:
-        raise ValueError(_in_cli_terms(str(e), _RENDER_FLAGS)) from None
+        raise ValueError(_in_cli_terms(str(e), _RENDER_FLAGS, _RENDER_PHRASES)) from None
     meta = {
         "generator": f"synth {synth.__version__}",
         "pattern": {type(pattern).__name__: pattern.to_dict()},
         "pose": {"x_um": pose[0], "y_um": pose[1], "theta_rad": pose[2]},
         "camera": camera.to_dict(),
+        "tilt_rad": None if args.tilt is None else list(args.tilt),
         "rng": args.rng,
         "noise": not args.no_noise,
     }
