@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-__all__ = ["square_dots_intensity", "overlap_fraction"]
+__all__ = ["square_dots_intensity", "overlap_fraction", "true_indices"]
 
 #: Below this |sin theta'| the slanted dot edges are treated as parallel to the aperture's
 #: (the edge moves by less than 1e-12 px over the aperture).
@@ -110,7 +110,7 @@ def square_dots_intensity(pattern, pose, camera) -> np.ndarray:
             ip = ip0 + di
             ur = up - jp * p
             vr = vp - ip * p
-            i, j = _true_indices(q, ip, jp)
+            i, j = true_indices(q, ip, jp)
             present = pattern.dot_present(i, j)
             inside = present & (np.abs(ur) <= d / 2 - rho) & (np.abs(vr) <= d / 2 - rho)
             touch = present & ~inside & (np.abs(ur) < d / 2 + rho) & (np.abs(vr) < d / 2 + rho)
@@ -120,7 +120,7 @@ def square_dots_intensity(pattern, pose, camera) -> np.ndarray:
     return out
 
 
-def _true_indices(q: int, ip, jp):
+def true_indices(q: int, ip, jp):
     """Lattice indices ``(i, j)`` of the primed site ``(i', j')`` after ``q`` quarter turns.
 
     ``p = R(-q pi/2) p'`` with ``p = (u, v) = (j P, i P)``:

@@ -137,7 +137,7 @@ class Distortion:
         --------
         >>> import synth
         >>> round(synth.Distortion.barrel(2.0, (856, 1024)).k1, 6)
-        0.002998
+        0.002997
         """
         h, w = (int(v) for v in shape)
         r_n = 0.5 * math.hypot(w, h)

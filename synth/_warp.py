@@ -36,6 +36,7 @@ from threadpoolctl import ThreadpoolController
 
 from phasepose import PeriodicPattern
 
+from ._area import true_indices
 from ._harmonic import OTF_EPS, axis_coefficients
 from ._lines import (
     BAND_EPS,
@@ -388,6 +389,101 @@ def _lines_airy(pattern, field, camera, grid):
     return img[q * m:q * (m + grid.h):q, q * m:q * (m + grid.w):q].copy()
 
 
+# --------------------------------------------------------------------------- sharp dots
+def linear_overlap(uc, vc, jac, half_dot, a):
+    """Fraction of the square aperture ``[-a/2, a/2]^2`` (px) inside one dot, per pixel.
+
+    In aperture offsets ``d`` the dot ``[-h, h]^2`` (pattern px, relative to its centre)
+    is ``-h <= uc + J00 dx + J01 dy <= h`` and ``-h <= vc + J10 dx + J11 dy <= h`` with
+    ``J`` the pixel's local Jacobian (``|J00|`` the dominant entry of its row, > 0). For
+    fixed ``dy`` the covered ``dx`` are one interval whose ends are the max / min of
+    linear functions of ``dy``; its length is piecewise linear between the crossings of
+    those lines, so the midpoint rule on each piece is exact. A v-constraint that does
+    not depend on ``dx`` (``|J10|`` below ``FLAT_EPS``) bounds ``dy`` instead.
+    """
+    n = uc.size
+    h = a / 2.0
+    j00, j01, j10, j11 = (jac[..., i, k].reshape(n) for i, k in ((0, 0), (0, 1), (1, 0), (1, 1)))
+    uc, vc = uc.reshape(n), vc.reshape(n)
+    big = 4.0 * h + 1.0
+    lines_lo = [(np.full(n, -h), np.zeros(n)), ((-half_dot - uc) / j00, -j01 / j00)]
+    lines_hi = [(np.full(n, h), np.zeros(n)), ((half_dot - uc) / j00, -j01 / j00)]
+    flat = np.abs(j10) < FLAT_EPS
+    safe = np.where(flat, 1.0, j10)
+    a1, a2 = (-half_dot - vc) / safe, (half_dot - vc) / safe
+    slope = -j11 / safe
+    pos = j10 > 0
+    lo_v = np.where(flat, -big, np.where(pos, a1, a2))
+    hi_v = np.where(flat, big, np.where(pos, a2, a1))
+    slope = np.where(flat, 0.0, slope)
+    lines_lo.append((lo_v, slope))
+    lines_hi.append((hi_v, slope))
+    y_lo = np.where(flat, np.maximum((-half_dot - vc) / j11, -h), -h)
+    y_hi = np.where(flat, np.minimum((half_dot - vc) / j11, h), h)
+    breaks = [np.full(n, -h), np.full(n, h), np.clip(y_lo, -h, h), np.clip(y_hi, -h, h)]
+    every = lines_lo + lines_hi
+    for i in range(len(every)):
+        for k in range(i + 1, len(every)):
+            (ai, bi), (ak, bk) = every[i], every[k]
+            d = bi - bk
+            ok = np.abs(d) > 1e-300
+            breaks.append(np.where(ok, (ak - ai) / np.where(ok, d, 1.0), -h))
+    yb = np.clip(np.stack(breaks, axis=1), -h, h)
+    yb.sort(axis=1)
+    mid = 0.5 * (yb[:, 1:] + yb[:, :-1])
+    dy = yb[:, 1:] - yb[:, :-1]
+    lo = np.maximum.reduce([al[:, None] + be[:, None] * mid for al, be in lines_lo])
+    hi = np.minimum.reduce([al[:, None] + be[:, None] * mid for al, be in lines_hi])
+    length = np.clip(hi - lo, 0.0, None) * ((mid >= y_lo[:, None]) & (mid <= y_hi[:, None]))
+    return (length * dy).sum(axis=1) / (a * a)
+
+
+#: Below this |J10| (pattern px per px) a dot's v-edges are parallel to the aperture's x
+#: edges (they tilt by less than 1e-12 px over the aperture).
+FLAT_EPS = 1e-12
+
+
+def _sharp_squares(pattern, field, camera, grid):
+    """Sharp square dots: exact aperture-dot overlap with each pixel's own Jacobian."""
+    px = camera.pixel_size_um
+    p = pattern.period_um / px
+    half = pattern.dot_size_um / px / 2.0
+    a = camera.aperture_px
+    # Quarter turns relabel the lattice so that the pattern's u axis runs closest to the
+    # image's x axis (|theta'| <= pi/4 at the image centre): then J'00 > 0 dominates.
+    j0 = field.jacobian(0.0, 0.0)
+    theta = math.atan2(j0[0, 1] - j0[1, 0], j0[0, 0] + j0[1, 1])
+    q = int(np.round(theta / (np.pi / 2))) % 4
+    c4, s4 = round(math.cos(q * np.pi / 2)), round(math.sin(q * np.pi / 2))
+    turn = np.array([[c4, -s4], [s4, c4]])  # p' = R(q pi/2) p, as synth._area's primed frame
+    out = np.zeros((grid.h, grid.w))
+    for r0, r1, c0, c1 in grid.tiles(WAVE_TILE_PX):
+        xd, yd = np.meshgrid(grid.x[c0:c1], grid.y[r0:r1])
+        u, v = field.pattern_um(xd, yd)
+        jac = field.jacobian(xd, yd) / px
+        up = (turn[0, 0] * u + turn[0, 1] * v) / px
+        vp = (turn[1, 0] * u + turn[1, 1] * v) / px
+        jp = np.einsum("ij,...jk->...ik", turn, jac)
+        # The aperture's image in the pattern lies within this radius of the centre.
+        rho = a / math.sqrt(2.0) * np.sqrt((jp**2).sum(axis=(-2, -1)))
+        jq0 = np.rint(up / p).astype(np.int64)
+        iq0 = np.rint(vp / p).astype(np.int64)
+        acc = out[r0:r1, c0:c1]
+        reach = int(math.ceil((float(rho.max()) + half) / p))
+        for di in range(-reach, reach + 1):
+            for dj in range(-reach, reach + 1):
+                jq, iq = jq0 + dj, iq0 + di
+                ur, vr = up - jq * p, vp - iq * p
+                i, j = true_indices(q, iq, jq)
+                present = np.asarray(pattern.dot_present(i, j), bool)
+                inside = present & (np.abs(ur) <= half - rho) & (np.abs(vr) <= half - rho)
+                touch = present & ~inside & (np.abs(ur) < half + rho) & (np.abs(vr) < half + rho)
+                acc[inside] += 1.0
+                if touch.any():
+                    acc[touch] += linear_overlap(ur[touch], vr[touch], jp[touch], half, a)
+    return out
+
+
 # --------------------------------------------------------------------------- entry point
 @functools.lru_cache(maxsize=1)
 def _blas():
@@ -420,9 +516,7 @@ def _warped(pattern, field, camera, grid, psf_margin_um):
         camera.psf == "none" or (camera.psf == "gaussian" and camera.psf_sigma_um == 0)
     )
     if sharp_square:
-        raise ValueError("sharp square dots (psf='none' or psf_sigma_um=0) cannot yet be rendered through a lens "
-                         "distortion, tilt or pixel aspect; give the camera a PSF (psf='gaussian' with "
-                         "psf_sigma_um > 0, or psf='airy')")
+        return _sharp_squares(pattern, field, camera, g)
     if isinstance(pattern, PeriodicPattern) and _inside_extent(pattern, field, g, psf_margin_um):
         m_max = _wave_order(pattern, camera, _field_jacobians(field, g))
         if m_max <= WAVE_MAX_ORDER:

@@ -160,6 +160,59 @@ def cosine_pixel_value(pattern, p, x0, y0, sigma_x, sigma_y, side, n=96):
     return float(wy @ f @ wx)
 
 
+def sharp_pixel_value(pattern, maps, x0, y0, side, n=16):
+    """Oracle of sharp square dots (no PSF): the aperture's mean of the dot indicator.
+
+    Green's theorem with the box kernel: along each dot edge mapped to the observed plane,
+    ``K(dx) 1[|dy| < side/2] d(dy)``, ``K`` the box's (piecewise linear) antiderivative;
+    each edge is split where ``dx`` or ``dy`` crosses ``+-side/2`` (bisection), and each
+    smooth piece integrated by Gauss-Legendre nodes.
+    """
+    p, p_inv = maps
+    P = pattern.period_um
+    hd = pattern.dot_size_um / 2
+    ha = side / 2
+    u, v = p(x0 + np.array([-ha, ha, ha, -ha]), y0 + np.array([-ha, -ha, ha, ha]))
+    g, w = np.polynomial.legendre.leggauss(n)
+    corners = [(-hd, -hd), (hd, -hd), (hd, hd), (-hd, hd), (-hd, -hd)]
+    total = 0.0
+    for i in range(math.floor(v.min() / P) - 1, math.ceil(v.max() / P) + 2):
+        for j in range(math.floor(u.min() / P) - 1, math.ceil(u.max() / P) + 2):
+            if not bool(pattern.dot_present(np.array(i), np.array(j))):
+                continue
+            for k in range(4):
+                (ua, va), (ub, vb) = corners[k], corners[k + 1]
+
+                def at(t, ua=ua, va=va, ub=ub, vb=vb, i=i, j=j):
+                    xd, yd = p_inv(j * P + ua + (ub - ua) * t, i * P + va + (vb - va) * t)
+                    return xd - x0, yd - y0
+
+                ts = np.linspace(0.0, 1.0, 65)
+                dx, dy = at(ts)
+                cuts = [0.0, 1.0]
+                for vals, comp in ((dx, 0), (dy, 1)):
+                    for level in (-ha, ha):
+                        for m in np.nonzero(np.sign(vals[:-1] - level) * np.sign(vals[1:] - level) < 0)[0]:
+                            lo, hi = ts[m], ts[m + 1]
+                            for _ in range(60):
+                                mid = 0.5 * (lo + hi)
+                                if np.sign(at(mid)[comp] - level) == np.sign(at(lo)[comp] - level):
+                                    lo = mid
+                                else:
+                                    hi = mid
+                            cuts.append(0.5 * (lo + hi))
+                cuts = np.sort(cuts)
+                for a_, b_ in zip(cuts[:-1], cuts[1:]):
+                    t = a_ + (b_ - a_) * 0.5 * (g + 1)
+                    eps = 1e-4 * (b_ - a_)  # central differences: O(eps^2) on nearly straight edges
+                    dxt, dyt = at(t)
+                    ddy = (at(t + eps)[1] - at(t - eps)[1]) / (2 * eps)
+                    kx = np.clip((dxt + ha) / side, 0.0, 1.0)
+                    ky = (np.abs(dyt) < ha) / side
+                    total += float(np.sum(kx * ky * ddy * w)) * 0.5 * (b_ - a_)
+    return total
+
+
 def _oracle(pattern, pose, cam, tilt, pixels):
     """Oracle values at ``(row, col)`` pixels of ``cam``'s frame."""
     maps = field_map(pose, cam, tilt or (0.0, 0.0))
@@ -169,7 +222,9 @@ def _oracle(pattern, pose, cam, tilt, pixels):
     out = []
     for row, col in pixels:
         x0, y0 = col - (w - 1) / 2, row - (h - 1) / 2
-        if pattern.profile == "cosine":
+        if cam.psf == "none":
+            out.append(sharp_pixel_value(pattern, maps, x0, y0, cam.aperture_px))
+        elif pattern.profile == "cosine":
             out.append(cosine_pixel_value(pattern, maps[0], x0, y0, sx, sy, cam.aperture_px))
         else:
             out.append(pixel_value(pattern, maps, x0, y0, sx, sy, cam.aperture_px))
@@ -214,6 +269,31 @@ def test_render_through_a_lens_matches_the_bruteforce_oracle(pattern, tol, case)
     assert worst < tol, worst
 
 
+@pytest.mark.parametrize("fill", [1.0, 0.6])
+def test_sharp_dots_through_a_lens_match_the_oracle(fill):
+    # Without a PSF each pixel's aperture meets the dots mapped by its own Jacobian: exact
+    # for an affine field; through the lens a dot edge bends by |H| (a/2)^2 / 2 < 1e-5 px
+    # within one pixel (H ~ 3e-5 px/px^2 at the corners).
+    cam = synth.Camera.ideal(shape=SHAPE, pixel_size_um=1.0, fill_factor=fill, distortion=LENS)
+    pose, tilt = (-500.3, -700.7, 0.3), (0.05, -0.03)
+    worst = 0.0
+    for r0, r1, c0, c1 in _regions(cam, size=3):
+        img = synth.Scene([(CODED, pose, (r0, r1, c0, c1))], cam, tilt=tilt).intensity()[r0:r1, c0:c1]
+        pix = [(r, c) for r in range(r0, r1) for c in range(c0, c1)]
+        ref = _oracle(CODED, pose, cam, tilt, pix)
+        worst = max(worst, float(np.abs(np.array([img[r - r0, c - c0] for r, c in pix]) - ref).max()))
+    assert worst < 1e-5, worst
+
+
+def test_oracle_of_sharp_dots_reproduces_the_exact_rigid_renderer():
+    cam = synth.Camera.ideal(shape=(24, 32), pixel_size_um=1.3)
+    pose = (-150.3, -170.2, 0.4)
+    img = synth.intensity(CODED, pose, cam)
+    pix = [(r, c) for r in range(0, 24, 5) for c in range(0, 32, 5)]
+    err = np.abs(_oracle(CODED, pose, cam, None, pix) - img[tuple(np.array(pix).T)])
+    assert err.max() < 1e-9, err
+
+
 # --------------------------------------------------------------------------- every path
 CAMERAS = {
     "gaussian": synth.Camera(shape=(48, 64), pixel_size_um=0.8),
@@ -232,10 +312,6 @@ def test_a_vanishing_tilt_renders_as_the_rigid_pose(cam_name, pat_name):
     # aperture quadrature) against the rigid renderer (exact to ~1e-10): a tilt of 1e-9
     # rad changes the image by < 1e-9.
     cam, pattern = CAMERAS[cam_name], PATTERNS[pat_name]
-    if cam_name == "none" and pattern.profile == "square":
-        with pytest.raises(ValueError, match="sharp square dots"):
-            synth.intensity(pattern, (1.0, -2.0, 0.05), cam, tilt=(1e-9, 0.0))
-        return
     pose = (-50.1, -40.2, 0.05) if pat_name.startswith("finite") else (1.0, -2.0, 0.05)
     rigid = synth.intensity(pattern, pose, cam)
     tilted = synth.intensity(pattern, pose, cam, tilt=(1e-9, 0.0))
