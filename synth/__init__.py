@@ -17,6 +17,10 @@ costly optics)::
 
 Units and frames follow docs/conventions.md: lengths in um, angles in rad, the pose
 ``(x_um, y_um, theta_rad)`` puts pattern point ``p`` at camera point ``R(theta) p + t``.
+Real optics (docs/conventions.md, "The field model"): a lens distortion
+(``Camera(distortion=Distortion(k1=...))``), non-square pixels (``pixel_aspect``) and a
+tilted target (``render(..., tilt=(tx, ty))``); :func:`local_pose` gives the true pose
+seen at the image centre through them.
 
 Examples
 --------

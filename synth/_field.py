@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Distortion", "LocalPose", "FieldMap", "check_tilt", "tilt_projection"]
+__all__ = ["Distortion", "FieldMap", "LocalPose", "check_tilt", "tilt_projection"]
 
 #: Largest |k1|, |k2| accepted (a lens that moves points by more than the frame is a typo).
 K_MAX = 10.0
@@ -96,7 +96,7 @@ class Distortion:
     radius_px: float | None = None
 
     def __post_init__(self):
-        set_ = lambda name, v: object.__setattr__(self, name, v)  # noqa: E731 (frozen)
+        set_ = lambda name, v: object.__setattr__(self, name, v)
         set_("k1", _finite("distortion k1", self.k1, -K_MAX, K_MAX))
         set_("k2", _finite("distortion k2", self.k2, -K_MAX, K_MAX))
         set_("center_px", _pair("distortion center_px", self.center_px, "px"))
@@ -109,7 +109,7 @@ class Distortion:
 
     # ------------------------------------------------------------------ constructors
     @classmethod
-    def barrel(cls, corner_shift_px: float, shape, center_px=(0.0, 0.0), k2: float = 0.0) -> "Distortion":
+    def barrel(cls, corner_shift_px: float, shape, center_px=(0.0, 0.0), k2: float = 0.0) -> Distortion:
         """Barrel distortion that moves a point at ``r_n`` from the centre by a given shift.
 
         ``k1 = corner_shift_px / r_n`` with ``r_n`` the half-diagonal of ``shape``: a centred
@@ -145,7 +145,7 @@ class Distortion:
         return cls(k1=shift / r_n, k2=k2, center_px=center_px, radius_px=r_n)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Distortion":
+    def from_dict(cls, d: dict) -> Distortion:
         """The distortion written by :meth:`to_dict`.
 
         Parameters
@@ -164,7 +164,7 @@ class Distortion:
             Unknown keys or invalid values.
         """
         if not isinstance(d, dict):
-            raise ValueError(f"a distortion must be a dict with k1, k2, center_px, radius_px (got {d!r})")
+            raise ValueError(f"a distortion must be a dict with k1, k2, center_px, radius_px (got {d!r})")  # noqa: TRY004
         unknown = sorted(set(d) - {"k1", "k2", "center_px", "radius_px"})
         if unknown:
             raise ValueError(f"unknown distortion key(s) {unknown}; known: k1, k2, center_px, radius_px")
@@ -181,7 +181,7 @@ class Distortion:
         return {"k1": self.k1, "k2": self.k2, "center_px": list(self.center_px), "radius_px": self.radius_px}
 
     # ------------------------------------------------------------------ the map
-    def resolved(self, shape) -> "Distortion":
+    def resolved(self, shape) -> Distortion:
         """This distortion with ``radius_px`` fixed (the half-diagonal of ``shape`` if unset).
 
         Parameters
@@ -357,7 +357,9 @@ class FieldMap:
         rt = _rot(theta).T
         self.M = rt @ np.linalg.inv(tilt_projection(tilt)) @ pitch
         self.offset = -(rt @ np.array([x_um, y_um]))
-        self.lens = camera.distortion
+        lens = camera.distortion
+        # A lens with no coefficients is the identity, whatever its centre.
+        self.lens = None if lens is None or (lens.k1 == 0.0 and lens.k2 == 0.0) else lens
         self.rigid = self.lens is None and tilt == (0.0, 0.0) and a == 1.0
 
     def ideal(self, xd, yd):

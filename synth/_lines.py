@@ -371,12 +371,21 @@ def separable_transfer(camera, view, k_band: float, tol: float, kappa_u, kappa_v
     kc = np.linspace(-k_band, k_band, 257)
     t_chk = _transfer_2d(camera, view, kc[:, None], kc[None, :])
 
-    def t_part(a, b, sign):
-        return 0.5 * (_transfer_2d(camera, view, a, b) + sign * _transfer_2d(camera, view, -a, b))
+    # Both parities need T(a, b) and T(-a, b) on the same grids: each pair is evaluated once.
+    grids = {"kk": (k[:, None], k[None, :]), "kc_k": (kc[:, None], k[None, :]), "k_kc": (k[:, None], kc[None, :]),
+             "ku_k": (np.asarray(kappa_u)[:, None], k[None, :]), "k_kv": (k[:, None], np.asarray(kappa_v)[None, :])}
+    pairs = {}
+
+    def t_part(grid, sign):
+        if grid not in pairs:
+            a, b = grids[grid]
+            pairs[grid] = (_transfer_2d(camera, view, a, b), _transfer_2d(camera, view, -a, b))
+        plus, minus = pairs[grid]
+        return 0.5 * (plus + sign * minus)
 
     terms = []
     for sign in (1.0, -1.0):
-        tp = t_part(k[:, None], k[None, :], sign)
+        tp = t_part("kk", sign)
         u, sv, vt = np.linalg.svd(sw[:, None] * tp * sw[None, :])
         keep = sv > sv[0] * 1e-15 if sv[0] > 0 else np.zeros(sv.size, bool)
         n = int(min(keep.sum(), RANK_MAX))
@@ -386,10 +395,10 @@ def separable_transfer(camera, view, k_band: float, tol: float, kappa_u, kappa_v
         vw = (vt[:n] * sw[None, :]).T * scale  # (n_g, n)
         uw = (u[:, :n] * sw[:, None]) * scale  # (n_g, n)
         # Nystrom extensions at the check grid and at the requested frequencies.
-        phi_c = t_part(kc[:, None], k[None, :], sign) @ vw
-        psi_c = (t_part(k[:, None], kc[None, :], sign).T @ uw)
-        phi_u = t_part(np.asarray(kappa_u)[:, None], k[None, :], sign) @ vw
-        psi_v = t_part(k[:, None], np.asarray(kappa_v)[None, :], sign).T @ uw
+        phi_c = t_part("kc_k", sign) @ vw
+        psi_c = (t_part("k_kc", sign).T @ uw)
+        phi_u = t_part("ku_k", sign) @ vw
+        psi_v = t_part("k_kv", sign).T @ uw
         for r in range(n):
             terms.append((sv[r], phi_c[:, r], psi_c[:, r], phi_u[:, r], psi_v[:, r]))
     terms.sort(key=lambda t: -t[0])

@@ -1,33 +1,41 @@
 """Rendering through a non-rigid field: lens distortion, target tilt, non-square pixels.
 
-The PSF and the pixel aperture act in the observed (sensor) plane, where they are the
-same kernel ``K`` everywhere; the pattern reaches that plane through the non-linear map
-``p(x_d)`` (:class:`synth._field.FieldMap`). The image is ``K * (I o p)``. Over the
-reach of ``K`` (a few px) the map is affine to ``|H| r^2 / 2`` (``H`` its second
-derivative, ~3e-5 px/px^2 at the corners of a frame whose corners move by 2 px), so each
-method of :mod:`synth._render` is applied with the map's *local* Jacobian for the kernel
-while the pattern coordinates are evaluated exactly at every sample:
+The PSF and the pixel aperture act in the observed (sensor) plane, where they are one
+kernel ``K`` everywhere; the pattern reaches that plane through the non-linear map
+``p(x_d)`` (:class:`synth._field.FieldMap`), so the image is ``K * (I o p)``. Over the
+reach of ``K`` (a few px) the map is affine up to ``|H| r^2 / 2`` (``H`` its second
+derivative, ~3e-5 px/px^2 at the corners of a frame whose corners move by 2 px). Each
+method of :mod:`synth._render` is therefore applied with the *local* Jacobian of the map
+for the kernel, while the pattern coordinates are evaluated exactly at every sample:
 
-* periodic lattices (plane waves): per tile of ``WAVE_TILE_PX`` px, each harmonic
-  ``q`` is filtered by ``T(J_c^T q)`` with ``J_c`` the Jacobian at the tile centre; the
-  phase ``q . p(x)`` is exact at every pixel. The sum over harmonics is one matrix
-  product per tile (``exp(i q_u u) A exp(i q_v v)``);
-* coded targets and finite lattices (line sums, Gaussian PSF): per tile of
-  ``LINE_TILE_PX`` px, the separable expansion of ``T(J_c^T q)`` filters the line sums
-  (:func:`synth._lines.separable_transfer`), read at the exact pattern coordinates of each
-  pixel; the Airy PSF refilters such a render on a finer grid by FFT (as the rigid path);
-  without a PSF the aperture is integrated by Gauss-Legendre nodes at exact coordinates;
+* periodic lattices (plane waves): each harmonic ``q`` is filtered by ``T(J^T q)``, with
+  ``J`` the Jacobian at kernel nodes ``WAVE_TILE_PX`` px apart and the filtered values
+  blended bilinearly between the four nodes around each pixel; the phase ``q . p(x)``
+  is exact at every pixel. The sum over harmonics is one matrix product per cell
+  (``exp(i q_u u) A exp(i q_v v)``);
+* coded targets and finite lattices (line sums, Gaussian PSF): the separable expansion
+  of ``T(J^T q)`` at each node (``LINE_TILE_PX`` px apart) filters the line sums
+  (:func:`synth._lines.separable_transfer`), which are read at the exact pattern
+  coordinates of each pixel and blended bilinearly between nodes; the Airy PSF refilters
+  such a render made on a finer grid by FFT (as the rigid path does); without a PSF the
+  aperture is integrated by Gauss-Legendre nodes at exact coordinates;
 * sharp square dots (no PSF): the exact area of the pixel's aperture inside each dot,
-  with the dot mapped by the pixel's own Jacobian (curvature over one pixel < 1e-5 px).
+  the dot mapped by the pixel's own Jacobian (a dot edge bends by < 1e-5 px within one
+  pixel).
 
-The kernel's change of Jacobian across a tile changes the filter's gain (symmetrically,
-so no position) by at most ``|dJ/dx| L`` relative; tests/test_render_distortion.py
-measures the whole approximation against a brute-force oracle.
+The bilinear blending errs by about ``(L^2 / 8) |J''|`` relative in the kernel (``L`` the
+node spacing, ``J'' = 6 k1 / r_n^2`` for the ``k1`` term): a change of the filter's gain,
+symmetric about every point, which moves no feature. The kernel's own curvature term (the mean of
+``H d^2 / 2`` over the kernel, ~2e-5 px at the corners for a 1 px PSF) is not modelled.
+tests/test_render_distortion.py measures the whole approximation against a brute-force
+oracle that makes no local-affine step; nodes sit on a grid fixed to the frame, so a
+region renders exactly as in the whole frame.
 """
 
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 
 import numpy as np
@@ -41,17 +49,23 @@ from ._harmonic import OTF_EPS, axis_coefficients
 from ._lines import (
     BAND_EPS,
     REACH_SIGMAS,
+    S_MAX,
     TRANSFER_TOL,
-    lagrange4,
     interp_step,
+    lagrange4,
     line_spectrum,
     line_table,
     separable_transfer,
-    S_MAX,
 )
-from ._optics import airy_cutoff_rad_per_px, airy_otf, aperture_transfer, optics_otf, otf_radius
+from ._optics import (
+    airy_cutoff_rad_per_px,
+    airy_otf,
+    aperture_transfer,
+    optics_otf,
+    otf_radius,
+)
 
-__all__ = ["warped_intensity", "warp_transfer", "WAVE_TILE_PX", "LINE_TILE_PX", "WAVE_MAX_ORDER"]
+__all__ = ["LINE_TILE_PX", "WAVE_MAX_ORDER", "WAVE_TILE_PX", "warp_transfer", "warped_intensity"]
 
 #: Tile side (px) of the plane-wave path: one Jacobian for the kernel per tile.
 WAVE_TILE_PX = 64
@@ -79,9 +93,9 @@ def _optics_matrix(camera):
 
 
 def _tiles(n, size):
-    k = max(1, int(math.ceil(n / size)))
+    k = max(1, math.ceil(n / size))
     edges = np.linspace(0, n, k + 1).round().astype(int)
-    return list(zip(edges[:-1], edges[1:]))
+    return list(itertools.pairwise(edges))
 
 
 class _Grid:
@@ -100,7 +114,7 @@ class _Grid:
         self.y_frame = -(h_img - 1) / 2.0
 
     def tiles(self, tile_px):
-        n = max(1, int(round(tile_px / self.step)))
+        n = max(1, round(tile_px / self.step))
         for r0, r1 in _tiles(self.h, n):
             for c0, c1 in _tiles(self.w, n):
                 yield r0, r1, c0, c1
@@ -120,7 +134,7 @@ class _Grid:
             nodes = v0 + tile_px * np.arange(k0, k1 + 1, dtype=float)
             idx = np.searchsorted(v, nodes[1:-1], side="left")
             edges = [0, *idx.tolist(), v.size]
-            return nodes, [(a, b) for a, b in zip(edges[:-1], edges[1:])]
+            return nodes, [(a, b) for a, b in itertools.pairwise(edges)]
 
         xn, xs = axis(self.x, self.x_frame)
         yn, ys = axis(self.y, self.y_frame)
@@ -181,7 +195,7 @@ def _wave_order(pattern, camera, jacs) -> int:
     # |k'| = |D J^T q| >= s_min |q| (smallest singular value over the field).
     s_min = min(_singular_values(d @ j.T)[1] for j in jacs)
     q_max = k_max / s_min  # rad/um
-    return int(math.floor(q_max * pattern.period_um / (2.0 * math.pi)))
+    return math.floor(q_max * pattern.period_um / (2.0 * math.pi))
 
 
 def _corner_weights(fx, fy):
@@ -288,7 +302,7 @@ def _lines_gaussian(pattern, field, camera, grid):
         u, v = u / px, v / px
         span = max(span, float(u.max() - u.min()), float(v.max() - v.min()))
         coords.append((u, v))
-    n = sfft.next_fast_len(int(math.ceil((span + 2 * pad + 2 * margin) / step)) + 1)
+    n = sfft.next_fast_len(math.ceil((span + 2 * pad + 2 * margin) / step) + 1)
     kap = 2 * np.pi * sfft.fftfreq(n, d=step)
     band = np.abs(kap) <= k_band
     kb = kap[band]
@@ -349,7 +363,7 @@ def _lines_quadrature(pattern, field, camera, grid):
         for k, axis in ((0, "col"), (1, "row")):
             lo = min(float(p[2][k].min()) for p in pts) / px - 4 * step - 1.0
             hi = max(float(p[2][k].max()) for p in pts) / px + 4 * step + 1.0
-            n = int(math.ceil((hi - lo) / step)) + 4
+            n = math.ceil((hi - lo) / step) + 4
             tabs.append((lo, line_table(pattern, axis, 1, lo, step, n, 0.0, period_px, dot_px)))
         acc = out[r0:r1, c0:c1]
         for a, b, (u, v) in pts:
@@ -367,12 +381,12 @@ def _lines_airy(pattern, field, camera, grid):
     kc = airy_cutoff_rad_per_px(camera)
     d = _optics_matrix(camera)
     kc_px = kc / min(d[0, 0], d[1, 1])  # the cut-off ellipse fits in this pixel-frequency disc
-    q = max(1, int(math.ceil(2.0 * kc_px / math.pi)))
+    q = max(1, math.ceil(2.0 * kc_px / math.pi))
     kn = q * math.pi
     # Aliases of the fine sampling sit at pixel frequencies >= 2 kn - kc_px, where the
     # optics argument is >= min(D) (2 kn - kc_px): damp them by exp(-23) against the band edge.
     sigma0 = math.sqrt(46.0 / ((min(d[0, 0], d[1, 1]) * (2 * kn - kc_px)) ** 2 - kc**2))
-    m = int(math.ceil(AIRY_MARGIN_UNITS * 2.0 / kc))
+    m = math.ceil(AIRY_MARGIN_UNITS * 2.0 / kc)
     shape = (q * (grid.h + 2 * m), q * (grid.w + 2 * m))
     h_img, w_img = camera.shape
     col0 = grid.x[0] + (w_img - 1) / 2.0 - m
@@ -469,7 +483,7 @@ def _sharp_squares(pattern, field, camera, grid):
         jq0 = np.rint(up / p).astype(np.int64)
         iq0 = np.rint(vp / p).astype(np.int64)
         acc = out[r0:r1, c0:c1]
-        reach = int(math.ceil((float(rho.max()) + half) / p))
+        reach = math.ceil((float(rho.max()) + half) / p)
         for di in range(-reach, reach + 1):
             for dj in range(-reach, reach + 1):
                 jq, iq = jq0 + dj, iq0 + di

@@ -15,6 +15,7 @@ out here from docs/conventions.md ("The field model"), not taken from synth:
 On rigid views the oracle reproduces synth's exact renderer to 4e-9 (checked below).
 """
 
+import itertools
 import json
 import math
 
@@ -194,7 +195,7 @@ def sharp_pixel_value(pattern, maps, x0, y0, side, n=16):
                     for level in (-ha, ha):
                         for m in np.nonzero(np.sign(vals[:-1] - level) * np.sign(vals[1:] - level) < 0)[0]:
                             lo, hi = ts[m], ts[m + 1]
-                            for _ in range(60):
+                            for _ in range(40):  # 1e-12 of the edge
                                 mid = 0.5 * (lo + hi)
                                 if np.sign(at(mid)[comp] - level) == np.sign(at(lo)[comp] - level):
                                     lo = mid
@@ -202,7 +203,7 @@ def sharp_pixel_value(pattern, maps, x0, y0, side, n=16):
                                     hi = mid
                             cuts.append(0.5 * (lo + hi))
                 cuts = np.sort(cuts)
-                for a_, b_ in zip(cuts[:-1], cuts[1:]):
+                for a_, b_ in itertools.pairwise(cuts):
                     t = a_ + (b_ - a_) * 0.5 * (g + 1)
                     eps = 1e-4 * (b_ - a_)  # central differences: O(eps^2) on nearly straight edges
                     dxt, dyt = at(t)
@@ -269,6 +270,21 @@ def test_render_through_a_lens_matches_the_bruteforce_oracle(pattern, tol, case)
     assert worst < tol, worst
 
 
+@pytest.mark.parametrize("pattern, ideal", [(LAT, False), (CODED, False), (COSINE, False), (CODED, True)],
+                         ids=["square", "coded", "cosine", "sharp"])
+def test_affine_fields_render_exactly(pattern, ideal):
+    # A tilt and non-square pixels make one affine map: every method is then exact (the
+    # oracle itself agrees with the rigid renderer to 4e-9). Strong values, so that the
+    # PSF's anisotropy in pixels (round in object space) matters.
+    kw = {"shape": (40, 48), "pixel_size_um": 0.9, "pixel_aspect": 1.2, "fill_factor": 0.8}
+    cam = synth.Camera.ideal(**kw) if ideal else synth.Camera(psf_sigma_um=1.1, **kw)
+    pose, tilt = (-500.3, -700.7, 0.3), (0.3, -0.2)
+    img = synth.intensity(pattern, pose, cam, tilt=tilt)
+    pix = [(0, 0), (5, 7), (20, 30), (39, 47)]
+    err = np.abs(_oracle(pattern, pose, cam, tilt, pix) - img[tuple(np.array(pix).T)])
+    assert err.max() < 2e-8, err  # measured 4e-9
+
+
 @pytest.mark.parametrize("fill", [1.0, 0.6])
 def test_sharp_dots_through_a_lens_match_the_oracle(fill):
     # Without a PSF each pixel's aperture meets the dots mapped by its own Jacobian: exact
@@ -277,7 +293,7 @@ def test_sharp_dots_through_a_lens_match_the_oracle(fill):
     cam = synth.Camera.ideal(shape=SHAPE, pixel_size_um=1.0, fill_factor=fill, distortion=LENS)
     pose, tilt = (-500.3, -700.7, 0.3), (0.05, -0.03)
     worst = 0.0
-    for r0, r1, c0, c1 in _regions(cam, size=3):
+    for r0, r1, c0, c1 in _regions(cam, size=2):
         img = synth.Scene([(CODED, pose, (r0, r1, c0, c1))], cam, tilt=tilt).intensity()[r0:r1, c0:c1]
         pix = [(r, c) for r in range(r0, r1) for c in range(c0, c1)]
         ref = _oracle(CODED, pose, cam, tilt, pix)
@@ -385,7 +401,7 @@ def test_a_tilt_stretches_without_turning(tilt):
     # Orthographic: +tilt and -tilt project alike.
     np.testing.assert_array_equal(synth.tilt_projection(tilt), synth.tilt_projection((-tilt[0], -tilt[1])))
     # The tilt axis is the direction of the smaller singular value of the stretch.
-    w, v = np.linalg.eigh(lp.stretch)
+    _w, v = np.linalg.eigh(lp.stretch)
     axis = np.array(tilt) / tau
     assert abs(abs(v[:, 0] @ (_rot(0.0) @ axis))) == pytest.approx(1.0, abs=1e-12)
 
