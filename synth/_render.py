@@ -413,7 +413,8 @@ def local_pose(pose, camera, *, tilt=None) -> LocalPose:
     u, v = field.pattern_um(0.0, 0.0)
     j = field.jacobian(0.0, 0.0)
     if field.rigid:  # exactly the pose's angle and the camera's pixel (no rounding of atan2, sqrt)
-        theta = (field.theta + math.pi) % (2 * math.pi) - math.pi
+        theta = math.remainder(field.theta, 2 * math.pi)  # in [-pi, pi], as atan2 gives (-pi, pi]
+        theta = math.pi if theta == -math.pi else theta
         size = camera.pixel_size_um
     else:
         theta = math.atan2(j[0, 1] - j[1, 0], j[0, 0] + j[1, 1])
