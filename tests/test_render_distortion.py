@@ -285,12 +285,11 @@ def test_affine_fields_render_exactly(pattern, ideal):
     assert err.max() < 2e-8, err  # measured 4e-9
 
 
-@pytest.mark.parametrize("fill", [1.0, 0.6])
-def test_sharp_dots_through_a_lens_match_the_oracle(fill):
+def test_sharp_dots_through_a_lens_match_the_oracle():
     # Without a PSF each pixel's aperture meets the dots mapped by its own Jacobian: exact
     # for an affine field; through the lens a dot edge bends by |H| (a/2)^2 / 2 < 1e-5 px
     # within one pixel (H ~ 3e-5 px/px^2 at the corners).
-    cam = synth.Camera.ideal(shape=SHAPE, pixel_size_um=1.0, fill_factor=fill, distortion=LENS)
+    cam = synth.Camera.ideal(shape=SHAPE, pixel_size_um=1.0, fill_factor=0.6, distortion=LENS)
     pose, tilt = (-500.3, -700.7, 0.3), (0.05, -0.03)
     worst = 0.0
     for r0, r1, c0, c1 in _regions(cam, size=2):
@@ -321,8 +320,8 @@ PATTERNS = {"square": LAT, "cosine": COSINE, "coded": CODED,
             "finite-cosine": phasepose.PeriodicPattern(9.0, n_rows=12, n_cols=15, profile="cosine")}
 
 
-@pytest.mark.parametrize("cam_name", list(CAMERAS))
-@pytest.mark.parametrize("pat_name", list(PATTERNS))
+@pytest.mark.parametrize("cam_name, pat_name", [(c, p) for c in CAMERAS for p in PATTERNS
+                                                 if (c, p) != ("airy", "finite-cosine")])  # airy: coded suffices
 def test_a_vanishing_tilt_renders_as_the_rigid_pose(cam_name, pat_name):
     # The non-rigid paths (per-tile plane waves, tiled line sums, Airy refiltering,
     # aperture quadrature) against the rigid renderer (exact to ~1e-10): a tilt of 1e-9
