@@ -5,7 +5,8 @@ mask the missing dots, refit (``docs/megarena.md``, "What decoding has to find")
 
 1. Prepare the image, find the carriers (allowing for the 3x3 super-cell), fit a central
    crop and check it. That fit is biased by the missing dots, but it places every cell.
-2. Read the cells of the crop and refit it with its missing dots masked; select the
+2. Tell bright dots from dark ones (:mod:`phasepose._megarena.polarity`), read the cells
+   of the crop on the dots and refit it with its missing dots masked; select the
    harmonics on it.
 3. Read the cells of a central square (10 periods per code bit) with that fit and decode
    the code: orientation over the full turn, then the absolute index along each axis,
@@ -16,6 +17,7 @@ mask the missing dots, refit (``docs/megarena.md``, "What decoding has to find")
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -29,9 +31,11 @@ from ._megarena import (
     Decoded,
     cell_frame,
     cell_indices,
-    check_polarity,
+    choose_polarity,
     decode_cells,
     missing_dot_weights,
+    node_fit,
+    node_phase,
     read_cells,
     read_window,
 )
@@ -100,7 +104,8 @@ class CodedStages:
     model : LatticeModel
         The components to fit to the whole field.
     fit : LatticeFit
-        The crop's fit, checked; the decoded indices refer to its phases.
+        The crop's fit, checked, in the bright-dot gauge; the decoded indices refer to its
+        phases, shifted to the dots by ``decoded.polarity`` (:func:`node_fit`).
     decoded : Decoded
     weights : numpy.ndarray of float32
         0/1 weights over the prepared region: the missing dots (and masked pixels) at 0.
@@ -142,12 +147,12 @@ def decode_stages(image, pattern: MegarenaPattern, *, roi, mask, period_range_px
     crop = fit_crop(prep, carriers.kappa, carriers.theta, harmonics=harmonics, weighting=weighting)
     fit = crop.fit
     check_fit(fit, min_snr)
-    check_polarity(fit)
+    polarity, cells = choose_polarity(prep, fit, crop.window, frac, pattern.polarity)
+    dark = polarity == "dark"
 
     # the crop refitted with its missing dots masked (they would bias it)
-    cells = read_cells(prep, fit, *crop.window, frac)
     present = cells.score >= 0.5  # unread (NaN) cells are masked too: they may be missing dots
-    w = missing_dot_weights(prep, fit, cells.m1, cells.m2, present, window=crop.window)
+    w = missing_dot_weights(prep, node_fit(fit, polarity), cells.m1, cells.m2, present, window=crop.window)
     crop = fit_crop(prep, fit.kappa, fit.theta, harmonics=harmonics, weighting=weighting, phi=fit.phi,
                     crop_weights=w, window=crop.window)
     model = select_harmonics(crop, harmonics=harmonics)
@@ -155,14 +160,18 @@ def decode_stages(image, pattern: MegarenaPattern, *, roi, mask, period_range_px
     check_fit(fit, min_snr)
 
     # read the cells and decode
-    cells = read_cells(prep, fit, *read_window(prep.img.shape, 2 * math.pi / fit.kappa, pattern.code_depth), frac)
+    nodes = node_fit(fit, polarity)
+    cells = read_cells(prep, nodes, *read_window(prep.img.shape, 2 * math.pi / fit.kappa, pattern.code_depth), frac,
+                       dark=dark)
     decoded = decode_cells(cells, pattern.bits, pattern.code_depth, max_p_wrong=max_p_wrong, guard_bits=guard_bits,
                            max_bit_errors=max_bit_errors)
+    if dark:
+        decoded = dataclasses.replace(decoded, polarity=polarity)
 
     # the whole field, with the missing dots masked
     H, W = prep.img.shape
-    m1, m2 = cell_indices(prep, fit, slice(0, H), slice(0, W))  # every cell of the field
-    w = missing_dot_weights(prep, fit, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
+    m1, m2 = cell_indices(prep, nodes, slice(0, H), slice(0, W))  # every cell of the field
+    w = missing_dot_weights(prep, nodes, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
     return CodedStages(prep, crop, model, fit, decoded, w)
 
 
@@ -257,12 +266,12 @@ def absolute_measurement(fit: LatticeFit, pattern: MegarenaPattern, decoded: Dec
         Absolute; ``theta`` in ``(-pi, pi]``.
     """
     P = pattern.period_um
-    Ic, c, A = decoded.centre_point(fit.phi, P)
+    Ic, c, A = decoded.centre_point(fit.phi - node_phase(decoded.polarity), P)
     theta = wrap_angle(fit.theta + decoded.quadrant * math.pi / 2)
     pixel = fit.kappa * P / (2 * math.pi)
     cov = pose_covariance_matrix(fit, theta, c, P, A)
     return pose_measurement(c, theta, pixel, cov, A @ fit.cov[:2, :2] @ A.T, fit, period_px=P / pixel,
-                            n_pixels=fit.n_pixels, decoding=_decoding_info(Ic, decoded))
+                            n_pixels=fit.n_pixels, decoding=_decoding_info(Ic, decoded), polarity=decoded.polarity)
 
 
 def _vernier_measurement(prep: Prepared, fit: LatticeFit, weights, pattern: MegarenaPattern,
@@ -285,7 +294,7 @@ def _vernier_measurement(prep: Prepared, fit: LatticeFit, weights, pattern: Mega
     if not af.converged:
         raise PatternNotFoundError(f"the two-carrier fit did not converge in {af.iterations} iterations")
     phi = fit.phi + phase_change(af.phi, fit.phi, "the two-carrier fit")
-    Ic, c, A = decoded.centre_point(phi, P)
+    Ic, c, A = decoded.centre_point(phi - node_phase(decoded.polarity), P)
     dirs, j = decoded.dirs, decoded.j_axis
     i = 1 - j
     row_u = P * dirs[j] * af.k[j] / (2 * math.pi)  # d(pattern u)/d(pixel), um/px
@@ -304,4 +313,4 @@ def _vernier_measurement(prep: Prepared, fit: LatticeFit, weights, pattern: Mega
     T[2] = dtheta
     T[3, 2 + 2 * i: 4 + 2 * i] = P * ki / (2 * math.pi * float(np.hypot(*ki)))
     return pose_measurement(c, theta, pixel, T @ af.cov @ T.T, A @ af.cov[:2, :2] @ A.T, fit, period_px=P / pixel,
-                            n_pixels=prep.img.size, decoding=_decoding_info(Ic, decoded))
+                            n_pixels=prep.img.size, decoding=_decoding_info(Ic, decoded), polarity=decoded.polarity)

@@ -92,6 +92,10 @@ class Measurement:
         Standard uncertainty of :attr:`center_um`, the pattern point at the image centre
         (for a coded target far better known than the origin ``t``, whose uncertainty
         includes ``|c| sigma_theta``).
+    polarity : {"bright", "dark"}
+        The dots the pose refers to: brighter than the background or darker
+        (``docs/conventions.md``, "Polarity"); the pattern's, or on a coded target with
+        ``polarity="auto"`` the one read from the code.
     """
 
     x_um: float
@@ -110,6 +114,7 @@ class Measurement:
     decoding: DecodingInfo | None = field(default=None)
     sigma_center_u_um: float = math.nan
     sigma_center_v_um: float = math.nan
+    polarity: str = "bright"
 
     @property
     def center_um(self) -> tuple[float, float]:
@@ -153,7 +158,7 @@ class Measurement:
         cu, cv = self.center_um
         lines = [
             f"Measurement(x={self.x_um:.4f} um, y={self.y_um:.4f} um, theta={self.theta_rad:.6f} rad, "
-            f"absolute={self.absolute},",
+            f"absolute={self.absolute}, polarity={self.polarity},",
             f"  sigma: x {self.sigma_x_um * 1e3:.2f} nm, y {self.sigma_y_um * 1e3:.2f} nm, "
             f"theta {self.sigma_theta_rad * 1e6:.3f} urad; center=({cu:.4f}, {cv:.4f}) um "
             f"+- ({self.sigma_center_u_um * 1e3:.2f}, {self.sigma_center_v_um * 1e3:.2f}) nm,",

@@ -64,7 +64,7 @@ _INT = ("frame", "page", "decoding_row_index", "decoding_col_index", "decoding_b
         "decoding_bits_visible_col", "decoding_bit_errors_row", "decoding_bit_errors_col",
         "decoding_margin_row", "decoding_margin_col", "decoding_quadrant")
 _BOOL = ("absolute", "tracked")
-_STR = ("target", "source", "status", "message")
+_STR = ("target", "source", "status", "message", "polarity")
 
 #: Column name -> meaning and unit, in file order.
 COLUMN_DOCS = {
@@ -85,6 +85,7 @@ COLUMN_DOCS = {
     "pixel_size_um": "object-space pixel size measured from the lattice, um",
     "sigma_pixel_size_um": "1-sigma uncertainty of pixel_size_um, um",
     "absolute": "true when the absolute code was decoded",
+    "polarity": "'bright' or 'dark': the dots the pose refers to (brighter or darker than the background)",
     "period_px": "lattice period in pixels",
     "snr": "carrier signal-to-noise ratio (weakest carrier)",
     "residual": "RMS of the lattice-fit residual, image grey levels",
@@ -140,8 +141,8 @@ def table_columns(targets: bool = False) -> tuple:
 
 #: Columns added after the first tables were written: a table without some of them is still
 #: read (the centre point is computed from the pose, ``decoding_p_wrong`` read as NaN,
-#: ``tracked`` as false) and resumed.
-ADDED_COLUMNS = ("center_u_um", "center_v_um", "decoding_p_wrong", "tracked")
+#: ``tracked`` as false, ``polarity`` as empty) and resumed.
+ADDED_COLUMNS = ("center_u_um", "center_v_um", "decoding_p_wrong", "tracked", "polarity")
 
 
 def now_iso() -> str:

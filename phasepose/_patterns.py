@@ -27,7 +27,7 @@ from typing import Union
 
 import numpy as np
 
-from ._megarena import check_depth, code_bits, dot_present, line_sequence, n_lines
+from ._megarena import POLARITIES, check_depth, check_polarity_option, code_bits, dot_present, line_sequence, n_lines
 from ._version import __version__
 from ._validate import read_json_file
 
@@ -120,12 +120,19 @@ class PeriodicPattern:
         Finite extent in dots (dots ``0..n_rows-1`` by ``0..n_cols-1``); default unbounded.
     description : str, optional
         Free text kept in pattern files.
+    polarity : {"bright", "dark"}
+        How the dots appear in the image: ``"bright"`` (default), brighter than the
+        background; ``"dark"``, darker (the same target seen in transmission instead of
+        reflection, say). A lattice alone cannot tell which features are its dots: with
+        ``"dark"`` the pose refers to the dark features, half a period along both axes from
+        the bright ones (docs/conventions.md, "Polarity").
 
     Raises
     ------
     ValueError
         A period outside the accepted range, a dot not smaller than the period, an
-        unknown profile or an extent that is not a positive integer; the message says which.
+        unknown profile or polarity, or an extent that is not a positive integer; the
+        message says which.
 
     See Also
     --------
@@ -144,6 +151,7 @@ class PeriodicPattern:
     n_rows: int | None = None
     n_cols: int | None = None
     description: str = ""
+    polarity: str = "bright"
 
     def __post_init__(self):
         p = _period(self.period_um)
@@ -151,6 +159,7 @@ class PeriodicPattern:
         object.__setattr__(self, "dot_size_um", _dot_size(p, self.dot_size_um))
         if self.profile not in PROFILES:
             raise ValueError(f"profile must be one of {PROFILES} (got {self.profile!r})")
+        check_polarity_option(self.polarity, POLARITIES)
         for name in ("n_rows", "n_cols"):
             v = getattr(self, name)
             if v is not None:
@@ -196,10 +205,12 @@ class PeriodicPattern:
         Returns
         -------
         dict
-            ``period_um``, ``dot_size_um`` (micrometres) and ``profile``, plus ``n_rows``,
-            ``n_cols`` and ``description`` when set: ``PeriodicPattern(**d)`` rebuilds it.
+            ``period_um``, ``dot_size_um`` (micrometres), ``profile`` and ``polarity``, plus
+            ``n_rows``, ``n_cols`` and ``description`` when set: ``PeriodicPattern(**d)``
+            rebuilds it.
         """
-        d = {"period_um": self.period_um, "dot_size_um": self.dot_size_um, "profile": self.profile}
+        d = {"period_um": self.period_um, "dot_size_um": self.dot_size_um, "profile": self.profile,
+             "polarity": self.polarity}
         if self.n_rows is not None:
             d["n_rows"] = self.n_rows
         if self.n_cols is not None:
@@ -231,12 +242,18 @@ class MegarenaPattern:
         the whole target.
     description : str, optional
         Free text kept in pattern files.
+    polarity : {"auto", "bright", "dark"}
+        How the dots appear in the image: ``"auto"`` (default) reads it from the code's
+        own structure (bright dots on a dark background, as in reflection, or dark dots on
+        a bright one, as in transmission; docs/megarena.md, "Dark dots"); ``"bright"`` and
+        ``"dark"`` prescribe it, and an image that plainly shows the other contrast is
+        refused.
 
     Raises
     ------
     ValueError
         A period outside the accepted range, a code depth outside 4..12, a dot not smaller
-        than the period or a malformed region; the message says which.
+        than the period, a malformed region or an unknown polarity; the message says which.
 
     See Also
     --------
@@ -260,6 +277,7 @@ class MegarenaPattern:
     dot_size_um: float | None = None
     region_of_interest: tuple[float, float, float, float] | None = None
     description: str = ""
+    polarity: str = "auto"
     profile: str = field(default="square", init=False)
 
     def __post_init__(self):
@@ -268,6 +286,7 @@ class MegarenaPattern:
         object.__setattr__(self, "code_depth", check_depth(self.code_depth))
         object.__setattr__(self, "dot_size_um", _dot_size(p, self.dot_size_um))
         object.__setattr__(self, "region_of_interest", _roi(self.region_of_interest))
+        check_polarity_option(self.polarity, ("auto",) + POLARITIES)
 
     @property
     def kind(self) -> str:
@@ -322,11 +341,12 @@ class MegarenaPattern:
         Returns
         -------
         dict
-            ``period_um``, ``code_depth``, ``dot_size_um`` (micrometres), plus
-            ``region_of_interest`` and ``description`` when set: ``MegarenaPattern(**d)``
-            rebuilds it.
+            ``period_um``, ``code_depth``, ``dot_size_um`` (micrometres) and ``polarity``,
+            plus ``region_of_interest`` and ``description`` when set:
+            ``MegarenaPattern(**d)`` rebuilds it.
         """
-        d = {"period_um": self.period_um, "code_depth": self.code_depth, "dot_size_um": self.dot_size_um}
+        d = {"period_um": self.period_um, "code_depth": self.code_depth, "dot_size_um": self.dot_size_um,
+             "polarity": self.polarity}
         if self.region_of_interest is not None:
             d["region_of_interest"] = list(self.region_of_interest)
         if self.description:
@@ -345,7 +365,7 @@ _VERNIER_KEYS = {
     "MegarenaPattern": {"period": "period_um", "codeDepth": "code_depth", "dotSize": "dot_size_um",
                         "regionOfInterest": "region_of_interest", "description": "description"},
 }
-_OWN_EXTRA = {"PeriodicPattern": {"profile"}, "MegarenaPattern": set()}
+_OWN_EXTRA = {"PeriodicPattern": {"profile", "polarity"}, "MegarenaPattern": {"polarity"}}
 _UNITS_UM = {"µm", "um", "micrometer", "micrometre", "micrometers", "micrometres", "micron", "microns"}
 _UNITS_SCALE = {"nm": 1e-3, "nanometer": 1e-3, "mm": 1e3, "millimeter": 1e3, "m": 1e6, "meter": 1e6}
 
@@ -354,8 +374,9 @@ def save_pattern(pattern: Pattern, path) -> None:
     """Write ``pattern`` as JSON readable by `load_pattern` (and by Vernier-style readers).
 
     The file holds one top-level key, the class name, with the Vernier-style keys
-    (``period``, ``codeDepth``, ``dotSize``, ``unit``, ...) plus phasepose's own fields;
-    lengths are written in micrometres with ``"unit": "micrometer"``.
+    (``period``, ``codeDepth``, ``dotSize``, ``unit``, ...) plus phasepose's own fields
+    (``profile``, ``polarity``); lengths are written in micrometres with
+    ``"unit": "micrometer"``.
 
     Parameters
     ----------
@@ -393,6 +414,7 @@ def save_pattern(pattern: Pattern, path) -> None:
             body["nCols"] = pattern.n_cols
     if pattern.description:
         body["description"] = pattern.description
+    body["polarity"] = pattern.polarity
     body["phaseposeVersion"] = __version__
     with open(os.fspath(path), "w", encoding="utf-8") as f:
         json.dump({kind: body}, f, indent=2, ensure_ascii=False)
@@ -491,8 +513,9 @@ def load_pattern(path) -> Pattern:
 
     The file holds one top-level key naming the class, ``"PeriodicPattern"`` or
     ``"MegarenaPattern"``, whose fields are ``period``, ``dotSize``, ``codeDepth``,
-    ``regionOfInterest``, ``nRows``, ``nCols``, ``description`` (Vernier's names) and
-    ``profile``; lengths are in the file's ``unit``: ``"micrometer"`` (also ``"µm"``,
+    ``regionOfInterest``, ``nRows``, ``nCols``, ``description`` (Vernier's names),
+    ``profile`` and ``polarity`` (a file without it: ``"bright"`` for a periodic pattern,
+    ``"auto"`` for a coded one); lengths are in the file's ``unit``: ``"micrometer"`` (also ``"µm"``,
     ``"um"``, ``"micron"``), ``"nm"``, ``"mm"`` or ``"m"``. Examples of accepted files::
 
         {"MegarenaPattern": {"unit": "µm", "period": 9.0, "codeDepth": 12}}

@@ -1,7 +1,8 @@
 """The periodic path: the pose of a lattice without code, modulo its period and quarter turn.
 
 Every stage of :mod:`phasepose._pipeline` runs once. The pose is reported for the dot
-nearest the image centre, with ``theta`` in ``(-pi/4, pi/4]`` (``docs/conventions.md``).
+nearest the image centre, with ``theta`` in ``(-pi/4, pi/4]`` (``docs/conventions.md``); the
+pattern's ``polarity`` says whether the dots are the bright features or the dark ones.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import numpy as np
 from ._geometry import quarter_turn_matrix, reduce_quarter_turn, turn_phases
 from ._lattice import LatticeFit
 from ._measurement import Measurement
+from ._megarena import node_phase
 from ._pipeline import (
     DEFAULT_MIN_SNR,
     CropFit,
@@ -107,7 +109,7 @@ def periodic_stages(image, *, roi, mask, period_range_px, harmonics: bool, false
     return prep, crop, model, fit
 
 
-def periodic_measurement(fit: LatticeFit, period_um: float) -> Measurement:
+def periodic_measurement(fit: LatticeFit, period_um: float, polarity: str) -> Measurement:
     """The :class:`~phasepose.Measurement` of a periodic pattern from a lattice fit.
 
     Parameters
@@ -116,6 +118,9 @@ def periodic_measurement(fit: LatticeFit, period_um: float) -> Measurement:
         A checked fit in the bright-dot gauge (:func:`fit_periodic`).
     period_um : float
         Pattern period, um.
+    polarity : {"bright", "dark"}
+        Which features are the dots: the bright ones, at the fit's phase zero, or the dark
+        ones, half a period from them along both axes.
 
     Returns
     -------
@@ -124,7 +129,7 @@ def periodic_measurement(fit: LatticeFit, period_um: float) -> Measurement:
     """
     theta, k = reduce_quarter_turn(fit.theta)
     # The relabelling of the axes is a signed permutation of the phases: carry it into the covariance.
-    phi = turn_phases(fit.phi, k)
+    phi = turn_phases(fit.phi - node_phase(polarity), k)
     flip = quarter_turn_matrix(k)
     c = phi * period_um / (2 * math.pi)  # the pattern point at the centre, um
     c = c - period_um * np.round(c / period_um)  # of the dot nearest the centre
@@ -132,7 +137,7 @@ def periodic_measurement(fit: LatticeFit, period_um: float) -> Measurement:
     A = flip * period_um / (2 * math.pi)  # dc/dphi, um/rad
     cov = pose_covariance_matrix(fit, theta, c, period_um, A)
     return pose_measurement(c, theta, pixel, cov, A @ fit.cov[:2, :2] @ A.T, fit,
-                            period_px=2 * math.pi / fit.kappa, n_pixels=fit.n_pixels)
+                            period_px=2 * math.pi / fit.kappa, n_pixels=fit.n_pixels, polarity=polarity)
 
 
 def measure_periodic(image, pattern, *, roi, mask, period_range_px, harmonics: bool, false_alarm: float,
@@ -157,4 +162,4 @@ def measure_periodic(image, pattern, *, roi, mask, period_range_px, harmonics: b
     """
     fit, _, _ = fit_periodic(image, roi=roi, mask=mask, period_range_px=period_range_px, harmonics=harmonics,
                              false_alarm=false_alarm, min_snr=min_snr, weighting=weighting)
-    return periodic_measurement(fit, pattern.period_um)
+    return periodic_measurement(fit, pattern.period_um, pattern.polarity)

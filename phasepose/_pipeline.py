@@ -745,7 +745,7 @@ def pose_covariance_matrix(fit: LatticeFit, theta: float, c: np.ndarray, period_
 
 def pose_measurement(c: np.ndarray, theta: float, pixel_um: float, cov_pose: np.ndarray, cov_c: np.ndarray,
                      fit: LatticeFit, *, period_px: float, n_pixels: float,
-                     decoding: DecodingInfo | None = None) -> Measurement:
+                     decoding: DecodingInfo | None = None, polarity: str = "bright") -> Measurement:
     """The :class:`~phasepose.Measurement` of a pose.
 
     Parameters
@@ -768,6 +768,8 @@ def pose_measurement(c: np.ndarray, theta: float, pixel_um: float, cov_pose: np.
         Pixels fitted (the number of periods in view is counted over their square root).
     decoding : DecodingInfo, optional
         The decoding of a coded target (then the pose is absolute).
+    polarity : {"bright", "dark"}
+        The dots the pose refers to.
 
     Returns
     -------
@@ -782,5 +784,5 @@ def pose_measurement(c: np.ndarray, theta: float, pixel_um: float, cov_pose: np.
         sigma_pixel_size_um=float(sig[3]), absolute=decoding is not None, period_px=period_px,
         snr=carrier_snr(fit), residual=fit.residual_rms,
         n_periods=float(math.sqrt(n_pixels)) * fit.kappa / (2 * math.pi), decoding=decoding,
-        sigma_center_u_um=float(sig_c[0]), sigma_center_v_um=float(sig_c[1]),
+        sigma_center_u_um=float(sig_c[0]), sigma_center_v_um=float(sig_c[1]), polarity=polarity,
     )

@@ -150,7 +150,7 @@ def _track_periodic(image, pattern, state: TrackState, o: dict) -> tuple[Measure
     model = select_harmonics(crop, harmonics=o["harmonics"])
     fit = fit_field(prep, crop, model, weighting=o["weighting"])
     _check_tracked(fit, start, state.fit, _half_width(prep), o["min_snr"])
-    m = periodic_measurement(fit, pattern.period_um)
+    m = periodic_measurement(fit, pattern.period_um, pattern.polarity)
     return m, _next_state(fit, prep, None)
 
 
@@ -207,7 +207,7 @@ def _full_path(image, pattern, o: dict) -> tuple[Measurement, TrackState]:
         fit = fine_fit(s, weighting=o["weighting"], min_snr=o["min_snr"])
         return absolute_measurement(fit, pattern, s.decoded), _next_state(fit, s.prep, s.decoded)
     prep, _, _, fit = periodic_stages(image, **stage_opts)
-    return periodic_measurement(fit, pattern.period_um), _next_state(fit, prep, None)
+    return periodic_measurement(fit, pattern.period_um, pattern.polarity), _next_state(fit, prep, None)
 
 
 @limited_blas

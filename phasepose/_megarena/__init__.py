@@ -1,13 +1,14 @@
 """The Megarena absolute coded target (private): its layout (:mod:`.layout`), the reading of
-its cells (:mod:`.cells`) and the decoding of its code (:mod:`.decoding`); see
-``docs/megarena.md``.
+its cells (:mod:`.cells`), the decoding of its code (:mod:`.decoding`) and the contrast of its
+dots (:mod:`.polarity`); see ``docs/megarena.md``.
 
 Other modules use only the names listed here.
 """
 
 from .cells import cell_frame, cell_indices, missing_dot_weights, read_cells, read_window
-from .decoding import DEFAULT_MAX_P_WRONG, CellModel, Decoded, Posterior, check_polarity, decode_cells, soft_decode
+from .decoding import DEFAULT_MAX_P_WRONG, CellModel, Decoded, Posterior, decode_cells, soft_decode
 from .layout import check_depth, code_bits, dot_present, line_sequence, n_lines
+from .polarity import POLARITIES, check_polarity_option, choose_polarity, node_fit, node_phase
 
 __all__ = [
     # layout facts (phasepose._patterns)
@@ -30,5 +31,10 @@ __all__ = [
     "CellModel",
     "Posterior",
     "soft_decode",
-    "check_polarity",
+    # bright or dark dots (phasepose._patterns, phasepose._coded, phasepose._periodic)
+    "POLARITIES",
+    "check_polarity_option",
+    "choose_polarity",
+    "node_fit",
+    "node_phase",
 ]

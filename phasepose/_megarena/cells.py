@@ -148,18 +148,21 @@ def _sample(img: np.ndarray, maps: np.ndarray, shape: tuple[int, int], border: i
     return out.ravel()[:shape[0] * shape[1]].reshape(shape)
 
 
-def read_cells(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice, dot_fraction: float) -> Cells:
+def read_cells(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice, dot_fraction: float,
+               dark: bool = False) -> Cells:
     """Presence scores of the cells whose centres lie inside ``rows x cols`` of the prepared region.
 
     Parameters
     ----------
     prep : Prepared
     fit : LatticeFit
-        Places the cells.
+        Places the cells: its phases are zero at the dots' centres.
     rows, cols : slice
         Part of the prepared region.
     dot_fraction : float
         Dot side over period.
+    dark : bool
+        Dark dots on a bright background: the contrast is the corners minus the centre.
 
     Returns
     -------
@@ -197,6 +200,8 @@ def read_cells(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice, dot_fr
     # mean of the dot samples minus mean of the corners, as one product
     diff = np.concatenate([np.full(len(offs_in), 1.0 / len(offs_in)), np.full(len(offs_bg), -1.0 / len(offs_bg))])
     contrast = (vals @ diff.astype(np.float32)).reshape(M1.shape).astype(float)
+    if dark:
+        contrast = -contrast
     ok = inside
     if prep.weights is not None:
         wv = _sample(prep.weights, maps, shape, cv2.BORDER_CONSTANT, 0.0)

@@ -26,7 +26,6 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -34,11 +33,9 @@ from numpy.lib.stride_tricks import sliding_window_view
 from .._errors import DecodingError
 from .cells import Cells, renormalise
 
-if TYPE_CHECKING:
-    from .._lattice import LatticeFit
-
 __all__ = ["DEFAULT_MAX_P_WRONG", "AxisDecode", "Decoded", "CellModel", "AxisEvidence", "Posterior", "orientation",
-           "line_bits", "hard_figures", "cell_model", "posterior", "soft_decode", "decode_cells", "check_polarity"]
+           "line_bits", "hard_figures", "cell_model", "posterior", "soft_decode", "decode_cells", "super_cell_fit",
+           "MAX_SUPER_CELL_MISFIT"]
 
 log = logging.getLogger(__name__)
 
@@ -62,14 +59,57 @@ def _class_table(cells: Cells) -> np.ndarray:
     return T.reshape(3, 3)
 
 
-def orientation(cells: Cells) -> tuple[int, int, int, int]:
-    """Residues ``r`` and index directions ``d`` per axis, ``(r1, r2, d1, d2)``, from the
-    super-cell pattern.
+def super_cell_fit(cells: Cells) -> tuple[float, tuple[int, int, int, int]]:
+    """How well the cells follow the 3x3 super-cell, and its best orientation.
 
     Pattern class of fit index ``m`` along an axis: ``((m - r) d) mod 3``; class 0 lines
     hold the always-missing dots, class 1 lines the bits. Expected mean presence:
     (0,0) -> 0; classes in {0,2}^2 otherwise -> 1; (1, {0,2}) -> p1; ({0,2}, 1) -> p2;
     (1,1) -> p1 p2, with p the share of 1-bits in view.
+
+    Parameters
+    ----------
+    cells : Cells
+
+    Returns
+    -------
+    misfit : float
+        RMS difference between the mean presence per residue class and its expectation,
+        for the best orientation (presence scores: 0 missing, 1 present); NaN when a class
+        of cells is unread.
+    orientation : (int, int, int, int)
+        ``(r1, r2, d1, d2)``: residues 0..2 and directions +-1 (ties: the first of the
+        nested loops over r1, r2, d1, d2).
+    """
+    T = _class_table(cells)
+    if not np.isfinite(T).all():
+        return math.nan, (0, 0, 1, 1)
+    # The 36 hypotheses (r1, r2, d1, d2) at once, in the order of the nested loops r1, r2, d1,
+    # d2 (ties keep that order): the class of table entry [a, b] is (c1[a], c2[b]).
+    r1, r2, d1, d2 = (g.ravel() for g in np.meshgrid(range(3), range(3), (1, -1), (1, -1), indexing="ij"))
+    base = np.arange(3)
+    C1 = (((base[None, :] - r1[:, None]) * d1[:, None]) % 3)[:, :, None]  # (36, 3, 1)
+    C2 = (((base[None, :] - r2[:, None]) * d2[:, None]) % 3)[:, None, :]  # (36, 1, 3)
+    sel1 = (C1 == 1) & (C2 != 1)  # two entries each
+    sel2 = (C2 == 1) & (C1 != 1)
+    p1 = np.clip(np.where(sel1, T, 0.0).sum(axis=(1, 2)) / 2.0, 0, 1)
+    p2 = np.clip(np.where(sel2, T, 0.0).sum(axis=(1, 2)) / 2.0, 0, 1)
+    E = np.where((C1 == 0) & (C2 == 0), 0.0, 1.0)
+    E = np.where(sel1, p1[:, None, None], E)
+    E = np.where(sel2, p2[:, None, None], E)
+    E = np.where((C1 == 1) & (C2 == 1), (p1 * p2)[:, None, None], E)
+    misfit = ((T[None] - E) ** 2).reshape(36, 9).sum(axis=1)
+    i = int(np.argsort(misfit, kind="stable")[0])
+    return math.sqrt(float(misfit[i]) / 9), (int(r1[i]), int(r2[i]), int(d1[i]), int(d2[i]))
+
+
+#: Largest super-cell misfit (:func:`super_cell_fit`) of cells that are read as the code.
+MAX_SUPER_CELL_MISFIT = 0.2
+
+
+def orientation(cells: Cells) -> tuple[int, int, int, int]:
+    """Residues ``r`` and index directions ``d`` per axis, ``(r1, r2, d1, d2)``, from the
+    super-cell pattern (:func:`super_cell_fit`).
 
     Parameters
     ----------
@@ -86,34 +126,15 @@ def orientation(cells: Cells) -> tuple[int, int, int, int]:
         A class of cells unread, or a table that does not fit the super-cell. (Two
         orientations that fit about as well are left to :func:`posterior`, which weighs them.)
     """
-    T = _class_table(cells)
-    if not np.isfinite(T).all():
+    rms, h = super_cell_fit(cells)
+    if math.isnan(rms):
         raise DecodingError("too few lattice cells in view to see the 3x3 super-cell of the code")
-    # The 36 hypotheses (r1, r2, d1, d2) at once, in the order of the nested loops r1, r2, d1,
-    # d2 (ties keep that order): the class of table entry [a, b] is (c1[a], c2[b]).
-    r1, r2, d1, d2 = (g.ravel() for g in np.meshgrid(range(3), range(3), (1, -1), (1, -1), indexing="ij"))
-    base = np.arange(3)
-    C1 = (((base[None, :] - r1[:, None]) * d1[:, None]) % 3)[:, :, None]  # (36, 3, 1)
-    C2 = (((base[None, :] - r2[:, None]) * d2[:, None]) % 3)[:, None, :]  # (36, 1, 3)
-    sel1 = (C1 == 1) & (C2 != 1)  # two entries each
-    sel2 = (C2 == 1) & (C1 != 1)
-    p1 = np.clip(np.where(sel1, T, 0.0).sum(axis=(1, 2)) / 2.0, 0, 1)
-    p2 = np.clip(np.where(sel2, T, 0.0).sum(axis=(1, 2)) / 2.0, 0, 1)
-    E = np.where((C1 == 0) & (C2 == 0), 0.0, 1.0)
-    E = np.where(sel1, p1[:, None, None], E)
-    E = np.where(sel2, p2[:, None, None], E)
-    E = np.where((C1 == 1) & (C2 == 1), (p1 * p2)[:, None, None], E)
-    misfit = ((T[None] - E) ** 2).reshape(36, 9).sum(axis=1)
-    order = np.argsort(misfit, kind="stable")
-    i = order[0]
-    best = (float(misfit[i]), int(r1[i]), int(r2[i]), int(d1[i]), int(d2[i]))
-    rms = math.sqrt(best[0] / 9)
-    if rms > 0.2:
+    if rms > MAX_SUPER_CELL_MISFIT:
         raise DecodingError(
             f"the dots do not follow the Megarena 3x3 super-cell (misfit {rms:.2f}); inverted contrast, "
             "a different target or too much blur"
         )
-    return best[1:5]
+    return h
 
 
 def line_bits(cells: Cells, axis: int, r_a: int, d_a: int, r_b: int, d_b: int):
@@ -611,6 +632,9 @@ class Decoded:
         The fit axis (0 or 1) along which the pattern's column index ``j`` runs.
     p_wrong : float
         Posterior probability that another position is the true one (:func:`posterior`).
+    polarity : {"bright", "dark"}
+        The dots the cells were read on: the fit's phases refer to them, shifted by pi on
+        both axes for dark dots (:mod:`phasepose._megarena.polarity`).
     """
 
     axes: tuple[AxisDecode, AxisDecode]
@@ -618,6 +642,7 @@ class Decoded:
     quadrant: int
     j_axis: int
     p_wrong: float = math.nan
+    polarity: str = "bright"
 
     def dot_indices(self, m1: np.ndarray, m2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pattern indices of fit cells.
@@ -794,30 +819,3 @@ def decode_cells(cells: Cells, code: np.ndarray, code_depth: int, max_p_wrong: f
     quadrant = _QUADRANTS[(d1, d2)]
     return Decoded((axes[0], axes[1]), (d1, d2), quadrant, 0 if quadrant in (0, 2) else 1, post.p_wrong)
 
-
-def check_polarity(fit: LatticeFit) -> None:
-    """Refuse dark dots on a bright background.
-
-    In the bright-dot gauge (:func:`phasepose._pipeline.check_fit`), bright dots make the
-    (1, 1) and (1, -1) harmonics positive, dark dots negative.
-
-    Parameters
-    ----------
-    fit : LatticeFit
-        A checked fit in the bright-dot gauge.
-
-    Raises
-    ------
-    DecodingError
-        Both cross terms negative by more than 5 sigma.
-    """
-    rows = [k for k, o in enumerate(fit.orders.tolist()) if o in ([1, 1], [1, -1])]
-    if not rows:
-        return
-    a = fit.amps[rows]
-    z = a / fit.sigma_amps[rows]
-    if np.all(z < -5):
-        raise DecodingError(
-            "the image shows dark dots on a bright background (inverted contrast): the code cannot be "
-            "read as bright dots; check the illumination (bright field vs dark field) or invert the image"
-        )
