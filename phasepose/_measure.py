@@ -123,7 +123,8 @@ def measure(
         saturated or constant image, or a fit that does not converge.
     DecodingError
         Coded target whose absolute position cannot be vouched for: ``p_wrong`` above
-        ``max_p_wrong`` (too few bits in view, blur, low contrast), inverted contrast, a
+        ``max_p_wrong`` (too few bits in view, blur, low contrast), dots of the other
+        contrast than the pattern's ``polarity`` or whose contrast cannot be told, a
         wrong code depth. The message names the figure and the most likely cause.
 
     Warns

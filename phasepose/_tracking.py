@@ -41,7 +41,7 @@ from ._errors import MeasurementError
 from ._lattice import Grid, LatticeFit, component_bases, component_sums
 from ._measure import check_options, measure, measure_options
 from ._measurement import Measurement
-from ._megarena import Decoded, cell_indices, missing_dot_weights, read_cells, read_window
+from ._megarena import Decoded, cell_indices, missing_dot_weights, node_fit, read_cells, read_window
 from ._patterns import MegarenaPattern
 from ._periodic import periodic_measurement, periodic_stages
 from ._pipeline import (
@@ -161,16 +161,17 @@ def _track_coded(image, pattern: MegarenaPattern, state: TrackState, o: dict) ->
     # The carried-over decoding must still hold: the cells read in the code window (before
     # the image is masked in place) show the dots it predicts.
     frac = pattern.dot_size_um / pattern.period_um
-    cells = read_cells(prep, start, *read_window(prep.img.shape, 2 * math.pi / start.kappa, pattern.code_depth),
-                       frac)
+    nodes = node_fit(start, decoded.polarity)  # phases zero on the dots
+    cells = read_cells(prep, nodes, *read_window(prep.img.shape, 2 * math.pi / start.kappa, pattern.code_depth),
+                       frac, dark=decoded.polarity == "dark")
     read = np.isfinite(cells.score)
     expected = pattern.dot_present(*decoded.dot_indices(cells.m1, cells.m2))
     mismatch = int(np.count_nonzero(read & ((cells.score >= 0.5) != expected)))
     if not read.any() or mismatch > _MAX_CELL_MISMATCH * int(read.sum()):
         raise _Fallback("decoding changed")
     H, W = prep.img.shape
-    m1, m2 = cell_indices(prep, start, slice(0, H), slice(0, W))
-    w = missing_dot_weights(prep, start, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
+    m1, m2 = cell_indices(prep, nodes, slice(0, H), slice(0, W))
+    w = missing_dot_weights(prep, nodes, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
     rs, cs = crop_window(prep, 2 * math.pi / start.kappa)
     crop = fit_crop(prep, start.kappa, start.theta, harmonics=o["harmonics"], weighting=o["weighting"], phi=start.phi,
                     crop_weights=w[rs, cs], window=(rs, cs))

@@ -78,10 +78,10 @@ def test_too_few_periods_refused():
         phasepose.measure(img, pat)
 
 
-def test_inverted_contrast_refused():
-    pat = MegarenaPattern(period_um=9.0, code_depth=10)
+def test_inverted_contrast_refused_when_bright_dots_are_prescribed():
+    pat = MegarenaPattern(period_um=9.0, code_depth=10, polarity="bright")
     img = render_view(pat, (12_345.0, 6_789.0), -0.4, pattern_contrast=-0.8)
-    with pytest.raises(DecodingError):
+    with pytest.raises(DecodingError, match=r'dark dots on a bright background.*polarity="dark" or "auto"'):
         phasepose.measure(img, pat)
 
 

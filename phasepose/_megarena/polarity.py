@@ -23,9 +23,9 @@ A coded target tells the two contrasts apart by its own structure (:func:`choose
 
 The dots are taken as bright or dark only when the code's structure says so with a margin
 and the harmonics do not contradict it; otherwise :class:`~phasepose.DecodingError` names
-the ambiguity. A wrong choice would also have to survive the decoding itself: the
-interstices' scores do not spell the code, and are refused by its posterior and its bit
-error bound (``docs/megarena.md``, "Dark dots").
+the ambiguity. This choice is the guard: the decoding's posterior assumes the cells were
+read on the dots, and the interstices' scores, read as dots, can mimic a code well enough
+to pass it (``docs/megarena.md``, "Dark dots").
 """
 
 from __future__ import annotations
@@ -185,8 +185,8 @@ def choose_polarity(prep: Prepared, fit: LatticeFit, window: tuple[slice, slice]
     dot_fraction : float
         Dot side over period.
     polarity : {"auto", "bright", "dark"}
-        The pattern's: "auto" decides; "bright" and "dark" are checked against the
-        harmonics only (:func:`check_contrast`).
+        The pattern's: "auto" decides; "bright" and "dark" are refused where the
+        harmonics (:func:`check_contrast`) or the code's structure plainly say otherwise.
 
     Returns
     -------
@@ -197,20 +197,29 @@ def choose_polarity(prep: Prepared, fit: LatticeFit, window: tuple[slice, slice]
     Raises
     ------
     DecodingError
-        A prescribed contrast that the harmonics contradict; with "auto", neither reading
-        that follows the code, two that follow it about as well, or harmonics that say
-        otherwise than the code.
+        A prescribed contrast that the harmonics or the code contradict; with "auto",
+        neither reading that follows the code, two that follow it about as well, or
+        harmonics that say otherwise than the code.
     """
     if polarity != "auto":
         check_contrast(fit, polarity)
-        return polarity, read_cells(prep, node_fit(fit, polarity), *window, dot_fraction, dark=polarity == "dark")
     read = {p: read_cells(prep, node_fit(fit, p), *window, dot_fraction, dark=p == "dark") for p in POLARITIES}
     misfit = {p: super_cell_fit(c)[0] for p, c in read.items()}
     misfit = {p: (math.inf if math.isnan(v) else v) for p, v in misfit.items()}
+    figures = f"super-cell misfit {misfit['bright']:.2f} as bright dots, {misfit['dark']:.2f} as dark dots"
+    if polarity != "auto":
+        # the decoding's own bound on the misfit (0.2) is too close to that of the other
+        # contrast's reading (0.2 to 0.3) to be the only guard against it
+        other = "dark" if polarity == "bright" else "bright"
+        if misfit[other] <= MAX_SUPER_CELL_MISFIT and misfit[polarity] - misfit[other] >= _MISFIT_GAP:
+            raise DecodingError(
+                f"the code reads as {other} dots, but the pattern says {polarity} dots ({figures}): give the "
+                f"pattern {_fix(other)}"
+            )
+        return polarity, read[polarity]
     best = min(POLARITIES, key=lambda p: misfit[p])  # ties: bright
     other = "dark" if best == "bright" else "bright"
     said, z = harmonic_polarity(fit)
-    figures = f"super-cell misfit {misfit['bright']:.2f} as bright dots, {misfit['dark']:.2f} as dark dots"
     if not misfit[best] <= MAX_SUPER_CELL_MISFIT:
         if math.isinf(misfit[best]):
             raise DecodingError("too few lattice cells in view to see the 3x3 super-cell of the code")
