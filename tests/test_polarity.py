@@ -57,6 +57,19 @@ def test_dark_dots_decode_to_the_position_of_the_bright_render(depth, theta):
     assert abs(dark.theta_rad - bright.theta_rad) < 5 * math.hypot(dark.sigma_theta_rad, bright.sigma_theta_rad)
 
 
+def test_dark_dots_with_the_reference_estimator():
+    # estimator="vernier" combines its own phases with the same decoded indices, on the dots
+    pat = MegarenaPattern(period_um=9.0, code_depth=10)
+    c = (21_000.3, 7_777.7)
+    img = render(pat, c, 1.2, -0.8, psf="none")
+    m, v = phasepose.measure(img, pat), phasepose.measure(img, pat, estimator="vernier")
+    assert v.polarity == "dark" and v.decoding.row_index == m.decoding.row_index
+    # the two estimators weigh the field differently: on an undistorted render they agree to
+    # a few of their sigmas (~1 nm here); half a period would be 4.5 um
+    assert np.hypot(*(np.array(v.center_um) - m.center_um)) < 0.01
+    assert np.hypot(*(np.array(v.center_um) - c)) < 0.01
+
+
 def test_auto_reads_the_contrast_right_on_random_views():
     # 20 random views (depths 8-12, 5-12 px per period, full and low contrast; the first 3
     # blurred by up to 1.5 px), each rendered bright and dark: 40 decisions, all right.

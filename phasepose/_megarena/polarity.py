@@ -211,7 +211,7 @@ def choose_polarity(prep: Prepared, fit: LatticeFit, window: tuple[slice, slice]
         # the decoding's own bound on the misfit (0.2) is too close to that of the other
         # contrast's reading (0.2 to 0.3) to be the only guard against it
         other = "dark" if polarity == "bright" else "bright"
-        if misfit[other] <= MAX_SUPER_CELL_MISFIT and misfit[polarity] - misfit[other] >= _MISFIT_GAP:
+        if misfit[other] <= MAX_SUPER_CELL_MISFIT and math.inf > misfit[polarity] >= misfit[other] + _MISFIT_GAP:
             raise DecodingError(
                 f"the code reads as {other} dots, but the pattern says {polarity} dots ({figures}): give the "
                 f"pattern {_fix(other)}"
