@@ -129,7 +129,7 @@ def min_view(depths, trials, rng):
         for want in ("bright", "dark"):
             v = np.array(mins[want])
             print(f"   depth {depth:2d} {want:6s}: minimum view median {np.median(v):.0f}, 90 % {np.quantile(v, 0.9):.0f}, "
-                  f"max {v.max():.0f} periods; wrong positions {wrong[want]}")
+                  f"max {v.max():.0f} periods; wrong positions {wrong[want]}", flush=True)
         both = np.isfinite(mins["dark"]) & np.isfinite(mins["bright"])
         d = np.array(mins["dark"])[both] - np.array(mins["bright"])[both]
         print(f"   depth {depth:2d} dark - bright, per trial: mean {d.mean():+.2f}, largest {np.abs(d).max():.0f} periods")

@@ -633,8 +633,8 @@ class Decoded:
     p_wrong : float
         Posterior probability that another position is the true one (:func:`posterior`).
     polarity : {"bright", "dark"}
-        The dots the cells were read on: the fit's phases refer to them, shifted by pi on
-        both axes for dark dots (:mod:`phasepose._megarena.polarity`).
+        The dots the cells were read on. For dark dots the indices refer to the fit's
+        phases lowered by pi on both axes (:func:`~phasepose._megarena.polarity.node_fit`).
     """
 
     axes: tuple[AxisDecode, AxisDecode]
