@@ -53,9 +53,10 @@ POLARITIES = ("bright", "dark")
 # count as evidence.
 _HARMONIC_Z = 5.0
 # Super-cell misfit by which the other contrast must fit worse than the chosen one: with only
-# the code's structure to go by, 0.1 (clear images: 0.2 or more between the two readings; the
-# readings of a lattice too blurred to hold its code differ by up to 0.045 either way);
-# with significant harmonics that agree, half of it.
+# the code's structure to go by, 0.1 (on random renders, examples/benchmark_polarity.py:
+# 0.13 or more between the two readings of every view accepted, 0.2 on clear images; the
+# readings of a lattice too blurred to hold its code come within 0.045 of each other, either
+# way round); with significant harmonics that agree, half of it.
 _MISFIT_GAP = 0.1
 _MISFIT_GAP_CONFIRMED = 0.05
 
