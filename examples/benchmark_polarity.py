@@ -35,8 +35,8 @@ import numpy as np
 import phasepose
 import synth
 from phasepose._megarena import choose_polarity
-from phasepose._megarena.decoding import super_cell_fit
 from phasepose._megarena.cells import read_cells
+from phasepose._megarena.decoding import super_cell_fit
 from phasepose._megarena.polarity import node_fit
 from phasepose._pipeline import check_fit, fit_crop, locate_carriers, prepare_image
 
@@ -96,7 +96,7 @@ def margin(n_views, rng):
 def min_view(depths, trials, rng):
     period_px = 6.5
     sizes = list(range(12, 61, 3))
-    side = int(round(60 * period_px)) // 2 * 2
+    side = round(60 * period_px) // 2 * 2
     print(f"2. minimum view: {trials} trials per depth, 6.5 px/period, crops of {sizes[0]}..{sizes[-1]} periods")
     for depth in depths:
         pat = phasepose.MegarenaPattern(P, depth)
@@ -112,7 +112,7 @@ def min_view(depths, trials, rng):
                 img = synth.render(pat, pose_at(*c, th), cam, rng=seed)
                 ok = []
                 for n in sizes:
-                    h = int(round(n * period_px)) // 2 * 2
+                    h = round(n * period_px) // 2 * 2
                     o = (side - h) // 2  # (side - h) even: the crop keeps the image centre
                     try:
                         m = phasepose.measure(img[o:o + h, o:o + h], pat)

@@ -10,16 +10,16 @@ import math
 
 import numpy as np
 import pytest
+from conftest import pose_looking_at
 
 import phasepose
 import synth
 from phasepose import DecodingError, MegarenaPattern, PeriodicPattern
 from phasepose._megarena import choose_polarity
-from phasepose._megarena.decoding import decode_cells
 from phasepose._megarena.cells import read_cells, read_window
+from phasepose._megarena.decoding import decode_cells
 from phasepose._megarena.polarity import node_fit
 from phasepose._pipeline import check_fit, fit_crop, locate_carriers, prepare_image
-from conftest import pose_looking_at
 
 
 def render(pattern, c_um, theta, contrast, *, shape=(256, 256), period_px=6.5, rng=0, **camera):

@@ -44,8 +44,15 @@ if TYPE_CHECKING:
     from .._lattice import LatticeFit
     from .._pipeline import Prepared
 
-__all__ = ["POLARITIES", "check_polarity_option", "node_fit", "node_phase", "harmonic_polarity", "check_contrast",
-           "choose_polarity"]
+__all__ = [
+    "POLARITIES",
+    "check_contrast",
+    "check_polarity_option",
+    "choose_polarity",
+    "harmonic_polarity",
+    "node_fit",
+    "node_phase",
+]
 
 #: The contrasts of the dots: brighter or darker than the background between them.
 POLARITIES = ("bright", "dark")
