@@ -6,9 +6,11 @@ Measures, in one run and on this machine:
    that of as many independent ``phasepose.measure`` calls, in this process, one worker,
    the two ways interleaved several times (ratio of the medians), on a slowly moving
    lattice (0.1 to 0.3 period and 2 urad per frame) for periodic and coded targets and
-   frame sizes from 512 x 512 to 2048 x 2048; with the largest difference between the two
-   ways' poses in standard deviations, and the stack runner's own time per frame
-   (reading, the row, the CSV) measured with a trivial estimator;
+   frame sizes from 512 x 512 to 2048 x 2048, in wall time and in this process's CPU time
+   (steadier on a shared machine); with the largest differences between the two ways'
+   results (pose and centre point in standard deviations, the standard deviations
+   relative), and the stack runner's own time per frame (reading, the row, the CSV)
+   measured with a trivial estimator;
 2. frames per second on a moving stack of TIFF frames with 1 worker (in process), 2
    worker processes, and a local Dask cluster of 2 worker processes (tasks of
    ``--chunk-size`` consecutive frames, each tracked from its first frame); the parallel
@@ -78,7 +80,10 @@ def moving_frames(kind, shape, n, rng=0):
 
 
 def tracking_ratio(kind, shape, n, reps):
-    """Median time of measure_stack (tracking) and of n measure calls, interleaved."""
+    """Median wall and CPU times of measure_stack (tracking) and of n measure calls,
+    interleaved; the frames tracked; the largest differences from the single-frame results:
+    of the pose and of the centre point in standard deviations, and of the standard
+    deviations relative."""
     import phasepose
 
     pat, frames = moving_frames(kind, shape, n)
@@ -86,17 +91,23 @@ def tracking_ratio(kind, shape, n, reps):
     t_stack, t_single = [], []
     res = single = None
     for _ in range(reps):
-        res, dt = timed(lambda: phasepose.measure_stack(stack, pat))
+        res, dt = timed(lambda: phasepose.measure_stack(stack, pat), cpu=True)
         t_stack.append(dt)
-        single, dt = timed(lambda: [phasepose.measure(f, pat) for f in frames])
+        single, dt = timed(lambda: [phasepose.measure(f, pat) for f in frames], cpu=True)
         t_single.append(dt)
     assert res.n_ok == n, res.counts
-    worst = 0.0
+    t = res.table
+    worst = worst_center = worst_sigma = 0.0
     for k, m in enumerate(single):
         for v, sv in (("x_um", "sigma_x_um"), ("y_um", "sigma_y_um"), ("theta_rad", "sigma_theta_rad"),
                       ("pixel_size_um", "sigma_pixel_size_um")):
-            worst = max(worst, abs(res.table[v][k] - getattr(m, v)) / getattr(m, sv))
-    return (float(np.median(t_stack)), float(np.median(t_single)), int(res.table["tracked"].sum()), worst)
+            worst = max(worst, abs(t[v][k] - getattr(m, v)) / getattr(m, sv))
+            worst_sigma = max(worst_sigma, abs(t[sv][k] / getattr(m, sv) - 1.0))
+        for v, sv, c in (("center_u_um", "sigma_center_u_um", 0), ("center_v_um", "sigma_center_v_um", 1)):
+            worst_center = max(worst_center, abs(t[v][k] - m.center_um[c]) / getattr(m, sv))
+    wall = float(np.median([a for a, _ in t_stack])), float(np.median([a for a, _ in t_single]))
+    cpu = float(np.median([b for _, b in t_stack])), float(np.median([b for _, b in t_single]))
+    return wall, cpu, int(t["tracked"].sum()), worst, worst_center, worst_sigma
 
 
 def runner_overhead(path, n, out_dir):
@@ -121,10 +132,14 @@ def write_stack(path, frames, n):
             w.write(frames[k % len(frames)], contiguous=False)
 
 
-def timed(fn):
-    t0 = time.perf_counter()
+def timed(fn, cpu=False):
+    """``fn()``, and its wall time (s); with ``cpu=True`` its (wall, CPU) times: the CPU time
+    of this process (all its threads) is the steadier figure on a machine shared with other
+    work."""
+    t0, c0 = time.perf_counter(), time.process_time()
     res = fn()
-    return res, time.perf_counter() - t0
+    wall, used = time.perf_counter() - t0, time.process_time() - c0
+    return res, ((wall, used) if cpu else wall)
 
 
 def throughput(path, path_small, pat, n, out_dir, chunk_size):
@@ -211,13 +226,18 @@ def main(argv=None):
         if not args.skip_tracking:
             print(f"\ntracking: measure_stack over {args.tracking_frames} independent measure calls, "
                   f"{args.tracking_frames} frames, in this process, median of {args.tracking_reps} interleaved runs")
-            print(f"  {'target':9s} {'frame':>11s} {'stack s':>8s} {'measure s':>9s} {'ratio':>6s} "
-                  f"{'tracked':>8s} {'max |diff|/sigma':>17s}")
+            print(f"  {'target':9s} {'frame':>11s} {'stack s':>8s} {'measure s':>9s} {'ratio':>6s} {'cpu ratio':>9s} "
+                  f"{'tracked':>8s} {'pose':>6s} {'centre':>6s} {'sigmas':>7s}")
             for kind in ("periodic", "coded"):
                 for shape in shapes:
-                    t_st, t_m, n_tr, worst = tracking_ratio(kind, shape, args.tracking_frames, args.tracking_reps)
+                    (t_st, t_m), (c_st, c_m), n_tr, worst, w_c, w_s = tracking_ratio(
+                        kind, shape, args.tracking_frames, args.tracking_reps)
                     print(f"  {kind:9s} {shape[0]:5d}x{shape[1]:<5d} {t_st:8.3f} {t_m:9.3f} {t_st / t_m:6.2f} "
-                          f"{n_tr:4d}/{args.tracking_frames:<3d} {worst:17.3f}")
+                          f"{c_st / c_m:9.2f} {n_tr:4d}/{args.tracking_frames:<3d} {worst:6.3f} {w_c:6.3f} "
+                          f"{100 * w_s:6.2f}%")
+            print("  (ratio: wall time, cpu ratio: CPU time of this process; pose, centre: largest |difference| "
+                  "from measure over the stack in its standard deviations; sigmas: largest relative difference "
+                  "of the standard deviations)")
         if not args.skip_throughput:
             pat, frames = moving_frames("periodic", (args.size, args.size), args.frames, rng=2)
             p, p2 = os.path.join(d, "throughput.tif"), os.path.join(d, "two.tif")

@@ -58,6 +58,7 @@ __all__ = [
     "crop_window",
     "fit_crop",
     "LatticeModel",
+    "candidate_amplitudes",
     "select_harmonics",
     "fit_field",
     "MIN_COHERENCE",
@@ -351,7 +352,7 @@ def crop_window(prep: Prepared, period: float) -> tuple[slice, slice]:
 
 
 def fit_crop(prep: Prepared, kappa: float, theta: float, *, harmonics: bool, weighting: str, phi=None,
-             crop_weights=None, window=None) -> CropFit:
+             crop_weights=None, window=None, contraction=None, noise_var=None) -> CropFit:
     """Fit the fundamentals (and, with ``harmonics``, the first cross terms) to a central crop.
 
     Parameters
@@ -371,6 +372,10 @@ def fit_crop(prep: Prepared, kappa: float, theta: float, *, harmonics: bool, wei
         mask the missing dots of a coded target.
     window : (slice, slice), optional
         The crop (default :func:`crop_window`).
+    contraction, noise_var : float, optional
+        The expected Gauss-Newton contraction and the residual variance per pixel (grey
+        levels^2) (:func:`fit_lattice`), e.g. of the previous frame's crop fit: a start
+        already close to the optimum then takes one cheap pass.
 
     Returns
     -------
@@ -398,7 +403,7 @@ def fit_crop(prep: Prepared, kappa: float, theta: float, *, harmonics: bool, wei
     taper = (edge_taper(cw, taper_px), edge_taper(ch, taper_px))
     fit = fit_lattice(sub, xi, sub_w, kappa=kappa, theta=theta, phi=phi, orders=orders,
                       weighting="uniform", estimate_variance=weighting == "auto", taper=taper,
-                      finish=(ch, cw) == (H, W))
+                      finish=(ch, cw) == (H, W), contraction=contraction, noise_var=noise_var)
     crop = CropFit(fit, (rs, cs), sub, sub_w, xi, taper, taper_px)
     side = min(ch, cw) // 2
     while not crop.fit.converged and window is None and crop_weights is None and side >= max(
@@ -438,6 +443,31 @@ class LatticeModel:
     complete: bool
 
 
+def candidate_amplitudes(crop: CropFit) -> tuple[np.ndarray, float]:
+    """The amplitudes of the :data:`CANDIDATE_ORDERS` on the crop, as :func:`select_harmonics` judges them.
+
+    Parameters
+    ----------
+    crop : CropFit
+
+    Returns
+    -------
+    amps : numpy.ndarray (len(CANDIDATE_ORDERS),)
+        Signed amplitudes by tapered projection at the crop fit's phases (grey levels).
+    sigma : float
+        Their standard uncertainty under the crop fit's noise level (grey levels).
+    """
+    fit, cand, xi = crop.fit, CANDIDATE_ORDERS, crop.xi
+    grid = Grid(xi[0], xi[1], crop.weights, crop.taper)
+    # The image is mean-subtracted (and weighted): the tapered projection is the amplitude of
+    # each order. Untapered, the leakage of the strong components (~a / (pi * bins away))
+    # made absent orders look significant.
+    S = component_sums(crop.image, cand @ fit.phi, component_bases(cand, fit.kappa, fit.theta, grid))
+    m1, m2 = grid.moments[0, 0], grid.moments2[0, 0]  # sums of t and t^2 over the pixels
+    # the noise alone: a large misfit from the harmonics not yet modelled must not hide them
+    return S.real / (0.5 * m1), noise_rms(fit) * math.sqrt(2.0 * m2) / m1
+
+
 def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
     """The orders worth modelling, judged on the crop (cheap; what is insignificant there adds
     little on the whole field).
@@ -462,19 +492,9 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
     if not harmonics:
         return LatticeModel(fit.orders[:2], fit.amps[:2], False)
     cand = CANDIDATE_ORDERS
-    xi, image = crop.xi, crop.image
     n_side = min(crop.shape)
     omega = component_frequencies(cand, fit.kappa, fit.theta)
-    grid = Grid(xi[0], xi[1], crop.weights, crop.taper)
-    # The image is mean-subtracted (and weighted): the tapered projection is the amplitude of
-    # each order. Untapered, the leakage of the strong components (~a / (pi * bins away))
-    # made absent orders look significant.
-    S = component_sums(image, cand @ fit.phi, component_bases(cand, fit.kappa, fit.theta, grid))
-    m1, m2 = grid.moments[0, 0], grid.moments2[0, 0]  # sums of t and t^2 over the pixels
-    amp = S.real / (0.5 * m1)
-    # the noise alone: a large misfit from the harmonics not yet modelled must not hide them
-    noise = noise_rms(fit)
-    sigma = noise * math.sqrt(2.0 * m2) / m1
+    amp, sigma = candidate_amplitudes(crop)
     complete = True
     min_sep = 2 * np.pi * 0.5 / n_side  # half a bin: closer aliases cannot be told apart
     wrapped = wrap_frequencies(omega)

@@ -2,15 +2,27 @@
 
 Consecutive frames of a recording move little: frame k starts from frame k-1's fit (its
 wavenumber, direction and phases, and, on a coded target, its decoded indices), which
-skips the carrier search and, on a coded target, the first crop fit, the reading of the
-cells and the decoding. The phases of the new frame are estimated by projecting the
-central crop on the two fundamentals at the previous carriers; from there the stages of
-:mod:`phasepose._pipeline` run as in the single-frame path: the crop fit (which also
-estimates this frame's noise and variance model), the selection of the harmonics and
-the whole-field fit. Those are kept per frame on purpose: the weights of the whole-field
-fit come from the variance model, and where the last harmonics kept are close calls two
-alike frames keep different sets; either, carried over from another frame, moves the
-pose by a tenth of a standard deviation or more.
+skips the carrier search and, on a coded target, the first crop fit and the decoding. The
+phases of the new frame are estimated by projecting the central crop on the two
+fundamentals at the previous carriers; from there the stages of
+:mod:`phasepose._pipeline` run as in the single-frame path, each made cheaper by what the
+previous frame left:
+
+- the crop fit (which estimates this frame's noise and variance model) starts with the
+  previous crop fit's contraction and noise level, and so takes one cheap pass instead of
+  two; on a coded target its crop is masked as the single-frame path masks it (by the
+  cells read in the crop), so that it judges the harmonics alike;
+- the harmonic set is kept from frame to frame while none of its decisions is a close call
+  (every harmonic kept far above the significance threshold, every other candidate far
+  below, the carriers where the aliasing was judged), else selected on the frame's crop;
+- the whole-field fit is the single-frame one (:func:`phasepose._pipeline.fit_field`).
+
+The variance model and the harmonic set are this frame's on purpose: the weights of the
+whole-field fit come from the variance model, and where the last harmonics kept are close
+calls two alike frames keep different sets; either, carried over from another frame,
+moves the pose by a tenth of a standard deviation or more. The whole-field fit (its start
+on a binned copy and its weighted pass) is the larger part of a single-frame measurement
+(``docs/benchmarks.md``), which bounds what tracking saves.
 
 A tracked result is returned only when it passes every check of the single-frame path
 (:func:`phasepose._pipeline.check_fit`) and these, else the frame is measured by the full
@@ -21,8 +33,9 @@ single-frame path (a *fallback*):
   ambiguous), and its wavenumber and direction changed little;
 - the fit stayed within a quarter period of its start;
 - its residual is not much above the previous frame's (a poor fit, another scene);
-- coded targets: the cells read in the central code window show the dots that the
-  carried-over decoding predicts (a shifted or different target does not).
+- coded targets: the cells read in the central crop (or, where it spans fewer than twice
+  the code depth, in the code window) show the dots that the carried-over decoding
+  predicts (a shifted or different target does not).
 
 Results are reported in exactly the conventions of :func:`phasepose.measure` (periodic:
 the dot nearest the image centre, ``theta`` in ``(-pi/4, pi/4]``).
@@ -45,17 +58,22 @@ from ._megarena import Decoded, cell_indices, missing_dot_weights, read_cells, r
 from ._patterns import MegarenaPattern
 from ._periodic import periodic_measurement, periodic_stages
 from ._pipeline import (
+    CANDIDATE_ORDERS,
+    CropFit,
+    LatticeModel,
     Prepared,
+    candidate_amplitudes,
     check_fit,
     crop_window,
     fit_crop,
     fit_field,
+    noise_rms,
     prepare_image,
     select_harmonics,
 )
 from ._threads import limited_blas
 
-__all__ = ["TrackState", "measure_tracked", "MAX_STEP_PERIODS", "Tracker"]
+__all__ = ["MAX_STEP_PERIODS", "Selection", "TrackState", "Tracker", "measure_tracked"]
 
 #: Largest motion between two frames that is tracked, in periods along each lattice axis.
 MAX_STEP_PERIODS = 0.35
@@ -70,6 +88,19 @@ _MAX_RESIDUAL_GROWTH = 1.25
 # Coded targets: largest share of the read cells whose presence may disagree with the
 # carried-over decoding (a cell shifted by one period disagrees on most missing dots).
 _MAX_CELL_MISMATCH = 0.01
+# A harmonic set is kept from frame to frame while none of its decisions is a close call:
+# every harmonic kept at _KEEP_MARGIN crop standard deviations or more (the threshold is 4;
+# an amplitude moves by about one from frame to frame), every other candidate under
+# _OTHERS_MARGIN (pure noise exceeds it in 0.3 % of the candidates; a real harmonic near the
+# threshold, or one left out for the cap on components, does not pass), and the carriers
+# within _MAX_SELECTION_DRIFT (relative wavenumber; rad) of those where the aliasing of the
+# candidates was judged, which moves every alias separation of orders up to 5 by less than
+# 1.5 % of its threshold (half a bin of a crop of 24 periods). What can still differ from a
+# frame's own selection is a candidate of pure noise crossing the threshold (6e-5 per
+# candidate and frame), which moves the pose by about 1e-3 standard deviation.
+_KEEP_MARGIN = 12.0
+_OTHERS_MARGIN = 3.0
+_MAX_SELECTION_DRIFT = 3e-5
 
 
 @dataclass
@@ -85,11 +116,41 @@ class TrackState:
         Shape of the frames, px.
     decoded : Decoded or None
         Coded targets: the decoded indices the phases of ``fit`` refer to.
+    contraction : float or None
+        The last Gauss-Newton contraction seen in a crop fit (None: none seen).
+    noise_var : float or None
+        The last crop fit's noise variance per pixel, grey levels^2.
+    selection : Selection or None
+        The harmonic set that the next frame keeps (None: it selects its own).
     """
 
     fit: LatticeFit
     shape: tuple[int, int]
     decoded: Decoded | None = None
+    contraction: float | None = None
+    noise_var: float | None = None
+    selection: Selection | None = None
+
+
+@dataclass(frozen=True)
+class Selection:
+    """A harmonic set whose every decision had a clear margin, kept from frame to frame.
+
+    Attributes
+    ----------
+    orders : numpy.ndarray (M, 2) of int
+        The orders selected (:func:`phasepose._pipeline.select_harmonics`), never a
+        complete model.
+    kappa, theta : float
+        The whole-field wavenumber (rad/px) and direction (rad) where they were selected.
+    sigma_per_noise : float
+        Standard uncertainty of a crop amplitude per grey level of noise rms (1/px).
+    """
+
+    orders: np.ndarray
+    kappa: float
+    theta: float
+    sigma_per_noise: float
 
 
 class _Fallback(Exception):
@@ -139,6 +200,56 @@ def _check_tracked(fit: LatticeFit, start: LatticeFit, prev: LatticeFit, half_wi
         raise _Fallback("poor fit")
 
 
+def _selection(crop: CropFit, model: LatticeModel, fit: LatticeFit, harmonics: bool) -> Selection | None:
+    """The harmonic set selected on ``crop`` (``fit``: the whole field's) to keep over the
+    next frames, or None when one of its decisions was a close call."""
+    if not harmonics or model.complete:
+        return None  # (without harmonics the selection costs nothing)
+    grid = Grid(crop.xi[0], crop.xi[1], crop.weights, crop.taper)
+    per_noise = math.sqrt(2.0 * grid.moments2[0, 0]) / grid.moments[0, 0]  # as candidate_amplitudes
+    # the kept orders' crop amplitudes are the model's: most close calls are seen without a projection
+    if len(model.orders) > 2 and np.min(np.abs(model.amps[2:])) < _KEEP_MARGIN * per_noise * noise_rms(crop.fit):
+        return None
+    amps, sigma = candidate_amplitudes(crop)
+    kept = (CANDIDATE_ORDERS[:, None, :] == model.orders[None, :, :]).all(axis=2).any(axis=1)
+    if np.any(np.abs(amps[~kept]) >= _OTHERS_MARGIN * sigma):
+        return None
+    return Selection(model.orders, fit.kappa, fit.theta, per_noise)
+
+
+def _harmonics(crop: CropFit, state: TrackState, harmonics: bool) -> tuple[LatticeModel, Selection | None]:
+    """The harmonic set of a tracked frame: the one kept over the frames while the carriers
+    stay close to those where it was selected, else selected on the frame's crop; and the
+    selection it keeps (None: selected here)."""
+    sel, prev = state.selection, state.fit
+    if (sel is not None and abs(prev.kappa / sel.kappa - 1.0) <= _MAX_SELECTION_DRIFT
+            and abs(prev.theta - sel.theta) <= _MAX_SELECTION_DRIFT and np.array_equal(prev.orders, sel.orders)):
+        return LatticeModel(sel.orders, prev.amps, False), sel
+    return select_harmonics(crop, harmonics=harmonics), None
+
+
+def _kept_selection(crop: CropFit, model: LatticeModel, fit: LatticeFit, kept: Selection | None,
+                    harmonics: bool) -> Selection | None:
+    """What the next frame keeps: a kept selection while the whole-field amplitudes of its
+    harmonics stay clear of the threshold, or the selection just made if it was clear."""
+    if kept is None:
+        return _selection(crop, model, fit, harmonics)
+    floor = _KEEP_MARGIN * kept.sigma_per_noise * noise_rms(crop.fit)
+    return kept if np.min(np.abs(fit.amps[2:])) >= floor else None
+
+
+def _fit_tracked_crop(prep: Prepared, start: LatticeFit, state: TrackState, o: dict, **window) -> CropFit:
+    """The crop fit of a tracked frame: from ``start``, with the contraction and noise level
+    of the last crop fit, so that one cheap pass suffices. A fit of one pass sees no
+    contraction of its own: it carries the last one seen, for the whole-field fit's start
+    (:func:`phasepose._pipeline.fit_field`), as a crop fit of two passes would."""
+    crop = fit_crop(prep, start.kappa, start.theta, harmonics=o["harmonics"], weighting=o["weighting"], phi=start.phi,
+                    contraction=state.contraction, noise_var=state.noise_var, **window)
+    if not math.isfinite(crop.fit.contraction) and state.contraction is not None:
+        crop.fit = dataclasses.replace(crop.fit, contraction=state.contraction)
+    return crop
+
+
 def _half_width(prep: Prepared) -> float:
     return float(max(np.abs(prep.xi[0]).max(), np.abs(prep.xi[1]).max()))
 
@@ -146,23 +257,31 @@ def _half_width(prep: Prepared) -> float:
 def _track_periodic(image, pattern, state: TrackState, o: dict) -> tuple[Measurement, TrackState]:
     prep = prepare_image(image, o["roi"], o["mask"])
     start = _start(prep, state)
-    crop = fit_crop(prep, start.kappa, start.theta, harmonics=o["harmonics"], weighting=o["weighting"], phi=start.phi)
-    model = select_harmonics(crop, harmonics=o["harmonics"])
+    crop = _fit_tracked_crop(prep, start, state, o)
+    model, kept = _harmonics(crop, state, o["harmonics"])
     fit = fit_field(prep, crop, model, weighting=o["weighting"])
     _check_tracked(fit, start, state.fit, _half_width(prep), o["min_snr"])
     m = periodic_measurement(fit, pattern.period_um)
-    return m, _next_state(fit, prep, None)
+    return m, _next_state(fit, prep, None, crop.fit, state, _kept_selection(crop, model, fit, kept, o["harmonics"]))
 
 
 def _track_coded(image, pattern: MegarenaPattern, state: TrackState, o: dict) -> tuple[Measurement, TrackState]:
     prep = prepare_image(image, o["roi"], o["mask"])
     start = _start(prep, state)
     decoded = state.decoded
-    # The carried-over decoding must still hold: the cells read in the code window (before
-    # the image is masked in place) show the dots it predicts.
     frac = pattern.dot_size_um / pattern.period_um
-    cells = read_cells(prep, start, *read_window(prep.img.shape, 2 * math.pi / start.kappa, pattern.code_depth),
-                       frac)
+    period = 2 * math.pi / start.kappa
+    # The crop is masked as in the single-frame path, by the cells read in it (unread cells
+    # at its edges masked too), so that it judges the harmonics alike.
+    window = crop_window(prep, period)
+    crop_cells = read_cells(prep, start, *window, frac)
+    # The carried-over decoding must still hold: the cells read (before the image is masked
+    # in place) show the dots it predicts. Those of the crop do when it spans twice the code
+    # depth (a position of the code is unique over that many cells along each axis), else
+    # those of the code window.
+    cells = crop_cells
+    if min(r.stop - r.start for r in window) < 2 * pattern.code_depth * period:
+        cells = read_cells(prep, start, *read_window(prep.img.shape, period, pattern.code_depth), frac)
     read = np.isfinite(cells.score)
     expected = pattern.dot_present(*decoded.dot_indices(cells.m1, cells.m2))
     mismatch = int(np.count_nonzero(read & ((cells.score >= 0.5) != expected)))
@@ -171,20 +290,20 @@ def _track_coded(image, pattern: MegarenaPattern, state: TrackState, o: dict) ->
     H, W = prep.img.shape
     m1, m2 = cell_indices(prep, start, slice(0, H), slice(0, W))
     w = missing_dot_weights(prep, start, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
-    rs, cs = crop_window(prep, 2 * math.pi / start.kappa)
-    crop = fit_crop(prep, start.kappa, start.theta, harmonics=o["harmonics"], weighting=o["weighting"], phi=start.phi,
-                    crop_weights=w[rs, cs], window=(rs, cs))
-    model = select_harmonics(crop, harmonics=o["harmonics"])
+    w_crop = missing_dot_weights(prep, start, crop_cells.m1, crop_cells.m2, crop_cells.score >= 0.5, window=window)
+    crop = _fit_tracked_crop(prep, start, state, o, crop_weights=w_crop, window=window)
+    model, kept = _harmonics(crop, state, o["harmonics"])
     _check_tracked(crop.fit, start, state.fit, _half_width(prep), o["min_snr"], residual=False)
     masked = prep.img
     masked *= w  # the prepared image is not needed any more (as in the single-frame path)
     fit = fit_field(prep, crop, model, weighting=o["weighting"], weights=w, masked_image=masked)
     _check_tracked(fit, start, state.fit, _half_width(prep), o["min_snr"])
     m = absolute_measurement(fit, pattern, decoded)
-    return m, _next_state(fit, prep, decoded)
+    return m, _next_state(fit, prep, decoded, crop.fit, state, _kept_selection(crop, model, fit, kept, o["harmonics"]))
 
 
-def _next_state(fit: LatticeFit, prep: Prepared, decoded: Decoded | None) -> TrackState:
+def _next_state(fit: LatticeFit, prep: Prepared, decoded: Decoded | None, crop: LatticeFit,
+                prev: TrackState | None, selection: Selection | None) -> TrackState:
     """What the next frame starts from: ``fit`` with its phases reduced to ``[-pi, pi)``
     (the decoded indices shifted to match), so that they stay small however far a
     sequence moves."""
@@ -194,7 +313,9 @@ def _next_state(fit: LatticeFit, prep: Prepared, decoded: Decoded | None) -> Tra
         axes = tuple(dataclasses.replace(ax, index0=ax.index0 + d * int(k))
                      for ax, d, k in zip(decoded.axes, decoded.dirs, n))
         decoded = dataclasses.replace(decoded, axes=axes)
-    return TrackState(fit, prep.shape, decoded)
+    # (a crop fit of one pass sees no contraction: the last one seen is kept)
+    contraction = crop.contraction if math.isfinite(crop.contraction) else (prev and prev.contraction)
+    return TrackState(fit, prep.shape, decoded, contraction, noise_rms(crop) ** 2, selection)
 
 
 def _full_path(image, pattern, o: dict) -> tuple[Measurement, TrackState]:
@@ -205,9 +326,11 @@ def _full_path(image, pattern, o: dict) -> tuple[Measurement, TrackState]:
         s = decode_stages(image, pattern, max_p_wrong=o["max_p_wrong"], guard_bits=o["guard_bits"],
                           max_bit_errors=o["max_bit_errors"], **stage_opts)
         fit = fine_fit(s, weighting=o["weighting"], min_snr=o["min_snr"])
-        return absolute_measurement(fit, pattern, s.decoded), _next_state(fit, s.prep, s.decoded)
-    prep, _, _, fit = periodic_stages(image, **stage_opts)
-    return periodic_measurement(fit, pattern.period_um), _next_state(fit, prep, None)
+        sel = _selection(s.crop, s.model, fit, o["harmonics"])
+        return absolute_measurement(fit, pattern, s.decoded), _next_state(fit, s.prep, s.decoded, s.crop.fit, None, sel)
+    prep, crop, model, fit = periodic_stages(image, **stage_opts)
+    sel = _selection(crop, model, fit, o["harmonics"])
+    return periodic_measurement(fit, pattern.period_um), _next_state(fit, prep, None, crop.fit, None, sel)
 
 
 @limited_blas

@@ -7,6 +7,7 @@ doubt must be measured by that path itself (the same numbers, to the bit).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import subprocess
 import sys
@@ -40,12 +41,21 @@ def _render(pattern, pose, shape, rng):
     return synth.render(pattern, pose, synth.Camera(shape=shape, pixel_size_um=PX), rng=rng)
 
 
+# The standard deviations of a tracked frame come from the same variance model and harmonic
+# set as the single-frame ones, estimated on the crop from a fit started elsewhere: they
+# differ by at most 1.4 % over the stacks of examples/benchmark_stack.py (coded targets;
+# 0.3 % periodic).
+SIGMA_TOL = 0.02
+
+
 def _assert_close(m, ref, tol=0.1):
     """``m`` equals ``ref`` within ``tol`` of ref's standard deviations: the pose and the
-    centre point (whose uncertainty, without the lever arm, is the smallest)."""
+    centre point (whose uncertainty, without the lever arm, is the smallest); and so do
+    the standard deviations within SIGMA_TOL."""
     for v, s in SIGMAS:
         z = (getattr(m, v) - getattr(ref, v)) / getattr(ref, s)
         assert abs(z) <= tol, (v, z)
+        assert abs(getattr(m, s) / getattr(ref, s) - 1.0) <= SIGMA_TOL, (s, getattr(m, s), getattr(ref, s))
     dc = np.subtract(m.center_um, ref.center_um) / [ref.sigma_center_u_um, ref.sigma_center_v_um]
     assert np.all(np.abs(dc) <= tol), dc
     assert m.absolute == ref.absolute and m.decoding == ref.decoding
@@ -74,6 +84,59 @@ def test_tracked_equals_single_frame_on_a_moving_stack(pattern, start, shape):
     for (m, _), f in zip(got, frames):
         _assert_close(m, phasepose.measure(f, pattern))
     _same(got[0][0], phasepose.measure(frames[0], pattern))  # the first frame: the single-frame path
+
+
+def _single_frame_orders(image, pattern):
+    """The harmonic orders of the single-frame path's whole-field fit."""
+    from phasepose._coded import decode_stages
+    from phasepose._measure import check_options, measure_options
+    from phasepose._periodic import periodic_stages
+
+    o = measure_options({})
+    stage = {k: o[k] for k in ("roi", "mask", "period_range_px", "harmonics", "false_alarm", "min_snr", "weighting")}
+    if isinstance(pattern, phasepose.MegarenaPattern):
+        guard = check_options(pattern, weighting=o["weighting"], max_p_wrong=o["max_p_wrong"],
+                              guard_bits=o["guard_bits"], estimator=o["estimator"])
+        return decode_stages(image, pattern, max_p_wrong=o["max_p_wrong"], guard_bits=guard,
+                             max_bit_errors=o["max_bit_errors"], **stage).model.orders
+    return periodic_stages(image, **stage)[2].orders
+
+
+@pytest.mark.parametrize("pattern, start, shape", [
+    (PERIODIC, (1.0, 2.0, 0.1), (512, 512)),
+    (CODED, (-12000.0, -9000.0, 0.1), (856, 1024)),
+], ids=["periodic", "coded"])
+def test_tracked_frames_model_the_single_frame_harmonics(pattern, start, shape):
+    # Periodic: every harmonic kept is far above the threshold and every other candidate far
+    # below, so the set is kept from frame to frame (no selection per frame). Coded: the
+    # renders have close calls (harmonics near the threshold, the cap on components), so each
+    # frame selects its own, on a crop masked as the single-frame path masks it.
+    frames, _ = _moving(pattern, start, 5, shape, seed=8)
+    state = None
+    for k, f in enumerate(frames):
+        _, state, tracked = measure_tracked(f, pattern, state)
+        assert tracked == (k > 0)
+        np.testing.assert_array_equal(state.fit.orders, _single_frame_orders(f, pattern))
+        if pattern is PERIODIC:
+            assert state.selection is not None
+            np.testing.assert_array_equal(state.selection.orders, state.fit.orders)
+        else:
+            assert state.selection is None
+
+
+def test_a_kept_harmonic_set_is_selected_afresh_when_the_carriers_drift():
+    frames, _ = _moving(PERIODIC, (1.0, 2.0, 0.1), 3, (512, 512), seed=9)
+    _, state, _ = measure_tracked(frames[0], PERIODIC, None)
+    sel = state.selection
+    assert sel is not None
+    # the aliasing of the candidates was judged at other carriers: the set is selected again
+    moved = dataclasses.replace(state, selection=dataclasses.replace(sel, theta=sel.theta + 1e-3))
+    _, after, tracked = measure_tracked(frames[1], PERIODIC, moved)
+    assert tracked and after.selection is not None
+    assert after.selection.theta == after.fit.theta != moved.selection.theta
+    # an unchanged one is kept as it is
+    _, kept, tracked = measure_tracked(frames[1], PERIODIC, state)
+    assert tracked and kept.selection is sel
 
 
 def test_periodic_results_keep_the_single_frame_convention():
