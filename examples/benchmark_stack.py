@@ -110,6 +110,48 @@ def tracking_ratio(kind, shape, n, reps):
     return wall, cpu, int(t["tracked"].sum()), worst, worst_center, worst_sigma
 
 
+def stage_shares(shape, n, reps):
+    """CPU time of each stage of the single-frame periodic path (phasepose._pipeline), in
+    shares of their sum, medians over ``reps`` passes over ``n`` moving frames: what a
+    tracked frame can skip, and what it runs as well (the whole-field fit)."""
+    from phasepose._pipeline import (
+        fit_crop,
+        fit_field,
+        locate_carriers,
+        prepare_image,
+        select_harmonics,
+    )
+    from phasepose._spectrum import DEFAULT_FALSE_ALARM, DEFAULT_PERIOD_RANGE
+    from phasepose._threads import limited_blas
+
+    _, frames = moving_frames("periodic", shape, n)
+    names = ("prepare", "carriers", "crop fit", "harmonics", "whole field")
+    per = {k: [] for k in names}
+
+    @limited_blas
+    def one(img):
+        c = [time.process_time()]
+        prep = prepare_image(img)
+        c.append(time.process_time())
+        car = locate_carriers(prep, period_range_px=DEFAULT_PERIOD_RANGE, false_alarm=DEFAULT_FALSE_ALARM)
+        c.append(time.process_time())
+        crop = fit_crop(prep, car.kappa, car.theta, harmonics=True, weighting="auto")
+        c.append(time.process_time())
+        model = select_harmonics(crop, harmonics=True)
+        c.append(time.process_time())
+        fit_field(prep, crop, model, weighting="auto")
+        c.append(time.process_time())
+        return np.diff(c)
+
+    for _ in range(reps):
+        t = np.sum([one(f) for f in frames], axis=0)
+        for k, v in zip(names, t):
+            per[k].append(v)
+    med = {k: float(np.median(v)) for k, v in per.items()}
+    total = sum(med.values())
+    return {k: v / total for k, v in med.items()}, total / n
+
+
 def runner_overhead(path, n, out_dir):
     """Seconds per frame of measure_stack itself (reading the TIFF, the row, the CSV), with
     an estimator that returns a fixed result at once."""
@@ -238,6 +280,9 @@ def main(argv=None):
             print("  (ratio: wall time, cpu ratio: CPU time of this process; pose, centre: largest |difference| "
                   "from measure over the stack in its standard deviations; sigmas: largest relative difference "
                   "of the standard deviations)")
+            shares, per_frame = stage_shares((856, 1024), args.tracking_frames, args.tracking_reps)
+            print(f"  stages of the single-frame periodic path, 856 x 1024 ({per_frame * 1e3:.1f} ms CPU a frame): "
+                  + ", ".join(f"{k} {100 * v:.0f} %" for k, v in shares.items()))
         if not args.skip_throughput:
             pat, frames = moving_frames("periodic", (args.size, args.size), args.frames, rng=2)
             p, p2 = os.path.join(d, "throughput.tif"), os.path.join(d, "two.tif")
