@@ -42,10 +42,10 @@ def _render(pattern, pose, shape, rng):
 
 
 # The standard deviations of a tracked frame come from the same variance model and harmonic
-# set as the single-frame ones, estimated on the crop from a fit started elsewhere: they
-# differ by at most 1.4 % over the stacks of examples/benchmark_stack.py (coded targets;
-# 0.3 % periodic).
-SIGMA_TOL = 0.02
+# set as the single-frame ones, the variance model estimated on the crop from a fit started
+# elsewhere: they differ by at most 2.0 % over the stacks of examples/benchmark_stack.py
+# (coded, 2048 x 2048; 1.3 % on its 856 x 1024 coded stack, 0.6 % periodic).
+SIGMA_TOL = 0.03
 
 
 def _assert_close(m, ref, tol=0.1):
