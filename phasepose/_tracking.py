@@ -235,7 +235,7 @@ def _kept_selection(crop: CropFit, model: LatticeModel, fit: LatticeFit, kept: S
     if kept is None:
         return _selection(crop, model, fit, harmonics)
     floor = _KEEP_MARGIN * kept.sigma_per_noise * noise_rms(crop.fit)
-    return kept if np.min(np.abs(fit.amps[2:])) >= floor else None
+    return kept if len(fit.amps) == 2 or np.min(np.abs(fit.amps[2:])) >= floor else None
 
 
 def _fit_tracked_crop(prep: Prepared, start: LatticeFit, state: TrackState, o: dict, **window) -> CropFit:
