@@ -21,7 +21,7 @@ Lengths are micrometres (``_um``), angles radians (``_rad``). Every name listed 
 from ._version import __version__
 from ._errors import DecodingError, MeasurementError, PatternNotFoundError
 from ._measure import measure
-from ._measurement import DecodingInfo, Measurement
+from ._measurement import DecodingInfo, FieldModel, Measurement
 from ._patterns import MegarenaPattern, PeriodicPattern, load_pattern, save_pattern
 from ._precision import (
     CRLB,
@@ -65,6 +65,7 @@ __all__ = [
     "measure",
     "Measurement",
     "DecodingInfo",
+    "FieldModel",
     "PeriodicPattern",
     "MegarenaPattern",
     "load_pattern",

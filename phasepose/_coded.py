@@ -5,8 +5,8 @@ mask the missing dots, refit (``docs/megarena.md``, "What decoding has to find")
 
 1. Prepare the image, find the carriers (allowing for the 3x3 super-cell), fit a central
    crop and check it. That fit is biased by the missing dots, but it places every cell.
-2. Read the cells of the crop and refit it with its missing dots masked; select the
-   harmonics on it.
+2. Read the cells of the crop and refit it with its missing dots masked; refit it with the
+   affine model when the field model asks for it (``field``); select the harmonics on it.
 3. Read the cells of a central square (10 periods per code bit) with that fit and decode
    the code: orientation over the full turn, then the absolute index along each axis,
    which must be vouched for (:mod:`phasepose._megarena.decoding`).
@@ -40,6 +40,8 @@ from ._pipeline import (
     CropFit,
     LatticeModel,
     Prepared,
+    affine_crop,
+    affine_supported,
     check_fit,
     fit_crop,
     fit_field,
@@ -56,12 +58,12 @@ __all__ = ["measure_coded", "CodedStages", "decode_stages", "fine_fit", "phase_c
 
 def measure_coded(image, pattern: MegarenaPattern, *, roi, mask, period_range_px, harmonics: bool,
                   false_alarm: float, min_snr: float, weighting: str, max_p_wrong: float, guard_bits,
-                  max_bit_errors, estimator: str) -> Measurement:
+                  max_bit_errors, estimator: str, field: str = "auto") -> Measurement:
     """The absolute pose of a Megarena target in one image (module docstring).
 
     Parameters
     ----------
-    image, roi, mask, period_range_px, harmonics, false_alarm, min_snr, weighting
+    image, roi, mask, period_range_px, harmonics, false_alarm, min_snr, weighting, field
         As for :func:`phasepose.measure`, which checks them and calls this function.
     pattern : MegarenaPattern
     max_p_wrong, guard_bits, max_bit_errors, estimator
@@ -81,10 +83,10 @@ def measure_coded(image, pattern: MegarenaPattern, *, roi, mask, period_range_px
     """
     s = decode_stages(image, pattern, roi=roi, mask=mask, period_range_px=period_range_px, harmonics=harmonics,
                       false_alarm=false_alarm, min_snr=min_snr, weighting=weighting, max_p_wrong=max_p_wrong,
-                      guard_bits=guard_bits, max_bit_errors=max_bit_errors)
+                      guard_bits=guard_bits, max_bit_errors=max_bit_errors, field=field)
     if estimator == "vernier":
         return _vernier_measurement(s.prep, s.fit, s.weights, pattern, s.decoded)
-    fine = fine_fit(s, weighting=weighting, min_snr=min_snr)
+    fine = fine_fit(s, weighting=weighting, min_snr=min_snr, field=field)
     return absolute_measurement(fine, pattern, s.decoded)
 
 
@@ -116,13 +118,17 @@ class CodedStages:
 
 def decode_stages(image, pattern: MegarenaPattern, *, roi, mask, period_range_px, harmonics: bool,
                   false_alarm: float, min_snr: float, weighting: str, max_p_wrong: float, guard_bits,
-                  max_bit_errors) -> CodedStages:
+                  max_bit_errors, field: str = "auto") -> CodedStages:
     """Steps 1 to 3 of the module docstring, and the missing-dot weights of step 4.
 
     Parameters
     ----------
     image, pattern, roi, mask, period_range_px, harmonics, false_alarm, min_snr, weighting, max_p_wrong
         As for :func:`measure_coded`.
+    field : {"auto", "rigid", "affine"}
+        As for :func:`phasepose.measure`: the masked crop is refitted affine for
+        ``"affine"``, and for ``"auto"`` when its score test calls for it; the cells are
+        then read along the affine lattice.
     guard_bits, max_bit_errors
         As for :func:`measure_coded`.
 
@@ -150,14 +156,29 @@ def decode_stages(image, pattern: MegarenaPattern, *, roi, mask, period_range_px
     w = missing_dot_weights(prep, fit, cells.m1, cells.m2, present, window=crop.window)
     crop = fit_crop(prep, fit.kappa, fit.theta, harmonics=harmonics, weighting=weighting, phi=fit.phi,
                     crop_weights=w, window=crop.window)
-    model = select_harmonics(crop, harmonics=harmonics)
-    fit = crop.fit
-    check_fit(fit, min_snr)
+    crops = [crop]
+    if field == "affine" or (field == "auto" and affine_supported(crop.fit, crop.xi)):
+        affine = affine_crop(prep, crop)
+        if affine is None and field == "affine":
+            raise PatternNotFoundError("the affine fit of the central crop did not converge")
+        # with "auto", the rigid crop stays the fallback: the affine one extrapolated to the
+        # edges of a field that is not affine (a lens's distortion) can read worse
+        crops = [affine] + (crops if field == "auto" else []) if affine is not None else crops
 
     # read the cells and decode
-    cells = read_cells(prep, fit, *read_window(prep.img.shape, 2 * math.pi / fit.kappa, pattern.code_depth), frac)
-    decoded = decode_cells(cells, pattern.bits, pattern.code_depth, max_p_wrong=max_p_wrong, guard_bits=guard_bits,
-                           max_bit_errors=max_bit_errors)
+    for k, crop in enumerate(crops):
+        model = select_harmonics(crop, harmonics=harmonics)
+        fit = crop.fit
+        check_fit(fit, min_snr)
+        cells = read_cells(prep, fit, *read_window(prep.img.shape, 2 * math.pi / fit.kappa, pattern.code_depth),
+                           frac)
+        try:
+            decoded = decode_cells(cells, pattern.bits, pattern.code_depth, max_p_wrong=max_p_wrong,
+                                   guard_bits=guard_bits, max_bit_errors=max_bit_errors)
+            break
+        except DecodingError:
+            if k == len(crops) - 1:
+                raise
 
     # the whole field, with the missing dots masked
     H, W = prep.img.shape
@@ -166,15 +187,16 @@ def decode_stages(image, pattern: MegarenaPattern, *, roi, mask, period_range_px
     return CodedStages(prep, crop, model, fit, decoded, w)
 
 
-def fine_fit(stages: CodedStages, *, weighting: str, min_snr: float) -> LatticeFit:
+def fine_fit(stages: CodedStages, *, weighting: str, min_snr: float, field: str = "auto") -> LatticeFit:
     """Step 4 of the module docstring: the whole field fitted with the missing dots masked.
 
     Parameters
     ----------
     stages : CodedStages
         Its prepared image is masked in place (it is not needed afterwards).
-    weighting, min_snr
-        As for :func:`phasepose.measure`.
+    weighting, min_snr, field
+        As for :func:`phasepose.measure` (``field`` as for
+        :func:`phasepose._pipeline.fit_field`).
 
     Returns
     -------
@@ -193,7 +215,7 @@ def fine_fit(stages: CodedStages, *, weighting: str, min_snr: float) -> LatticeF
     # the prepared image is not needed any more: mask it in place (saves a copy of the field)
     masked = prep.img
     masked *= w
-    fine = fit_field(prep, crop, model, weighting=weighting, weights=w, masked_image=masked)
+    fine = fit_field(prep, crop, model, weighting=weighting, weights=w, masked_image=masked, field=field)
     check_fit(fine, min_snr)
     # the fine fit must stay on the cells it was decoded on (phase change below a quarter cell)
     fine.phi = fit.phi + phase_change(fine.phi, fit.phi, "the fine fit")
@@ -262,7 +284,7 @@ def absolute_measurement(fit: LatticeFit, pattern: MegarenaPattern, decoded: Dec
     pixel = fit.kappa * P / (2 * math.pi)
     cov = pose_covariance_matrix(fit, theta, c, P, A)
     return pose_measurement(c, theta, pixel, cov, A @ fit.cov[:2, :2] @ A.T, fit, period_px=P / pixel,
-                            n_pixels=fit.n_pixels, decoding=_decoding_info(Ic, decoded))
+                            n_pixels=fit.n_pixels, decoding=_decoding_info(Ic, decoded), dc_dphi=A)
 
 
 def _vernier_measurement(prep: Prepared, fit: LatticeFit, weights, pattern: MegarenaPattern,

@@ -15,7 +15,7 @@ from ._measurement import Measurement
 from ._megarena import DEFAULT_MAX_P_WRONG
 from ._patterns import MegarenaPattern, PeriodicPattern
 from ._periodic import measure_periodic
-from ._pipeline import DEFAULT_MIN_SNR, check_weighting
+from ._pipeline import DEFAULT_MIN_SNR, check_field, check_weighting
 from ._spectrum import DEFAULT_FALSE_ALARM, DEFAULT_PERIOD_RANGE
 from ._threads import limited_blas
 
@@ -40,6 +40,7 @@ def measure(
     guard_bits: int | None = None,
     max_bit_errors: int | None = None,
     estimator: str = "phasepose",
+    field: str = "auto",
 ) -> Measurement:
     """Measure the pose of a lattice pattern in one image.
 
@@ -101,6 +102,16 @@ def measure(
         the two carriers independently, ``theta`` from the first pattern axis, the pixel
         size from the second. The two agree on undistorted images; on a distorted or
         sheared one they are different averages over the field.
+    field : {"auto", "rigid", "affine"}
+        The field model: how pixels map to the pattern (``docs/method.md``, "The field
+        model"). ``"rigid"``: one rotation and one pixel size. ``"affine"``: the two lattice
+        carriers free (a tilted or sheared target, pixels that are not square); the pose
+        is then the local one at the image centre (``theta`` the nearest rotation, the
+        pixel size the mean scale) and ``m.field`` holds the anisotropy and shear with
+        their uncertainties and the target's tilt. ``"auto"`` (default): rigid unless a
+        score test at the rigid fit finds the affine strains significant, with a
+        false-alarm probability of 1e-3 on a rigid lattice, or the rigid model does not
+        hold over the field while the affine one does.
 
     Returns
     -------
@@ -115,7 +126,7 @@ def measure(
     Raises
     ------
     ValueError
-        Wrong shape, dtype, NaN/inf, bad roi or mask; an unknown ``weighting`` or
+        Wrong shape, dtype, NaN/inf, bad roi or mask; an unknown ``weighting``, ``field`` or
         ``estimator``; ``estimator="vernier"`` for a periodic pattern; ``max_p_wrong``
         outside ``(0, 1)``; ``guard_bits`` below 1; a ``pattern`` of another type.
     PatternNotFoundError
@@ -152,9 +163,9 @@ def measure(
     (1.25, 1.0)
     """
     options = dict(roi=roi, mask=mask, period_range_px=period_range_px, harmonics=harmonics,
-                   false_alarm=false_alarm, min_snr=min_snr, weighting=weighting)
+                   false_alarm=false_alarm, min_snr=min_snr, weighting=weighting, field=field)
     guard_bits = check_options(pattern, weighting=weighting, max_p_wrong=max_p_wrong, guard_bits=guard_bits,
-                               estimator=estimator)
+                               estimator=estimator, field=field)
     if isinstance(pattern, MegarenaPattern):
         return measure_coded(image, pattern, max_p_wrong=float(max_p_wrong), guard_bits=guard_bits,
                              max_bit_errors=max_bit_errors, estimator=estimator, **options)
@@ -162,12 +173,12 @@ def measure(
 
 
 def check_options(pattern, *, weighting: str, max_p_wrong: float = DEFAULT_MAX_P_WRONG, guard_bits=None,
-                  estimator: str) -> int | None:
+                  estimator: str, field: str = "auto") -> int | None:
     """Check the pattern and the options of :func:`measure` that do not depend on the image.
 
     Parameters
     ----------
-    pattern, weighting, max_p_wrong, guard_bits, estimator
+    pattern, weighting, max_p_wrong, guard_bits, estimator, field
         As for :func:`measure`.
 
     Returns
@@ -178,10 +189,13 @@ def check_options(pattern, *, weighting: str, max_p_wrong: float = DEFAULT_MAX_P
     Raises
     ------
     ValueError
-        As for :func:`measure`: an unknown ``weighting`` or ``estimator``,
+        As for :func:`measure`: an unknown ``weighting``, ``field`` or ``estimator``,
         ``estimator="vernier"`` for a periodic pattern, ``max_p_wrong`` outside ``(0, 1)``,
         ``guard_bits`` below 1, a ``pattern`` of another type.
     """
+    # the field models of measure; "lens" (radial distortion) is to join them here and in
+    # phasepose._pipeline.FIELDS
+    check_field(field)
     if isinstance(pattern, MegarenaPattern):
         check_weighting(weighting)
         if estimator not in _ESTIMATORS:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field, fields
 
-__all__ = ["Measurement", "DecodingInfo", "center_point"]
+__all__ = ["Measurement", "DecodingInfo", "FieldModel", "center_point", "with_field", "FIELD_KEYS"]
 
 
 def center_point(x_um: float, y_um: float, theta_rad: float) -> tuple[float, float]:
@@ -60,6 +60,85 @@ class DecodingInfo:
     p_wrong: float = math.nan
 
 
+@dataclass(frozen=True)
+class FieldModel:
+    """The local map from pixels to the pattern at the image centre, beside the pose.
+
+    The map is ``J = dp/dx`` (``docs/conventions.md``): the pose's ``theta_rad`` and
+    ``pixel_size_um`` are its nearest rotation and mean scale (polar decomposition ``J = Q
+    P``, ``Q = R(theta)^T``, ``pixel_size = sqrt(det J)``); the stretch ``P`` is the rest.
+
+    Attributes
+    ----------
+    model : str
+        The field model fitted: ``"rigid"`` (``P`` is the pixel size times the identity)
+        or ``"affine"`` (the two lattice carriers free).
+    jacobian_um_per_px : ((float, float), (float, float))
+        ``J``, rows of pattern ``(u, v)``, columns camera ``(x, y)``, um/px.
+    sigma_jacobian_um_per_px : ((float, float), (float, float))
+        Standard uncertainties of its entries, um/px.
+    anisotropy : float
+        ``(P00 - P11) / (P00 + P11)``, dimensionless: the relative difference of the
+        scales along the camera's ``x`` and ``y`` (0 for a rigid model).
+    shear : float
+        ``2 P01 / (P00 + P11)``, dimensionless: the symmetric shear (two perpendicular
+        pattern axes appear ``2 shear`` rad from perpendicular; 0 for a rigid model).
+    sigma_anisotropy, sigma_shear : float
+        Their standard uncertainties (NaN for a rigid model, which does not estimate them).
+    tilt_rad : float
+        Orthographic tilt of the target plane, ``acos(s2 / s1)`` for the singular values
+        ``s1 >= s2`` of ``P``, rad. Its sign is ambiguous: planes tilted by ``+tilt`` and
+        ``-tilt`` project alike. A pixel aspect other than 1 looks the same.
+    tilt_direction_rad : float
+        Direction in the camera frame (from ``x`` towards ``y``) of the larger singular
+        value's vector, in ``(-pi/2, pi/2]``, rad: the direction in which the target is
+        foreshortened; the tilt's axis is perpendicular to it.
+    score : float
+        The score statistic of the affine model at the rigid fit (chi-square with 2 degrees
+        of freedom for a rigid lattice; NaN where the rigid fit was not made or has no
+        noise level).
+    score_threshold : float
+        The threshold above which ``field="auto"`` fits the affine model.
+    """
+
+    model: str
+    jacobian_um_per_px: tuple[tuple[float, float], tuple[float, float]]
+    sigma_jacobian_um_per_px: tuple[tuple[float, float], tuple[float, float]]
+    anisotropy: float = 0.0
+    shear: float = 0.0
+    sigma_anisotropy: float = math.nan
+    sigma_shear: float = math.nan
+    tilt_rad: float = 0.0
+    tilt_direction_rad: float = 0.0
+    score: float = math.nan
+    score_threshold: float = math.nan
+
+
+#: The keys of :meth:`Measurement.to_dict` that come from its :class:`FieldModel` (name in
+#: the dict -> attribute).
+FIELD_KEYS = {"field_model": "model", "field_anisotropy": "anisotropy",
+              "field_sigma_anisotropy": "sigma_anisotropy", "field_shear": "shear",
+              "field_sigma_shear": "sigma_shear", "field_tilt_rad": "tilt_rad",
+              "field_tilt_direction_rad": "tilt_direction_rad", "field_score": "score"}
+
+
+def with_field(measurement: Measurement, field_model: FieldModel) -> Measurement:
+    """Attach a :class:`FieldModel` to a measurement (its :attr:`Measurement.field`).
+
+    Parameters
+    ----------
+    measurement : Measurement
+    field_model : FieldModel
+
+    Returns
+    -------
+    Measurement
+        The same object.
+    """
+    object.__setattr__(measurement, "_field", field_model)
+    return measurement
+
+
 @dataclass(frozen=True, repr=False)
 class Measurement:
     """Pose of a pattern in one image (``docs/conventions.md``), with 1-sigma uncertainties.
@@ -92,6 +171,10 @@ class Measurement:
         Standard uncertainty of :attr:`center_um`, the pattern point at the image centre
         (for a coded target far better known than the origin ``t``, whose uncertainty
         includes ``|c| sigma_theta``).
+    field : FieldModel or None
+        The field model and the affine part of the local map (a property, set by
+        :func:`phasepose.measure`; not a dataclass field, so ``dataclasses.replace`` and
+        ``asdict`` leave it out, :meth:`to_dict` has it).
     """
 
     x_um: float
@@ -112,6 +195,11 @@ class Measurement:
     sigma_center_v_um: float = math.nan
 
     @property
+    def field(self) -> FieldModel | None:
+        """The field model of the measurement (:class:`FieldModel`), None when not known."""
+        return self.__dict__.get("_field")
+
+    @property
     def center_um(self) -> tuple[float, float]:
         """Pattern point seen at the image centre, ``c = -R(theta)^T t``, micrometres."""
         return center_point(self.x_um, self.y_um, self.theta_rad)
@@ -127,7 +215,8 @@ class Measurement:
             (:attr:`center_um`, micrometres) before their sigmas, then the decoding details
             with a ``decoding_`` prefix (``decoding_row_index``, ..., pairs as ``(row, col)``
             tuples). Without a decoding (a periodic pattern) those keys are present with the
-            value None.
+            value None. Then the field model's figures (:data:`FIELD_KEYS`: ``field_model``,
+            ``field_anisotropy`` ...), None when :attr:`field` is None.
 
         Examples
         --------
@@ -146,6 +235,9 @@ class Measurement:
             d[k] = v
         for f in fields(DecodingInfo):
             d[f"decoding_{f.name}"] = None if dec is None else dec[f.name]
+        fm = self.field
+        for k, name in FIELD_KEYS.items():
+            d[k] = None if fm is None else getattr(fm, name)
         return d
 
     def __repr__(self) -> str:

@@ -64,7 +64,7 @@ _INT = ("frame", "page", "decoding_row_index", "decoding_col_index", "decoding_b
         "decoding_bits_visible_col", "decoding_bit_errors_row", "decoding_bit_errors_col",
         "decoding_margin_row", "decoding_margin_col", "decoding_quadrant")
 _BOOL = ("absolute", "tracked")
-_STR = ("target", "source", "status", "message")
+_STR = ("target", "source", "status", "message", "field_model")
 
 #: Column name -> meaning and unit, in file order.
 COLUMN_DOCS = {
@@ -105,6 +105,19 @@ COLUMN_DOCS = {
     "decoding_quadrant": "coded target: quarter turns resolved from the super-cell",
     "decoding_p_wrong": "coded target: probability, given the model of the cells read, that another "
                         "position is the true one",
+    "field_model": "the field model fitted: 'rigid' or 'affine' (measure's field option)",
+    "field_anisotropy": "affine part of the local map at the image centre: (P00 - P11) / (P00 + P11) of its "
+                        "stretch P (camera axes), dimensionless; 0 for a rigid model",
+    "field_sigma_anisotropy": "1-sigma uncertainty of field_anisotropy (empty for a rigid model)",
+    "field_shear": "symmetric shear 2 P01 / (P00 + P11) of the local map's stretch, dimensionless; 0 for a "
+                   "rigid model",
+    "field_sigma_shear": "1-sigma uncertainty of field_shear (empty for a rigid model)",
+    "field_tilt_rad": "orthographic tilt of the target acos(s2 / s1) from the stretch's singular values, rad "
+                      "(its sign is ambiguous)",
+    "field_tilt_direction_rad": "camera-frame direction in which the target is foreshortened (the tilt's "
+                                "axis is perpendicular to it), rad",
+    "field_score": "score statistic of the affine model at the rigid fit (chi-square, 2 degrees of freedom, "
+                   "on a rigid lattice)",
     "tracked": "true when the frame was measured from the previous frame's fit (tracking), false when "
                "by the full single-frame path (first frame, a fallback, or tracking off)",
     "x_unwrapped_um": "x of one material point of the pattern followed over time, um "
@@ -139,9 +152,11 @@ def table_columns(targets: bool = False) -> tuple:
 
 
 #: Columns added after the first tables were written: a table without some of them is still
-#: read (the centre point is computed from the pose, ``decoding_p_wrong`` read as NaN,
-#: ``tracked`` as false) and resumed.
-ADDED_COLUMNS = ("center_u_um", "center_v_um", "decoding_p_wrong", "tracked")
+#: read (the centre point is computed from the pose, ``decoding_p_wrong`` and the field
+#: figures read as NaN, ``field_model`` as '', ``tracked`` as false) and resumed.
+ADDED_COLUMNS = ("center_u_um", "center_v_um", "decoding_p_wrong", "field_model", "field_anisotropy",
+                 "field_sigma_anisotropy", "field_shear", "field_sigma_shear", "field_tilt_rad",
+                 "field_tilt_direction_rad", "field_score", "tracked")
 
 
 def now_iso() -> str:

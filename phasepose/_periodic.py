@@ -18,6 +18,7 @@ from ._pipeline import (
     CropFit,
     LatticeModel,
     Prepared,
+    check_field,
     check_fit,
     check_weighting,
     fit_crop,
@@ -45,12 +46,13 @@ def fit_periodic(
     false_alarm: float = DEFAULT_FALSE_ALARM,
     min_snr: float = DEFAULT_MIN_SNR,
     weighting: str = "auto",
+    field: str = "auto",
 ) -> tuple[LatticeFit, tuple[np.ndarray, np.ndarray], tuple[int, int]]:
     """Fit the lattice model to an image, whatever the pattern.
 
     Parameters
     ----------
-    image, roi, mask, period_range_px, harmonics, false_alarm, min_snr, weighting
+    image, roi, mask, period_range_px, harmonics, false_alarm, min_snr, weighting, field
         As for :func:`phasepose.measure`.
 
     Returns
@@ -65,25 +67,26 @@ def fit_periodic(
     Raises
     ------
     ValueError
-        A bad image, roi, mask or ``weighting``.
+        A bad image, roi, mask, ``weighting`` or ``field``.
     PatternNotFoundError
         No significant lattice (:func:`phasepose.measure`).
     """
     check_weighting(weighting)
+    check_field(field)
     prep, _, _, fit = periodic_stages(image, roi=roi, mask=mask, period_range_px=period_range_px,
                                       harmonics=harmonics, false_alarm=false_alarm, min_snr=min_snr,
-                                      weighting=weighting)
+                                      weighting=weighting, field=field)
     return fit, prep.xi, prep.shape
 
 
 def periodic_stages(image, *, roi, mask, period_range_px, harmonics: bool, false_alarm: float, min_snr: float,
-                    weighting: str) -> tuple[Prepared, CropFit, LatticeModel, LatticeFit]:
+                    weighting: str, field: str = "auto") -> tuple[Prepared, CropFit, LatticeModel, LatticeFit]:
     """Every stage of :mod:`phasepose._pipeline`, once each, and what each one made.
 
     Parameters
     ----------
-    image, roi, mask, period_range_px, harmonics, false_alarm, min_snr, weighting
-        As for :func:`phasepose.measure` (``weighting`` already checked).
+    image, roi, mask, period_range_px, harmonics, false_alarm, min_snr, weighting, field
+        As for :func:`phasepose.measure` (``weighting`` and ``field`` already checked).
 
     Returns
     -------
@@ -102,7 +105,7 @@ def periodic_stages(image, *, roi, mask, period_range_px, harmonics: bool, false
     carriers = locate_carriers(prep, period_range_px=period_range_px, false_alarm=false_alarm)
     crop = fit_crop(prep, carriers.kappa, carriers.theta, harmonics=harmonics, weighting=weighting)
     model = select_harmonics(crop, harmonics=harmonics)
-    fit = fit_field(prep, crop, model, weighting=weighting)
+    fit = fit_field(prep, crop, model, weighting=weighting, field=field)
     check_fit(fit, min_snr)
     return prep, crop, model, fit
 
@@ -132,16 +135,16 @@ def periodic_measurement(fit: LatticeFit, period_um: float) -> Measurement:
     A = flip * period_um / (2 * math.pi)  # dc/dphi, um/rad
     cov = pose_covariance_matrix(fit, theta, c, period_um, A)
     return pose_measurement(c, theta, pixel, cov, A @ fit.cov[:2, :2] @ A.T, fit,
-                            period_px=2 * math.pi / fit.kappa, n_pixels=fit.n_pixels)
+                            period_px=2 * math.pi / fit.kappa, n_pixels=fit.n_pixels, dc_dphi=A)
 
 
 def measure_periodic(image, pattern, *, roi, mask, period_range_px, harmonics: bool, false_alarm: float,
-                     min_snr: float, weighting: str) -> Measurement:
+                     min_snr: float, weighting: str, field: str = "auto") -> Measurement:
     """The pose of a :class:`~phasepose.PeriodicPattern` in one image.
 
     Parameters
     ----------
-    image, roi, mask, period_range_px, harmonics, false_alarm, min_snr, weighting
+    image, roi, mask, period_range_px, harmonics, false_alarm, min_snr, weighting, field
         As for :func:`phasepose.measure`, which checks them and calls this function.
     pattern : PeriodicPattern
 
@@ -156,5 +159,5 @@ def measure_periodic(image, pattern, *, roi, mask, period_range_px, harmonics: b
         As for :func:`phasepose.measure`.
     """
     fit, _, _ = fit_periodic(image, roi=roi, mask=mask, period_range_px=period_range_px, harmonics=harmonics,
-                             false_alarm=false_alarm, min_snr=min_snr, weighting=weighting)
+                             false_alarm=false_alarm, min_snr=min_snr, weighting=weighting, field=field)
     return periodic_measurement(fit, pattern.period_um)

@@ -6,7 +6,8 @@
 3. :func:`fit_crop`: the lattice model (fundamentals and first cross terms) fitted to a
    central crop.
 4. :func:`select_harmonics`: the harmonics worth modelling, judged on the crop.
-5. :func:`fit_field`: the model with those harmonics fitted to the whole prepared region.
+5. :func:`fit_field`: the model with those harmonics fitted to the whole prepared region,
+   rigid or affine (``field``; :func:`affine_supported` decides for ``"auto"``).
 6. :func:`check_fit`: converged, with significant carriers; phases in the bright-dot gauge.
 7. :func:`pose_covariance_matrix`: the covariance of the fitted phases, angle and scale
    carried to the pose; :func:`pose_measurement` reports the result.
@@ -26,7 +27,12 @@ import cv2
 import numpy as np
 
 from ._errors import PatternNotFoundError
-from ._geometry import rotation_derivative, rotation_matrix
+from ._geometry import (
+    local_pose,
+    local_pose_derivatives,
+    rotation_derivative,
+    rotation_matrix,
+)
 from ._lattice import (
     Grid,
     LatticeFit,
@@ -41,13 +47,17 @@ from ._lattice import (
     phase_identifiable,
     wrap_frequencies,
 )
-from ._measurement import DecodingInfo, Measurement
+from ._measurement import DecodingInfo, FieldModel, Measurement, with_field
 from ._spectrum import CarrierEstimate, find_carriers
 from ._validate import as_grey_image, region_weights, saturation_level
 
 __all__ = [
     "DEFAULT_MIN_SNR",
     "WEIGHTINGS",
+    "FIELDS",
+    "AFFINE_FALSE_ALARM",
+    "check_field",
+    "affine_supported",
     "CANDIDATE_ORDERS",
     "check_weighting",
     "noise_rms",
@@ -57,6 +67,7 @@ __all__ = [
     "CropFit",
     "crop_window",
     "fit_crop",
+    "affine_crop",
     "LatticeModel",
     "select_harmonics",
     "fit_field",
@@ -65,6 +76,7 @@ __all__ = [
     "agrees_with",
     "check_fit",
     "pose_covariance_matrix",
+    "field_model",
     "pose_measurement",
 ]
 
@@ -74,6 +86,29 @@ log = logging.getLogger(__name__)
 DEFAULT_MIN_SNR = 8.0
 #: The accepted values of ``weighting``.
 WEIGHTINGS = ("auto", "uniform")
+#: The accepted values of ``field`` (the lattice's field model; ``docs/method.md``, "The
+#: field model").
+FIELDS = ("auto", "rigid", "affine")
+#: Largest probability that ``field="auto"`` chooses the affine model for a rigid lattice
+#: (:func:`affine_supported`, applied to the crop's fit and to the whole region's: half
+#: of it each). A false alarm costs little: the affine fit of a rigid lattice is unbiased,
+#: with a covariance that says so, and costs a few passes more; a test that misses a real
+#: strain leaves a bias. So the rate is not made tiny: at 1e-3 the threshold (15.2) is
+#: passed in half the trials by a strain of 3.8 of its standard deviations (noncentral
+#: chi-square), where 1e-6 would need 5.3.
+AFFINE_FALSE_ALARM = 1e-3
+# The score statistic's threshold: chi-square with 2 degrees of freedom, whose survival
+# function is exp(-x / 2), at half the false-alarm rate (two tests).
+_AFFINE_THRESHOLD = -2.0 * math.log(0.5 * AFFINE_FALSE_ALARM)
+#: Least displacement (px) that the strain the test finds must make at the corners of the
+#: fitted region for ``field="auto"`` to fit the affine model. The test is exact for
+#: noise; a deterministic misfit that the model leaves out also moves it (harmonics aliased
+#: next to a modelled one, at periods close to a whole number of pixels, look like a slow
+#: phase gradient), and on a large field with little noise even a tiny strain is
+#: significant. Below 0.01 px at the corners a strain changes the rigid fit's phases by
+#: at most 2 pi 0.01 / period rad at the edge, which biases neither the centre nor the
+#: rotation (the strain's displacement is odd about the centre) measurably.
+AFFINE_MIN_DISPLACEMENT_PX = 0.01
 # The crop is always fitted with uniform weights; with weighting="auto" it also estimates
 # the noise model, by which the whole field is then weighted.
 
@@ -117,6 +152,49 @@ def check_weighting(weighting: str) -> None:
     """
     if weighting not in WEIGHTINGS:
         raise ValueError(f"weighting must be 'auto' or 'uniform' (got {weighting!r})")
+
+
+def check_field(field: str) -> None:
+    """Check a ``field`` option.
+
+    Parameters
+    ----------
+    field : str
+        The option given to :func:`phasepose.measure`.
+
+    Raises
+    ------
+    ValueError
+        Not one of :data:`FIELDS`.
+    """
+    if field not in FIELDS:
+        raise ValueError(f"field must be 'auto', 'rigid' or 'affine' (got {field!r})")
+
+
+def affine_supported(fit: LatticeFit, xi) -> bool:
+    """Whether the data of a rigid fit call for the affine model (the test of ``field="auto"``).
+
+    Rao's score test at the rigid optimum (:attr:`LatticeFit.score`): the residual's
+    gradient along the two strains the rigid model leaves out, against its covariance.
+    On a rigid lattice it exceeds the threshold with probability :data:`AFFINE_FALSE_ALARM`
+    (half of it: the crop and the whole region are tested). The strain it finds must also
+    move the region's corners by :data:`AFFINE_MIN_DISPLACEMENT_PX` or more.
+
+    Parameters
+    ----------
+    fit : LatticeFit
+        A rigid fit.
+    xi : (numpy.ndarray, numpy.ndarray)
+        Pixel coordinates of the fitted region's columns and rows from the image centre, px.
+
+    Returns
+    -------
+    bool
+    """
+    if fit.carriers is not None or not fit.score > _AFFINE_THRESHOLD:
+        return False
+    corner = math.hypot(float(np.max(np.abs(xi[0]))), float(np.max(np.abs(xi[1]))))
+    return bool(float(np.hypot(*fit.strain)) * corner >= AFFINE_MIN_DISPLACEMENT_PX)
 
 
 def noise_rms(fit: LatticeFit) -> float:
@@ -416,6 +494,34 @@ def fit_crop(prep: Prepared, kappa: float, theta: float, *, harmonics: bool, wei
     return crop
 
 
+def affine_crop(prep: Prepared, crop: CropFit) -> CropFit | None:
+    """The crop refitted with the affine model, from its rigid fit, as the crop was fitted.
+
+    Parameters
+    ----------
+    prep : Prepared
+    crop : CropFit
+        A rigid crop fit.
+
+    Returns
+    -------
+    CropFit or None
+        The same window, weights and taper with the affine fit of the crop's components;
+        None when it does not converge or does not agree with the rigid one
+        (:func:`agrees_with`).
+    """
+    fit = crop.fit
+    H, W = prep.img.shape
+    affine = fit_lattice(crop.image, crop.xi, crop.weights, kappa=fit.kappa, theta=fit.theta, phi=fit.phi,
+                         orders=fit.orders, amps=fit.amps, a0=fit.a0, noise_var=noise_rms(fit) ** 2,
+                         weighting="uniform", estimate_variance=False, variance=fit.variance, taper=crop.taper,
+                         finish=crop.shape == (H, W), field="affine")
+    if not (affine.converged and agrees_with(affine, fit)):
+        return None
+    affine.score, affine.strain = fit.score, fit.strain
+    return CropFit(affine, crop.window, crop.image, crop.weights, crop.xi, crop.taper, crop.taper_px)
+
+
 # 4. Select the harmonics -------------------------------------------------------------------------
 
 
@@ -464,12 +570,12 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
     cand = CANDIDATE_ORDERS
     xi, image = crop.xi, crop.image
     n_side = min(crop.shape)
-    omega = component_frequencies(cand, fit.kappa, fit.theta)
+    omega = component_frequencies(cand, fit.kappa, fit.theta) if fit.carriers is None else cand @ fit.carriers
     grid = Grid(xi[0], xi[1], crop.weights, crop.taper)
     # The image is mean-subtracted (and weighted): the tapered projection is the amplitude of
     # each order. Untapered, the leakage of the strong components (~a / (pi * bins away))
     # made absent orders look significant.
-    S = component_sums(image, cand @ fit.phi, component_bases(cand, fit.kappa, fit.theta, grid))
+    S = component_sums(image, cand @ fit.phi, component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers))
     m1, m2 = grid.moments[0, 0], grid.moments2[0, 0]  # sums of t and t^2 over the pixels
     amp = S.real / (0.5 * m1)
     # the noise alone: a large misfit from the harmonics not yet modelled must not hide them
@@ -511,7 +617,7 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
 
 
 def fit_field(prep: Prepared, crop: CropFit, model: LatticeModel, *, weighting: str, weights=None,
-              masked_image=None) -> LatticeFit:
+              masked_image=None, field: str = "rigid") -> LatticeFit:
     """Fit ``model`` to the whole prepared region, from the crop fit.
 
     Parameters
@@ -525,6 +631,13 @@ def fit_field(prep: Prepared, crop: CropFit, model: LatticeModel, *, weighting: 
         0/1 weights over the region that replace the prepared ones.
     masked_image : numpy.ndarray, optional
         ``prep.img * weights`` already (the caller may have formed it in place).
+    field : {"rigid", "affine", "auto"}
+        The field model (:func:`phasepose.measure`). ``"auto"``: the rigid fit, unless
+        the score test of the crop's fit or of the rigid fit of the region calls for the
+        affine model (:func:`affine_supported`) and the affine fit converges and agrees
+        with the crop's, or the rigid fit does not hold over the region (below) and the
+        affine one does. A crop fit that is affine already (:func:`affine_crop`) is
+        carried on affine.
 
     Returns
     -------
@@ -536,6 +649,36 @@ def fit_field(prep: Prepared, crop: CropFit, model: LatticeModel, *, weighting: 
         field, axes that are not perpendicular): then the fit of the largest central
         window, grown from the crop's, over which it is (:func:`_grown_fit`).
     """
+    if field == "affine":
+        fit = _affine_field(prep, crop, model, weighting, weights, masked_image)
+        if fit is None:
+            raise PatternNotFoundError("the affine lattice fit did not converge to a lattice that agrees with "
+                                       "the central crop's; try field='rigid' or 'auto'")
+        return fit
+    if field == "auto" and (crop.fit.carriers is not None or affine_supported(crop.fit, crop.xi)):
+        # the crop already calls for the affine model: no rigid fit of the whole region
+        affine = _affine_field(prep, crop, model, weighting, weights, masked_image)
+        if affine is not None:
+            affine.score, affine.strain = crop.fit.score, crop.fit.strain
+            return affine
+    rigid = _rigid_field(prep, crop, model, weighting, weights, masked_image)
+    if field == "rigid":
+        return rigid if rigid is not None else _grown_fit(prep, crop, model, weighting, weights, masked_image)
+    if rigid is not None and not affine_supported(rigid, prep.xi):
+        return rigid
+    affine = _affine_field(prep, crop, model, weighting, weights, masked_image, start=rigid)
+    if affine is not None:
+        affine.score, affine.strain = (rigid.score, rigid.strain) if rigid is not None else (math.nan, None)
+        log.info("the affine field model is chosen (score %.3g above %.3g)", rigid.score if rigid else math.inf,
+                 _AFFINE_THRESHOLD)
+        return affine
+    return rigid if rigid is not None else _grown_fit(prep, crop, model, weighting, weights, masked_image)
+
+
+def _rigid_field(prep: Prepared, crop: CropFit, model: LatticeModel, weighting: str, weights,
+                 masked_image) -> LatticeFit | None:
+    """The rigid fit of the whole region (:func:`fit_field`); None when it does not hold
+    there (not converged, or not in agreement with the crop's)."""
     field = _fit_whole(prep, crop, model, weighting, weights, masked_image)
     if not field.converged and not _same_orders(model, crop.fit):
         # The fit's Hessian takes the components as orthogonal. Harmonics aliased to within
@@ -549,7 +692,63 @@ def fit_field(prep: Prepared, crop: CropFit, model: LatticeModel, *, weighting: 
                            masked_image)
     if (field.converged and agrees_with(field, crop.fit)) or crop.shape == prep.img.shape:
         return field
-    return _grown_fit(prep, crop, model, weighting, weights, masked_image)
+    return None
+
+
+def _affine_field(prep: Prepared, crop: CropFit, model: LatticeModel, weighting: str, weights, masked_image,
+                  start: LatticeFit | None = None) -> LatticeFit | None:
+    """The affine fit of the whole region (:func:`fit_field`), or None when it does not
+    converge to a lattice that agrees with the crop's.
+
+    From ``start``, a rigid fit of the whole region; else from an affine fit of the crop's
+    window (fitted as the crop was: uniform weights, tapered), then, where the start from
+    that does not hold over the whole region, from windows grown from the crop's.
+    """
+    w_all = prep.weights if weights is None else weights
+    img = masked_image if masked_image is not None else (
+        prep.img if w_all is None or w_all is prep.weights else prep.img * w_all)
+    H, W = prep.img.shape
+    noise_var = noise_rms(crop.fit) ** 2
+    taper_px = None if model.complete else crop.taper_px
+
+    def fit_window(last: LatticeFit, rs: slice, cs: slice, crop_like: bool) -> LatticeFit:
+        h, w = rs.stop - rs.start, cs.stop - cs.start
+        whole = (h, w) == (H, W)
+        taper = None if taper_px is None and whole else (edge_taper(w, crop.taper_px), edge_taper(h, crop.taper_px))
+        amps = last.amps if _same_orders(model, last) else model.amps
+        return fit_lattice(img[rs, cs], (prep.xi[0][cs], prep.xi[1][rs]), None if w_all is None else w_all[rs, cs],
+                           kappa=last.kappa, theta=last.theta, phi=last.phi, orders=model.orders, amps=amps,
+                           a0=last.a0, noise_var=noise_var, variance=crop.fit.variance,
+                           weighting="uniform" if crop_like else weighting,
+                           estimate_variance=not crop_like, taper=taper, finish=not crop_like or whole,
+                           field="affine", carriers=last.carriers)
+
+    whole = (slice(0, H), slice(0, W))
+    if start is not None:
+        fit = fit_window(start, *whole, crop_like=False)
+        return fit if fit.converged and agrees_with(fit, crop.fit) else None
+    inner = crop.fit
+    if inner.carriers is None:
+        inner = fit_window(crop.fit, *crop.window, crop_like=True)
+        if not (inner.converged and agrees_with(inner, crop.fit)):
+            return None
+    if crop.shape == (H, W):
+        return inner
+    fit = fit_window(inner, *whole, crop_like=False)
+    if fit.converged and agrees_with(fit, inner):
+        return fit
+    # windows grown from the crop's, each fitted from the last
+    last, side = inner, float(max(crop.shape))
+    while True:
+        side *= _GROWTH
+        h, w = min(H, round(side)), min(W, round(side))
+        r0, c0 = (H - h) // 2, (W - w) // 2
+        fit = fit_window(last, slice(r0, r0 + h), slice(c0, c0 + w), crop_like=(h, w) != (H, W))
+        if not (fit.converged and agrees_with(fit, last)):
+            return None
+        if (h, w) == (H, W):
+            return fit
+        last = fit
 
 
 #: Least share of the crop fit's fundamental amplitudes that a fit of a larger region must
@@ -713,12 +912,14 @@ def check_fit(fit: LatticeFit, min_snr: float) -> None:
 def pose_covariance_matrix(fit: LatticeFit, theta: float, c: np.ndarray, period_um: float,
                            dc_dphi: np.ndarray) -> np.ndarray:
     """Covariance of the pose ``(x, y, theta, pixel size)`` from that of the fit's
-    ``(phi1, phi2, theta, kappa)``.
+    ``(phi1, phi2, theta, kappa)`` (or, affine, ``(phi1, phi2, k1x, k1y, k2x, k2y)``).
 
     Parameters
     ----------
     fit : LatticeFit
-        Its ``cov`` is the covariance of ``(phi1, phi2, theta, kappa)`` (rad, rad, rad, rad/px).
+        Its ``cov`` is the covariance of ``(phi1, phi2, theta, kappa)`` (rad, rad, rad,
+        rad/px), or of the affine parameters; then ``theta`` and the pixel size are those
+        of the local map ``J = dc/dphi K`` (:func:`phasepose._geometry.local_pose`).
     theta : float
         The reported angle, rad.
     c : numpy.ndarray (2,)
@@ -735,6 +936,17 @@ def pose_covariance_matrix(fit: LatticeFit, theta: float, c: np.ndarray, period_
     """
     R = rotation_matrix(theta)
     dR = rotation_derivative(theta)
+    if fit.carriers is not None:
+        # theta and the pixel size are functions of J = A K alone; dJ = A dK
+        A = np.asarray(dc_dphi, dtype=float)
+        dth, dsc = local_pose_derivatives(A @ fit.carriers)
+        dth_dk, dsc_dk = (A.T @ dth).ravel(), (A.T @ dsc).ravel()  # by (k1x, k1y, k2x, k2y)
+        T = np.zeros((4, 6))
+        T[:2, :2] = -R @ A
+        T[:2, 2:] = np.outer(-dR @ c, dth_dk)
+        T[2, 2:] = dth_dk
+        T[3, 2:] = dsc_dk
+        return T @ fit.cov @ T.T
     J = np.zeros((4, 4))
     J[:2, :2] = -R @ dc_dphi
     J[:2, 2] = -dR @ c
@@ -743,9 +955,57 @@ def pose_covariance_matrix(fit: LatticeFit, theta: float, c: np.ndarray, period_
     return J @ fit.cov @ J.T
 
 
+def field_model(fit: LatticeFit, dc_dphi: np.ndarray) -> FieldModel:
+    """The :class:`~phasepose.FieldModel` of a fit: the local map ``J = dc/dphi K`` and its affine part.
+
+    Parameters
+    ----------
+    fit : LatticeFit
+        Rigid or affine, checked.
+    dc_dphi : numpy.ndarray (2, 2)
+        Derivative of the pattern point at the image centre by the phases, um/rad.
+
+    Returns
+    -------
+    FieldModel
+        With standard uncertainties from the fit's covariance (those of the strains by
+        central differences: they are smooth functions of ``J``).
+    """
+    A = np.asarray(dc_dphi, dtype=float)
+    K = fit.carrier_matrix()
+    J = A @ K
+    # covariance of vec(J) (row-major) from that of the carriers: d vec(J) = kron(A, I) d vec(K)
+    if fit.carriers is None:
+        c, s = math.cos(fit.theta), math.sin(fit.theta)
+        D = np.stack([(fit.kappa * np.array([[-s, c], [-c, -s]])).ravel(), np.array([[c, s], [-s, c]]).ravel()], 1)
+        cov_k = D @ fit.cov[2:4, 2:4] @ D.T
+    else:
+        cov_k = fit.cov[2:, 2:]
+    L = np.kron(A, np.eye(2))
+    cov_j = L @ cov_k @ L.T
+    lp = local_pose(J)
+    sig_j = np.sqrt(np.maximum(np.diag(cov_j), 0.0)).reshape(2, 2)
+    strains = {"anisotropy": 0.0, "shear": 0.0, "sigma_anisotropy": math.nan, "sigma_shear": math.nan,
+               "tilt_rad": 0.0, "tilt_direction_rad": 0.0}
+    if fit.carriers is not None:
+        h = 1e-6 * float(np.max(np.abs(J)))
+        grad = np.empty((2, 4))
+        for k in range(4):
+            dJ = np.zeros(4)
+            dJ[k] = h
+            up, down = local_pose(J + dJ.reshape(2, 2)), local_pose(J - dJ.reshape(2, 2))
+            grad[:, k] = [(up.anisotropy - down.anisotropy) / (2 * h), (up.shear - down.shear) / (2 * h)]
+        sig = np.sqrt(np.maximum(np.diag(grad @ cov_j @ grad.T), 0.0))
+        strains = {"anisotropy": lp.anisotropy, "shear": lp.shear, "sigma_anisotropy": float(sig[0]),
+                   "sigma_shear": float(sig[1]), "tilt_rad": lp.tilt, "tilt_direction_rad": lp.tilt_direction}
+    return FieldModel(model=fit.field, jacobian_um_per_px=tuple(tuple(float(v) for v in r) for r in J),
+                      sigma_jacobian_um_per_px=tuple(tuple(float(v) for v in r) for r in sig_j),
+                      score=float(fit.score), score_threshold=_AFFINE_THRESHOLD, **strains)
+
+
 def pose_measurement(c: np.ndarray, theta: float, pixel_um: float, cov_pose: np.ndarray, cov_c: np.ndarray,
                      fit: LatticeFit, *, period_px: float, n_pixels: float,
-                     decoding: DecodingInfo | None = None) -> Measurement:
+                     decoding: DecodingInfo | None = None, dc_dphi: np.ndarray | None = None) -> Measurement:
     """The :class:`~phasepose.Measurement` of a pose.
 
     Parameters
@@ -768,6 +1028,9 @@ def pose_measurement(c: np.ndarray, theta: float, pixel_um: float, cov_pose: np.
         Pixels fitted (the number of periods in view is counted over their square root).
     decoding : DecodingInfo, optional
         The decoding of a coded target (then the pose is absolute).
+    dc_dphi : numpy.ndarray (2, 2), optional
+        Derivative of ``c`` by the fit's phases (um/rad), for the field model
+        (:func:`field_model`); None: the measurement has none.
 
     Returns
     -------
@@ -776,7 +1039,7 @@ def pose_measurement(c: np.ndarray, theta: float, pixel_um: float, cov_pose: np.
     t = -rotation_matrix(theta) @ c
     sig = np.sqrt(np.maximum(np.diag(cov_pose), 0.0))
     sig_c = np.sqrt(np.maximum(np.diag(cov_c), 0.0))
-    return Measurement(
+    m = Measurement(
         x_um=float(t[0]), y_um=float(t[1]), theta_rad=float(theta), pixel_size_um=float(pixel_um),
         sigma_x_um=float(sig[0]), sigma_y_um=float(sig[1]), sigma_theta_rad=float(sig[2]),
         sigma_pixel_size_um=float(sig[3]), absolute=decoding is not None, period_px=period_px,
@@ -784,3 +1047,4 @@ def pose_measurement(c: np.ndarray, theta: float, pixel_um: float, cov_pose: np.
         n_periods=float(math.sqrt(n_pixels)) * fit.kappa / (2 * math.pi), decoding=decoding,
         sigma_center_u_um=float(sig_c[0]), sigma_center_v_um=float(sig_c[1]),
     )
+    return m if dc_dphi is None else with_field(m, field_model(fit, dc_dphi))

@@ -140,9 +140,9 @@ def test_newton_converges_in_fewer_passes_to_the_same_fit(growth, cross, monkeyp
     # dots alone converge in 4 Gauss-Newton passes: tests/test_harmonic_selection.py.)
     fit_periodic = sys.modules["phasepose._periodic"].fit_periodic
     img = _misfit_lattice(growth=growth, cross=cross)
-    fit = fit_periodic(img, weighting="uniform")[0]
+    fit = fit_periodic(img, weighting="uniform", field="rigid")[0]
     monkeypatch.setattr(lf, "_NEWTON_CONTRACTION", math.inf)  # Gauss-Newton only
-    ref = fit_periodic(img, weighting="uniform")[0]
+    ref = fit_periodic(img, weighting="uniform", field="rigid")[0]
     assert fit.iterations < ref.iterations
     sigma = np.sqrt(np.diag(fit.cov))
     d = np.r_[fit.phi - ref.phi, fit.theta - ref.theta, fit.kappa - ref.kappa]
@@ -158,7 +158,7 @@ def test_newton_stays_out_of_fits_that_converge_fast(monkeypatch):
     monkeypatch.setattr(passes, "curvature_sums", lambda *a: calls.append(1) or real(*a))
     fit_periodic = sys.modules["phasepose._periodic"].fit_periodic
     for growth in (0.0, 0.02):
-        fit_periodic(_misfit_lattice(growth=growth), weighting="uniform")
+        fit_periodic(_misfit_lattice(growth=growth), weighting="uniform", field="rigid")
     assert not calls
 
 

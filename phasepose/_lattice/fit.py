@@ -1,6 +1,10 @@
 """Weighted least-squares fit of the lattice model: phases, rotation, scale, harmonics.
 
-The model is that of :mod:`phasepose._lattice.model`. With uniform weights the fit is the
+The model is that of :mod:`phasepose._lattice.model`, rigid (one rotation and one scale:
+``(phi1, phi2, theta, kappa)``) or affine (the two carrier vectors free: ``(phi1, phi2, k1x,
+k1y, k2x, k2y)``; plane waves stay plane waves, so every pass is the same). A rigid fit
+also makes the score test of the affine model (:func:`phasepose._lattice.hessian.affine_score`)
+from its last pass's sums, at no cost in passes. With uniform weights the fit is the
 maximum-likelihood estimator under white Gaussian noise, and for a cosine lattice (four
 components) the model is exact, so the fit has no bias at all.
 
@@ -31,12 +35,14 @@ import numpy as np
 from . import hessian, model, noise, passes
 from .newton import newton_step, residual_curvature
 
-__all__ = ["LatticeFit", "fit_lattice", "carrier_snr", "WEIGHTINGS"]
+__all__ = ["LatticeFit", "fit_lattice", "carrier_snr", "WEIGHTINGS", "FIELD_MODELS"]
 
 log = logging.getLogger(__name__)
 
 #: The values of ``fit_lattice``'s ``weighting`` (the words of :func:`phasepose.measure`).
 WEIGHTINGS = ("auto", "uniform")
+#: The lattice models that ``fit_lattice`` fits (its ``field``).
+FIELD_MODELS = ("rigid", "affine")
 
 
 @dataclass
@@ -48,18 +54,21 @@ class LatticeFit:
     phi : ndarray (2,)
         Phases of the two fundamental carriers at the image centre, rad.
     theta : float
-        Direction of the first carrier (camera frame), rad.
+        Direction of the first carrier (camera frame), rad; for an affine fit that of the
+        carriers' nearest rotation (``K = kappa Q P``, :attr:`carriers`).
     kappa : float
-        Carrier wavenumber, rad/px (period ``2 pi / kappa`` px).
+        Carrier wavenumber, rad/px (period ``2 pi / kappa`` px); for an affine fit
+        ``sqrt(det K)``.
     a0 : float
         Mean level of the model (grey levels).
     orders : ndarray (M, 2) of int
         Harmonic orders ``(n1, n2)`` of the components.
     amps : ndarray (M,)
         Signed amplitudes of the components (grey levels).
-    cov : ndarray (4, 4)
+    cov : ndarray (4, 4) or (6, 6)
         Covariance of ``(phi1, phi2, theta, kappa)`` (residual variance times inverse
-        Hessian; rad^2, rad/px for ``kappa``); NaN for a start without a noise sample.
+        Hessian; rad^2, rad/px for ``kappa``), or of ``(phi1, phi2, k1x, k1y, k2x, k2y)``
+        for an affine fit; NaN for a start without a noise sample.
     sigma_amps : ndarray (M,)
         Standard uncertainty of the amplitudes (grey levels).
     residual_rms : float
@@ -79,6 +88,17 @@ class LatticeFit:
         RMS of the residual's noise part, the lattice-periodic misfit removed (grey levels).
     contraction : float
         Largest ratio of successive cheap Gauss-Newton steps seen (NaN: none).
+    carriers : ndarray (2, 2) or None
+        Affine fit: the carrier vectors ``k1, k2`` as rows, rad/px (the phase of order
+        ``n`` is ``n @ (K @ xi + phi)``). None for a rigid fit (``K = kappa R(theta)^T``).
+    score : float
+        Rigid fit: the score statistic of the affine model at its last pass
+        (:func:`phasepose._lattice.hessian.affine_score`; chi-square with 2 degrees of
+        freedom on a rigid lattice); NaN without a noise level. An affine fit chosen by
+        that test carries the rigid fit's (NaN: none).
+    strain : ndarray (2,) or None
+        Rigid fit: the one-step estimate of the (anisotropic scale, shear) strains that
+        goes with ``score``, dimensionless.
     """
 
     phi: np.ndarray
@@ -97,6 +117,18 @@ class LatticeFit:
     weighted: bool = False
     noise_rms: float = math.nan
     contraction: float = math.nan
+    carriers: np.ndarray | None = None
+    score: float = math.nan
+    strain: np.ndarray | None = None
+
+    @property
+    def field(self) -> str:
+        """``"affine"`` when the carriers were fitted freely, else ``"rigid"``."""
+        return "rigid" if self.carriers is None else "affine"
+
+    def carrier_matrix(self) -> np.ndarray:
+        """The carrier vectors as rows (2, 2), rad/px, rigid or affine."""
+        return model.carrier_matrix(self.kappa, self.theta) if self.carriers is None else self.carriers.copy()
 
 
 def carrier_snr(fit: LatticeFit) -> float:
@@ -149,8 +181,17 @@ _TRUST_RADIUS = 0.5
 
 def _step_size(dp, p, grid: model.Grid) -> float:
     """The largest phase change a parameter step makes (rad): the phases, the rotation at
-    the field's edge, and kappa relative."""
+    the field's edge, and kappa relative; for affine parameters the carriers' change at
+    the field's edge."""
+    if len(dp) == 6:
+        return max(abs(dp[0]), abs(dp[1]), float(np.max(np.abs(dp[2:]))) * grid.half_width)
     return max(abs(dp[0]), abs(dp[1]), abs(dp[2]) * grid.half_width, abs(dp[3] / p[3]))
+
+
+def _polar_carriers(K: np.ndarray) -> tuple[float, float]:
+    """``(kappa, theta)`` of carriers ``K``: ``sqrt(det K)`` and the angle of the nearest
+    rotation, ``K = kappa R(theta)^T`` for a rigid lattice."""
+    return math.sqrt(abs(float(np.linalg.det(K)))), math.atan2(K[0, 1] - K[1, 0], K[0, 0] + K[1, 1])
 
 
 @dataclass(frozen=True)
@@ -166,8 +207,11 @@ class _Options:
     finish: bool = True
     sample_noise: bool = True
     first_final: bool = False
+    field: str = "rigid"
 
     def __post_init__(self):
+        if self.field not in FIELD_MODELS:
+            raise ValueError(f"field must be 'rigid' or 'affine' (got {self.field!r})")
         if self.weighting not in WEIGHTINGS:
             hint = (" (uniform weights without a variance model: weighting='uniform', estimate_variance=False)"
                     if self.weighting == "none" else "")
@@ -193,7 +237,7 @@ class _Iteration:
     grid: model.Grid
     orders: np.ndarray
     options: _Options
-    p: np.ndarray  # (phi1, phi2, theta, kappa): rad, rad, rad, rad/px
+    p: np.ndarray  # (phi1, phi2, theta, kappa): rad, rad, rad, rad/px; affine: (phi1, phi2, k1x, k1y, k2x, k2y)
     a0: float
     amps: np.ndarray
     bases: model.Bases | None  # at ``p``; None: made when the next pass needs them
@@ -220,22 +264,47 @@ class _Iteration:
     last_final: tuple | None = None  # (step, whether a Newton step) of the last final pass
     before: tuple | None = None  # the parameters and bases before the last step (for a start's noise)
     damped: int = 0  # steps cut to the trust radius
+    score_pass: tuple | None = None  # rigid: what the last pass gives the affine score test
 
     def __post_init__(self):
-        self.omega = model.component_frequencies(self.orders, self.p[3], self.p[2])
+        self.omega = self.frequencies()
         self.Phi = self.orders @ self.p[:2]
         self.final = self.options.first_final
         c = self.options.contraction
         self.rho = None if c is None else max(float(c), _MIN_CONTRACTION)
 
+    @property
+    def affine(self) -> bool:
+        """Whether the carrier vectors are free (``p`` has six entries)."""
+        return len(self.p) == 6
+
+    def frequencies(self) -> np.ndarray:
+        """The components' frequencies at the current parameters, rad/px."""
+        if self.affine:
+            return self.orders @ self.p[2:].reshape(2, 2)
+        return model.component_frequencies(self.orders, self.p[3], self.p[2])
+
+    def make_bases(self) -> model.Bases:
+        """The components' plane-wave factors at the current parameters."""
+        return _bases(self.orders, self.p, self.grid)
+
+    def design(self) -> np.ndarray:
+        """The pose design at the current parameters (:mod:`phasepose._lattice.hessian`)."""
+        if self.affine:
+            return hessian.affine_design(self.orders)
+        return hessian.pose_design(self.orders, self.omega, self.p[3])
+
     @classmethod
-    def start(cls, image, grid, orders, *, kappa, theta, phi, amps, a0, noise_var, variance, options):
+    def start(cls, image, grid, orders, *, kappa, theta, phi, amps, a0, noise_var, variance, options, carriers=None):
         """The starting state: the parameters given, and projections of the image for any
         left out (the phases from the fundamentals', the levels by projection)."""
         M = orders.shape[0]
         p = np.array([0.0, 0.0, float(theta), float(kappa)]) if phi is None else np.array(
             [phi[0], phi[1], float(theta), float(kappa)])
-        bases = model.component_bases(orders, p[3], p[2], grid)
+        if options.field == "affine":
+            K = model.carrier_matrix(kappa, theta) if carriers is None else np.asarray(carriers, dtype=float)
+            p = np.concatenate([p[:2], K.ravel()])
+        bases = _bases(orders, p, grid)
         # ``image`` comes masked (zero where the weights are): the taper is applied on the
         # column and row factors of every projection.
         n_w = grid.moments[0, 0]
@@ -254,7 +323,8 @@ class _Iteration:
         return cls(image=image, grid=grid, orders=orders, options=options, p=p, a0=float(a0),
                    amps=np.asarray(amps, dtype=float).copy(), bases=bases, projected=projected,
                    variance=variance, scale=noise_var,
-                   occupancy=hessian.phase_occupancy(grid, p[3], p[2], p[:2]),
+                   occupancy=hessian.phase_occupancy(grid, p[3], p[2], p[:2],
+                                                     carriers=p[2:].reshape(2, 2) if len(p) == 6 else None),
                    dof=max(grid.n - (5 + M), 1.0))
 
     def sample_noise(self, a0, amps, Phi, p, bases, target=noise.NOISE_SAMPLE):
@@ -274,7 +344,7 @@ class _Iteration:
         Newton's residual-curvature terms are wanted."""
         self.iterations += 1
         if self.bases is None:
-            self.bases = model.component_bases(self.orders, self.p[3], self.p[2], self.grid)
+            self.bases = self.make_bases()
         c = self.options.contraction
         self.slow = max(self.observed + ([] if c is None else [float(c)]), default=0.0)
         # Newton's terms where Gauss-Newton has contracted slowly (a large structured
@@ -317,10 +387,12 @@ class _Iteration:
         """Solve the normal equations (or Newton's, with ``curvature``) and move the
         parameters by the step."""
         S, Sx, Sy, Ssum = sums
-        G = hessian.pose_design(self.orders, self.omega, self.p[3])
+        G = self.design()
         g = hessian.pose_gradient(self.amps, G, S, Sx, Sy)
         cells = hessian.cell_averages(self.a0, self.amps, self.orders, self.variance if self.weighted else None,
                                       self.occupancy)
+        if not self.affine:  # the affine score test at this pass's parameters (made in ``result``)
+            self.score_pass = (self.amps.copy(), float(self.p[3]), float(self.p[2]), (S, Sx, Sy), cells)
         Hp, Ha = hessian.hessians(self.amps, G, self.grid.moments, cells)
         Hinv = np.linalg.inv(Hp)
         dp = Hinv @ g
@@ -351,7 +423,7 @@ class _Iteration:
         self.p += dp
         self.a0 += da[0]
         self.amps += da[1:]
-        self.omega = model.component_frequencies(self.orders, self.p[3], self.p[2])
+        self.omega = self.frequencies()
         self.bases = None  # the factors at the new parameters, made when the next pass needs them
         self.Phi = self.orders @ self.p[:2]
         step = _Step(_step_size(dp, self.p, self.grid),
@@ -429,21 +501,39 @@ class _Iteration:
         """The fit, with the covariance at the last parameters."""
         M = self.orders.shape[0]
         scale = self.scale if self.scale is not None else 0.0
+        P = len(self.p)
         if not self.options.finish and not self.options.sample_noise:  # a start alone: no covariance (NaN)
-            cov, sigma_amps = np.full((4, 4), math.nan), np.full(M, math.nan)
+            cov, sigma_amps = np.full((P, P), math.nan), np.full(M, math.nan)
         else:
-            G = hessian.pose_design(self.orders, self.omega, self.p[3])
+            G = self.design()
             cells = hessian.cell_averages(self.a0, self.amps, self.orders, self.variance if self.weighted else None,
                                           self.occupancy)
             cov, sigma_amps = hessian.covariance(self.amps, G, self.grid, cells, scale)
         ss, n = self.ss, self.grid.n
+        score, strain, carriers = math.nan, None, None
+        if self.affine:
+            carriers = self.p[2:].reshape(2, 2).copy()
+            kappa, theta = _polar_carriers(carriers)
+        else:
+            kappa, theta = float(self.p[3]), float(self.p[2])
+            if self.score_pass is not None and self.scale is not None:
+                amps, k_, t_, sums, cells_ = self.score_pass
+                score, strain = hessian.affine_score(amps, self.orders, k_, t_, sums, self.grid, cells_, self.scale)
         return LatticeFit(
-            phi=self.p[:2].copy(), theta=float(self.p[2]), kappa=float(self.p[3]), a0=float(self.a0),
+            phi=self.p[:2].copy(), theta=theta, kappa=kappa, a0=float(self.a0),
             orders=self.orders, amps=self.amps, cov=cov, sigma_amps=sigma_amps,
             residual_rms=float(np.sqrt(ss / n)) if ss == ss else math.nan, n_pixels=n,
             iterations=self.iterations, converged=self.converged, variance=self.variance, weighted=self.weighted,
             noise_rms=self.noise_rms, contraction=max(self.observed) if self.observed else math.nan,
+            carriers=carriers, score=score, strain=strain,
         )
+
+
+def _bases(orders, p, grid: model.Grid) -> model.Bases:
+    """The components' plane-wave factors at the parameters ``p`` (rigid or affine)."""
+    if len(p) == 6:
+        return model.component_bases(orders, 0.0, 0.0, grid, carriers=p[2:].reshape(2, 2))
+    return model.component_bases(orders, p[3], p[2], grid)
 
 
 def fit_lattice(
@@ -469,6 +559,8 @@ def fit_lattice(
     finish: bool = True,
     sample_noise: bool = True,
     first_final: bool = False,
+    field: str = "rigid",
+    carriers: np.ndarray | None = None,
 ) -> LatticeFit:
     """Gauss-Newton fit of the lattice model to ``image`` (float32, mean-subtracted preferred).
 
@@ -542,6 +634,11 @@ def fit_lattice(
     first_final : bool
         Make the first pass a final (synthesising) one: the start is already within the
         noise of the optimum (e.g. from a fit of a binned copy of the image).
+    field : {"rigid", "affine"}
+        The lattice model: one rotation and one scale, or the two carrier vectors free.
+    carriers : ndarray (2, 2) or None
+        ``field="affine"``: the starting carrier vectors (rows, rad/px), e.g. of an
+        affine fit of a smaller region; None: those of ``kappa`` and ``theta``.
 
     Returns
     -------
@@ -550,15 +647,16 @@ def fit_lattice(
     Raises
     ------
     ValueError
-        For a ``weighting`` other than ``"auto"`` or ``"uniform"``.
+        For a ``weighting`` other than ``"auto"`` or ``"uniform"``, a ``field`` other than
+        ``"rigid"`` or ``"affine"``.
     """
     options = _Options(weighting=weighting, estimate_variance=estimate_variance, max_iter=max_iter, tol=tol,
                        noise_tol=noise_tol, contraction=contraction, finish=finish, sample_noise=sample_noise,
-                       first_final=first_final)
+                       first_final=first_final, field=field)
     orders = np.asarray(orders, dtype=int)
     grid = model.Grid(grid_xi[0], grid_xi[1], weights, taper)
     fit = _Iteration.start(image, grid, orders, kappa=kappa, theta=theta, phi=phi, amps=amps, a0=a0,
-                           noise_var=noise_var, variance=variance, options=options)
+                           noise_var=noise_var, variance=variance, options=options, carriers=carriers)
     while fit.iterations < options.max_iter:
         newton = fit.begin_pass()
         sums, curvature = fit.final_pass(newton) if fit.final else fit.cheap_pass(newton)

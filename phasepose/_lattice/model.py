@@ -24,7 +24,7 @@ import numpy as np
 
 from .._threads import split_rows
 
-__all__ = ["Grid", "Bases", "component_bases", "component_frequencies", "wrap_frequencies",
+__all__ = ["Grid", "Bases", "component_bases", "component_frequencies", "carrier_matrix", "wrap_frequencies",
            "alias_separations", "phase_identifiable", "edge_taper", "synthesis_factors", "phase_rotation",
            "phase_bins", "CELL_BINS", "cell_trig", "model_minimum"]
 
@@ -48,6 +48,27 @@ def component_frequencies(orders: np.ndarray, kappa: float, theta: float) -> np.
     """
     c, s = kappa * math.cos(theta), kappa * math.sin(theta)
     return np.asarray(orders, dtype=float) @ np.array([[c, s], [-s, c]])
+
+
+def carrier_matrix(kappa: float, theta: float) -> np.ndarray:
+    """The two carrier vectors of a rigid lattice, as rows.
+
+    Parameters
+    ----------
+    kappa : float
+        Carrier wavenumber, rad/px.
+    theta : float
+        Direction of the first carrier, rad.
+
+    Returns
+    -------
+    ndarray (2, 2)
+        ``K = kappa R(theta)^T``: rows ``k1 = kappa (cos, sin)``, ``k2 = kappa (-sin, cos)``,
+        rad/px. The phase of order ``n`` is ``n @ K @ xi + n @ phi`` for any lattice, rigid or
+        affine.
+    """
+    c, s = kappa * math.cos(theta), kappa * math.sin(theta)
+    return np.array([[c, s], [-s, c]])
 
 
 def wrap_frequencies(w: np.ndarray) -> np.ndarray:
@@ -336,7 +357,7 @@ def _plane_waves(coord: np.ndarray, freqs: np.ndarray, spacing: float | None | b
     return out.reshape(nb * B, -1)[:n]
 
 
-def component_bases(orders: np.ndarray, kappa: float, theta: float, grid: Grid) -> Bases:
+def component_bases(orders: np.ndarray, kappa: float, theta: float, grid: Grid, carriers=None) -> Bases:
     """Row and column plane-wave factors (cos, sin) of the components over a grid.
 
     Parameters
@@ -349,6 +370,9 @@ def component_bases(orders: np.ndarray, kappa: float, theta: float, grid: Grid) 
         Direction of the first carrier, rad.
     grid : Grid
         The pixel grid.
+    carriers : ndarray (2, 2) or None
+        The carrier vectors as rows (rad/px) of an affine lattice; then ``kappa`` and
+        ``theta`` are not used. None: the rigid lattice of ``kappa`` and ``theta``.
 
     Returns
     -------
@@ -356,12 +380,15 @@ def component_bases(orders: np.ndarray, kappa: float, theta: float, grid: Grid) 
         The factors at zero phase (the phases ``Phi = orders @ phi`` are applied by the
         passes).
     """
-    c, s = math.cos(theta), math.sin(theta)
     orders = np.asarray(orders)
     M = orders.shape[0]
     # frequencies of the components along x (columns) and y (rows), rad/px
-    wx = kappa * (orders[:, 0] * c - orders[:, 1] * s)
-    wy = kappa * (orders[:, 0] * s + orders[:, 1] * c)
+    if carriers is None:
+        c, s = math.cos(theta), math.sin(theta)
+        wx = kappa * (orders[:, 0] * c - orders[:, 1] * s)
+        wy = kappa * (orders[:, 0] * s + orders[:, 1] * c)
+    else:
+        wx, wy = (orders @ np.asarray(carriers, dtype=float)).T
 
     def factors(coord, freqs, spacing):
         wave = _plane_waves(coord, freqs, spacing)
@@ -447,8 +474,9 @@ def phase_bins(xs, ys, p, n: int) -> np.ndarray:
         Column coordinates, px.
     ys : ndarray (H,)
         Row coordinates, px.
-    p : sequence of 4 floats
-        ``(phi1, phi2, theta, kappa)``: rad, rad, rad, rad/px.
+    p : sequence of 4 or 6 floats
+        ``(phi1, phi2, theta, kappa)`` (rad, rad, rad, rad/px) of a rigid lattice, or
+        ``(phi1, phi2, k1x, k1y, k2x, k2y)`` (rad, rad, then rad/px) of an affine one.
     n : int
         Bins per phase, a power of two.
 
@@ -458,7 +486,7 @@ def phase_bins(xs, ys, p, n: int) -> np.ndarray:
         Flat index ``i1 * n + i2`` per pixel, rows first (``intp``, which ``bincount`` and
         ``take`` use without a conversion of their own).
     """
-    c, s = math.cos(p[2]), math.sin(p[2])
+    c, s = (math.cos(p[2]), math.sin(p[2])) if len(p) == 4 else (0.0, 0.0)
     bits = int(n).bit_length() - 1
     turns = 2.0**32 / (2 * math.pi)  # fixed-point units per radian
 
@@ -470,8 +498,12 @@ def phase_bins(xs, ys, p, n: int) -> np.ndarray:
         b >>= 32 - bits
         return b
 
-    b1 = bins(p[3] * c * xs + p[0], p[3] * s * ys)
-    b2 = bins(-p[3] * s * xs + p[1], p[3] * c * ys)
+    if len(p) == 6:
+        b1 = bins(p[2] * xs + p[0], p[3] * ys)
+        b2 = bins(p[4] * xs + p[1], p[5] * ys)
+    else:
+        b1 = bins(p[3] * c * xs + p[0], p[3] * s * ys)
+        b2 = bins(-p[3] * s * xs + p[1], p[3] * c * ys)
     b1 <<= bits
     b1 |= b2
     return b1.ravel().astype(np.intp)

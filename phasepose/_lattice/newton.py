@@ -20,6 +20,7 @@ design of :func:`phasepose._lattice.hessian.pose_design`):
 - pose-pose: ``sum_m a_m [ G_m Re(S2_m) G_m^T + sum w r sin(Psi_m) d2Psi_m/dp dq ]``,
   with ``S2_m`` the 3 x 3 moments ``[[S, Sx, Sy], [Sx, Sxx, Sxy], [Sy, Sxy, Syy]]``, and
   ``d2Psi/dtheta2 = -omega . xi``, ``d2Psi/dtheta dkappa = (R90 omega) . xi / kappa``;
+  (the affine parameters, on which the phases depend linearly, have no such terms);
 - pose-amplitude ``a_m``: ``sum w r sin(Psi_m) dPsi_m/dp``;
 - amplitude-amplitude and anything with ``a0``: none (the model is linear in them).
 """
@@ -45,22 +46,26 @@ def residual_curvature(amps, orders, omega, kappa: float, G, S, Sx, Sy, Sxx, Sxy
         Camera-frame frequencies of the components, rad/px.
     kappa : float
         Carrier wavenumber, rad/px.
-    G : ndarray (M, 4, 3)
-        The pose design (:func:`phasepose._lattice.hessian.pose_design`).
+    G : ndarray (M, P, 3)
+        The pose design: rigid, ``P = 4`` (:func:`phasepose._lattice.hessian.pose_design`),
+        or affine, ``P = 6`` (:func:`phasepose._lattice.hessian.affine_design`).
     S, Sx, Sy, Sxx, Sxy, Syy : ndarray (M,) complex
         ``sum w r m e^{i Psi_m}`` for the moments ``m = 1, x, y, x^2, x y, y^2`` (grey
         levels times px^0 .. px^2).
 
     Returns
     -------
-    R : (4, 4)
-        Pose-pose terms, for ``(phi1, phi2, theta, kappa)``.
-    C : (4, M)
+    R : (P, P)
+        Pose-pose terms, for the pose parameters of ``G``.
+    C : (P, M)
         Pose-amplitude terms (the Hessian block of the pose against ``a_1 .. a_M``).
     """
     wx, wy = omega[:, 0], omega[:, 1]
     moments = np.array([[S, Sx, Sy], [Sx, Sxx, Sxy], [Sy, Sxy, Syy]]).real  # (3, 3, M)
     R = np.einsum("m,mpa,abm,mqb->pq", amps, G, moments, G)
+    if G.shape[1] == 6:  # affine: the phases are linear in the parameters
+        C = np.einsum("mpa,am->pm", G, np.array([S, Sx, Sy]).imag)
+        return R, C
     R[2, 2] += float(np.sum(amps * (-wx * Sx - wy * Sy).imag))
     cross = float(np.sum(amps * (-wy * Sx + wx * Sy).imag)) / kappa
     R[2, 3] += cross
@@ -78,28 +83,29 @@ def newton_step(Hp, Ha, R, C, g, ga):
 
     Parameters
     ----------
-    Hp : ndarray (4, 4)
-        Gauss-Newton Hessian of the pose ``(phi1, phi2, theta, kappa)``.
+    Hp : ndarray (P, P)
+        Gauss-Newton Hessian of the pose parameters.
     Ha : ndarray (1+M, 1+M)
         Gauss-Newton Hessian of ``(a0, a_1 .. a_M)``.
-    R, C : ndarray (4, 4), (4, M)
+    R, C : ndarray (P, P), (P, M)
         The residual-curvature terms (:func:`residual_curvature`).
-    g, ga : ndarray (4,), (1+M,)
+    g, ga : ndarray (P,), (1+M,)
         Negative gradients of ``F`` for the pose and the linear parameters.
 
     Returns
     -------
     (dp, da) or None
-        The steps of the pose (rad, rad, rad, rad/px) and of ``(a0, a_1 .. a_M)`` (grey
-        levels); None where the Hessian is not positive definite (far from the optimum,
-        where only Gauss-Newton is safe).
+        The steps of the pose (rad, rad, rad, rad/px; or rad, rad and rad/px for affine
+        parameters) and of ``(a0, a_1 .. a_M)`` (grey levels); None where the Hessian is
+        not positive definite (far from the optimum, where only Gauss-Newton is safe).
     """
-    n = 4 + Ha.shape[0]
+    P = Hp.shape[0]
+    n = P + Ha.shape[0]
     H = np.zeros((n, n))
-    H[:4, :4] = Hp + R
-    H[4:, 4:] = Ha
-    H[:4, 5:] = C
-    H[5:, :4] = C.T
+    H[:P, :P] = Hp + R
+    H[P:, P:] = Ha
+    H[:P, P + 1:] = C
+    H[P + 1:, :P] = C.T
     # Equilibrate before the test: the blocks' scales differ by many orders of magnitude.
     d = 1.0 / np.sqrt(np.abs(np.diag(H)))
     Hs = H * d[:, None] * d[None, :]
@@ -108,4 +114,4 @@ def newton_step(Hp, Ha, R, C, g, ga):
     except np.linalg.LinAlgError:
         return None
     x = scipy.linalg.cho_solve(factor, np.concatenate([g, ga]) * d) * d
-    return x[:4], x[4:]
+    return x[:P], x[P:]

@@ -56,7 +56,7 @@ class Cells:
 
 
 def cell_frame(fit: LatticeFit) -> np.ndarray:
-    """Unit vectors of the fit's two carriers.
+    """The fit's two carriers over their mean wavenumber.
 
     Parameters
     ----------
@@ -65,9 +65,18 @@ def cell_frame(fit: LatticeFit) -> np.ndarray:
     Returns
     -------
     numpy.ndarray, shape (2, 2)
-        The carriers' unit vectors as rows (pixel frame): ``R(theta)^T``.
+        The carriers as rows (pixel frame) over ``kappa``: ``R(theta)^T`` for a rigid
+        fit, ``K / kappa`` for an affine one (``kappa = sqrt(det K)``).
     """
+    if fit.carriers is not None:
+        return fit.carriers / fit.kappa
     return rotation_matrix(fit.theta).T.copy()
+
+
+def _to_pixels(fit: LatticeFit, Q: np.ndarray) -> np.ndarray:
+    """The matrix ``M`` with ``pixel offset = v @ M`` for a lattice-frame offset ``v`` (px):
+    ``Q^-T``, which is ``Q`` for a rigid fit."""
+    return Q if fit.carriers is None else np.linalg.inv(Q).T
 
 
 def cell_indices(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice):
@@ -179,8 +188,9 @@ def read_cells(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice, dot_fr
     x0, y0 = xi_x[0], xi_y[0]
     m1, m2 = cell_indices(prep, fit, rows, cols)
     M1, M2 = np.meshgrid(m1, m2)
-    # cell centre: psi = 2 pi m  =>  xi = Q^T (2 pi m - phi) / kappa
-    cen = (np.stack([2 * math.pi * M1 - fit.phi[0], 2 * math.pi * M2 - fit.phi[1]], axis=-1) / kappa) @ Q
+    # cell centre: psi = 2 pi m  =>  xi = Q^-1 (2 pi m - phi) / kappa (Q^-1 = Q^T when rigid)
+    Qi = _to_pixels(fit, Q)
+    cen = (np.stack([2 * math.pi * M1 - fit.phi[0], 2 * math.pi * M2 - fit.phi[1]], axis=-1) / kappa) @ Qi
     col = cen[..., 0] - x0
     row = cen[..., 1] - y0
     margin = 0.5 * period + 1.0
@@ -191,7 +201,7 @@ def read_cells(prep: Prepared, fit: LatticeFit, rows: slice, cols: slice, dot_fr
     offs_in = [(a, b) for a in (-q, 0.0, q) for b in (-q, 0.0, q)]
     h = 0.5 * period
     offs_bg = [(-h, -h), (-h, h), (h, -h), (h, h)]
-    offs = (np.array(offs_in + offs_bg) @ Q).astype(np.float32)  # pattern-frame offsets -> pixel offsets
+    offs = (np.array(offs_in + offs_bg) @ Qi).astype(np.float32)  # pattern-frame offsets -> pixel offsets
     maps, shape = _offset_maps(col, row, offs), (col.size, len(offs))
     vals = _sample(prep.img, maps, shape, cv2.BORDER_REPLICATE)
     # mean of the dot samples minus mean of the corners, as one product
@@ -279,8 +289,12 @@ def missing_dot_weights(prep: Prepared, fit: LatticeFit, m1, m2, present: np.nda
     c, s = math.cos(fit.theta), math.sin(fit.theta)
     x0, y0 = prep.xi[0][cols.start], prep.xi[1][rows.start]
     k = kappa / (2 * math.pi)
-    A = np.array([[k * c, k * s, (kappa * (c * x0 + s * y0) + fit.phi[0]) / (2 * math.pi) - m1[0]],
-                  [-k * s, k * c, (kappa * (-s * x0 + c * y0) + fit.phi[1]) / (2 * math.pi) - m2[0]]])
+    if fit.carriers is None:
+        A = np.array([[k * c, k * s, (kappa * (c * x0 + s * y0) + fit.phi[0]) / (2 * math.pi) - m1[0]],
+                      [-k * s, k * c, (kappa * (-s * x0 + c * y0) + fit.phi[1]) / (2 * math.pi) - m2[0]]])
+    else:  # the cell coordinates (psi / 2 pi - m0) as an affine function of the pixel
+        K = fit.carriers
+        A = np.column_stack([K / (2 * math.pi), (K @ [x0, y0] + fit.phi) / (2 * math.pi) - [m1[0], m2[0]]])
     src = present.astype(np.float32)
     # nearest cell centre (cv2 rounds to nearest); outside the sampled cells: keep
     w = cv2.warpAffine(src, A, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
