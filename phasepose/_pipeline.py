@@ -617,7 +617,7 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
 
 
 def fit_field(prep: Prepared, crop: CropFit, model: LatticeModel, *, weighting: str, weights=None,
-              masked_image=None, field: str = "rigid") -> LatticeFit:
+              masked_image=None, field: str = "auto") -> LatticeFit:
     """Fit ``model`` to the whole prepared region, from the crop fit.
 
     Parameters

@@ -133,7 +133,9 @@ def test_dust_specks_do_not_produce_a_wrong_index():
 def test_real_image_decodes_to_the_reference():
     cv2 = pytest.importorskip("cv2")
     img = cv2.imread(str(DATA / "megarena-12bit-9um.jpg"), cv2.IMREAD_UNCHANGED)
-    m = phasepose.measure(img, MegarenaPattern(period_um=9.0, code_depth=12))
+    # the reference is a rigid estimator: so is the one compared with it (the default, field="auto",
+    # fits this image's field as affine: the same cells, a centre 0.04 um away)
+    m = phasepose.measure(img, MegarenaPattern(period_um=9.0, code_depth=12), field="rigid")
     # Reference (the Vernier library on the sample image, docs/conventions.md, in our conventions):
     # decoded lines (3870, 2973), pattern point at the centre (34827.522, 26759.970) um.
     assert (m.decoding.col_index, m.decoding.row_index) == (3870, 2973)

@@ -2,14 +2,16 @@
 chooses it, and the local pose it reports (docs/method.md, "The field model").
 
 Oracle: lattices of Gaussian dots evaluated analytically at the pixel centres mapped to the
-pattern by a known affine map ``p(x) = c + J x`` (``J = s R(theta)^T [[1 + a, g], [g,
-1 - a]]``, so the local pose at the image centre is exactly ``c``, ``theta``, and the
-stretch's anisotropy ``a`` and shear ``g``). Dots of sigma 0.2 period have harmonics of
+pattern by a known affine map ``p(x) = c + J x`` (``J = s R(theta)^T [[1 + a, g], [g, 1 -
+a]]``, so the local pose at the image centre is exactly ``c``, ``theta``, and the
+stretch's anisotropy ``a`` and shear ``g``); the renderer is examples/benchmark_field.py's. Dots of sigma 0.2 period have harmonics of
 order n of relative amplitude exp(-0.79 n^2): above the 4th (3e-6) they are below any
 figure tested here, so the model of phasepose describes these images completely.
 """
 
+import importlib.util
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,37 +22,15 @@ from phasepose._geometry import local_pose, rotation_matrix
 from phasepose._lattice import fit_lattice
 from phasepose._pipeline import AFFINE_MIN_DISPLACEMENT_PX
 
+# the renderer of examples/benchmark_field.py: one oracle for the tests and the benchmark
+_spec = importlib.util.spec_from_file_location(
+    "benchmark_field", Path(__file__).resolve().parent.parent / "examples" / "benchmark_field.py")
+_bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_bench)
+affine_render, jacobian = _bench.affine_render, _bench.jacobian
+
 PER = phasepose.PeriodicPattern(period_um=9.0)
 COD = phasepose.MegarenaPattern(period_um=9.0, code_depth=12)
-
-
-def jacobian(s, theta, a=0.0, g=0.0):
-    """The local map (um/px) of pixel size ``s``, rotation ``theta`` and stretch ``(a, g)``."""
-    return s * rotation_matrix(theta).T @ np.array([[1 + a, g], [g, 1 - a]])
-
-
-def affine_render(pattern, J, c, shape, *, amp=1000.0, bg=200.0, noise=0.0, rng=None):
-    """Gaussian dots (sigma 0.2 period) of ``pattern`` at ``p(x) = c + J x``, sampled at the
-    pixel centres (``x`` from the image centre, px), with white Gaussian noise."""
-    H, W = shape
-    X, Y = np.meshgrid(np.arange(W) - (W - 1) / 2.0, np.arange(H) - (H - 1) / 2.0)
-    u = c[0] + J[0, 0] * X + J[0, 1] * Y
-    v = c[1] + J[1, 0] * X + J[1, 1] * Y
-    P = pattern.period_um
-    j0, i0 = np.rint(u / P).astype(np.int64), np.rint(v / P).astype(np.int64)
-    # which dots exist, over the index range in view (one call on the small table)
-    ilo, jlo = i0.min() - 1, j0.min() - 1
-    ii, jj = np.meshgrid(np.arange(ilo, i0.max() + 2), np.arange(jlo, j0.max() + 2), indexing="ij")
-    present = pattern.dot_present(ii, jj)
-    img = np.full(shape, bg)
-    for di in (-1, 0, 1):
-        for dj in (-1, 0, 1):
-            i, j = i0 + di, j0 + dj
-            d2 = (u - j * P) ** 2 + (v - i * P) ** 2
-            img += amp * present[i - ilo, j - jlo] * np.exp(-d2 / (2 * (0.2 * P) ** 2))
-    if noise:
-        img = img + np.random.default_rng(rng).normal(0.0, noise, shape)
-    return img
 
 
 def periodic_error(m, c, s):

@@ -94,7 +94,8 @@ class LatticeFit:
     score : float
         Rigid fit: the score statistic of the affine model at its last pass
         (:func:`phasepose._lattice.hessian.affine_score`; chi-square with 2 degrees of
-        freedom on a rigid lattice); NaN without a noise level. An affine fit chosen by
+        freedom on a rigid lattice); NaN without a noise level and for a start without a
+        noise sample (binned_start). An affine fit chosen by
         that test carries the rigid fit's (NaN: none).
     strain : ndarray (2,) or None
         Rigid fit: the one-step estimate of the (anisotropic scale, shear) strains that
@@ -516,7 +517,8 @@ class _Iteration:
             kappa, theta = _polar_carriers(carriers)
         else:
             kappa, theta = float(self.p[3]), float(self.p[2])
-            if self.score_pass is not None and self.scale is not None:
+            if self.score_pass is not None and self.scale is not None and (self.options.finish
+                                                                           or self.options.sample_noise):
                 amps, k_, t_, sums, cells_ = self.score_pass
                 score, strain = hessian.affine_score(amps, self.orders, k_, t_, sums, self.grid, cells_, self.scale)
         return LatticeFit(
