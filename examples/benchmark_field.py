@@ -24,6 +24,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 
 import numpy as np
@@ -120,6 +121,8 @@ def main() -> None:
     p.add_argument("--trials", type=int, default=3, help="renders per table cell")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
+    # field="rigid" on the strained targets warns that the lattice is not rigid: known here
+    logging.getLogger("phasepose").setLevel(logging.ERROR)
     if args.quick:
         args.false_alarm_trials, args.trials = 20, 1
     print("== 1. False alarms of field='auto' on rigid lattices")

@@ -239,3 +239,18 @@ def test_sheared_coded_target_decodes_right(period_px, a, g):
     assert np.max(np.abs(np.array(m.center_um) - c)) / s < 0.003
     assert abs(m.theta_rad - th) < 20e-6
     assert (m.field.anisotropy, m.field.shear) == pytest.approx((a, g), abs=1e-5)
+
+
+def test_field_columns_in_the_pose_table(tmp_path):
+    # the CSV carries the field model, strains, tilt and score as written by measure_stack
+    frames = np.stack([affine_render(PER, jacobian(0.9, 0.3, 0.003, 0.005), (0.2 * k, 0.0), (160, 192), noise=5.0,
+                                     rng=k) for k in range(2)]).astype(np.float32)
+    res = phasepose.measure_stack(frames, PER, output=str(tmp_path / "poses.csv"))
+    table = phasepose.read_poses(tmp_path / "poses.csv")
+    m = phasepose.measure(frames[0], PER)
+    assert list(table["field_model"]) == ["affine", "affine"]
+    assert table["field_anisotropy"][0] == pytest.approx(m.field.anisotropy, abs=1e-12)
+    assert table["field_shear"][0] == pytest.approx(0.005, abs=1e-5)
+    assert table["field_tilt_rad"][0] == pytest.approx(m.field.tilt_rad, abs=1e-9)
+    assert np.isfinite(table["field_sigma_shear"]).all() and np.isfinite(table["field_score"]).all()
+    assert list(res.table["field_model"]) == ["affine", "affine"]

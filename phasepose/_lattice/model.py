@@ -46,8 +46,7 @@ def component_frequencies(orders: np.ndarray, kappa: float, theta: float) -> np.
     ndarray (M, 2)
         ``(w_x, w_y)`` of each component, rad/px.
     """
-    c, s = kappa * math.cos(theta), kappa * math.sin(theta)
-    return np.asarray(orders, dtype=float) @ np.array([[c, s], [-s, c]])
+    return np.asarray(orders, dtype=float) @ carrier_matrix(kappa, theta)
 
 
 def carrier_matrix(kappa: float, theta: float) -> np.ndarray:
