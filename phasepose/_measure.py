@@ -109,9 +109,10 @@ def measure(
         is then the local one at the image centre (``theta`` the nearest rotation, the
         pixel size the mean scale) and ``m.field`` holds the anisotropy and shear with
         their uncertainties and the target's tilt. ``"auto"`` (default): rigid unless a
-        score test at the rigid fit finds the affine strains significant, with a
-        false-alarm probability of 1e-3 on a rigid lattice, or the rigid model does not
-        hold over the field while the affine one does.
+        score test at the rigid fit finds the affine strains significant (false-alarm
+        probability 1e-3 on a rigid lattice) and large enough to move the field's corners
+        by 0.01 px, or the rigid model does not hold over the field while the affine one
+        does; a rigid choice gives the same result, to the bit, as ``"rigid"``.
 
     Returns
     -------
