@@ -98,7 +98,9 @@ class CodedStages:
     ----------
     prep : Prepared
     crop : CropFit
-        The central crop refitted with its missing dots masked.
+        The central crop refitted with its missing dots masked, the start of the fine fit:
+        the affine one when the field model asked for it, even where the cells were read
+        along the rigid one (its ``fit`` is then not :attr:`fit`).
     model : LatticeModel
         The components to fit to the whole field.
     fit : LatticeFit
@@ -156,14 +158,17 @@ def decode_stages(image, pattern: MegarenaPattern, *, roi, mask, period_range_px
     w = missing_dot_weights(prep, fit, cells.m1, cells.m2, present, window=crop.window)
     crop = fit_crop(prep, fit.kappa, fit.theta, harmonics=harmonics, weighting=weighting, phi=fit.phi,
                     crop_weights=w, window=crop.window)
-    crops = [crop]
+    affine = None
     if field == "affine" or (field == "auto" and affine_supported(crop.fit, crop.xi)):
         affine = affine_crop(prep, crop)
         if affine is None and field == "affine":
             raise PatternNotFoundError("the affine fit of the central crop did not converge")
+    window = read_window(prep.img.shape, 2 * math.pi / crop.fit.kappa, pattern.code_depth)
+    crops = [crop]
+    if affine is not None and (field == "affine" or _rigid_cells_drift(crop.fit, prep, window)):
         # with "auto", the rigid crop stays the fallback: the affine one extrapolated to the
         # edges of a field that is not affine (a lens's distortion) can read worse
-        crops = [affine] + (crops if field == "auto" else []) if affine is not None else crops
+        crops = [affine] + (crops if field == "auto" else [])
 
     # read the cells and decode
     for k, crop in enumerate(crops):
@@ -184,7 +189,26 @@ def decode_stages(image, pattern: MegarenaPattern, *, roi, mask, period_range_px
     H, W = prep.img.shape
     m1, m2 = cell_indices(prep, fit, slice(0, H), slice(0, W))  # every cell of the field
     w = missing_dot_weights(prep, fit, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
+    # the fine fit starts from the affine crop where there is one (the field calls for it)
+    if affine is not None and crop is not affine:
+        crop, model = affine, select_harmonics(affine, harmonics=harmonics)
     return CodedStages(prep, crop, model, fit, decoded, w)
+
+
+# Largest displacement of the cells read along the rigid crop fit, at the corners of the
+# read window, by the strain its score test found, as a share of the period: the cells are
+# sampled at a quarter of the dot's side and half a period from their centres, so a drift of
+# a twentieth of a period reads the same cells.
+_MAX_CELL_DRIFT = 0.05
+
+
+def _rigid_cells_drift(fit: LatticeFit, prep: Prepared, window) -> bool:
+    """Whether the strain of a rigid crop fit moves the cells at the read window's corners by
+    more than :data:`_MAX_CELL_DRIFT` of a period (then they are read along the affine fit)."""
+    rows, cols = window
+    corner = math.hypot(float(np.max(np.abs(prep.xi[0][cols]))), float(np.max(np.abs(prep.xi[1][rows]))))
+    strain = math.inf if fit.strain is None else float(np.hypot(*fit.strain))
+    return strain * corner > _MAX_CELL_DRIFT * 2 * math.pi / fit.kappa
 
 
 def fine_fit(stages: CodedStages, *, weighting: str, min_snr: float, field: str = "auto") -> LatticeFit:

@@ -715,13 +715,21 @@ def _affine_field(prep: Prepared, crop: CropFit, model: LatticeModel, weighting:
         h, w = rs.stop - rs.start, cs.stop - cs.start
         whole = (h, w) == (H, W)
         taper = None if taper_px is None and whole else (edge_taper(w, crop.taper_px), edge_taper(h, crop.taper_px))
-        amps = last.amps if _same_orders(model, last) else model.amps
+        start = dict(kappa=last.kappa, theta=last.theta, phi=last.phi, a0=last.a0, carriers=last.carrier_matrix(),
+                     amps=last.amps if _same_orders(model, last) else model.amps)
+        first_final = False
+        if whole and not crop_like and H * W >= _BIN_MIN_PIXELS:  # as _fit_whole: the start from a binned copy
+            binned = binned_start(img, w_all, prep.xi, orders=model.orders, noise_var=noise_var, taper_px=taper_px,
+                                  contraction=None, **start)
+            if binned is not None:
+                b, amps = binned
+                start = dict(kappa=b.kappa, theta=b.theta, phi=b.phi, a0=b.a0, carriers=b.carriers, amps=amps)
+                first_final = True
         return fit_lattice(img[rs, cs], (prep.xi[0][cs], prep.xi[1][rs]), None if w_all is None else w_all[rs, cs],
-                           kappa=last.kappa, theta=last.theta, phi=last.phi, orders=model.orders, amps=amps,
-                           a0=last.a0, noise_var=noise_var, variance=crop.fit.variance,
-                           weighting="uniform" if crop_like else weighting,
-                           estimate_variance=not crop_like, taper=taper, finish=not crop_like or whole,
-                           field="affine", carriers=last.carriers)
+                           orders=model.orders, noise_var=noise_var, variance=crop.fit.variance,
+                           weighting="uniform" if crop_like else weighting, estimate_variance=not crop_like,
+                           taper=taper, finish=not crop_like or whole, first_final=first_final, field="affine",
+                           **start)
 
     whole = (slice(0, H), slice(0, W))
     if start is not None:

@@ -82,7 +82,7 @@ def _bin2(a: np.ndarray) -> np.ndarray:
 
 def binned_start(image: np.ndarray, weights: np.ndarray | None, xi, *, orders, amps, a0: float, kappa: float,
                  theta: float, phi, noise_var: float, taper_px: float | None,
-                 contraction: float | None) -> tuple[LatticeFit, np.ndarray] | None:
+                 contraction: float | None, carriers=None) -> tuple[LatticeFit, np.ndarray] | None:
     """Fit the binned copy of a prepared image; the start of the whole-field fit.
 
     Parameters
@@ -103,6 +103,9 @@ def binned_start(image: np.ndarray, weights: np.ndarray | None, xi, *, orders, a
         Edge taper of the full field in pixels (None: none).
     contraction : float or None
         The crop fit's Gauss-Newton contraction (:func:`fit_lattice`).
+    carriers : ndarray (2, 2) or None
+        The carrier vectors (rows, rad/px) of an affine start: the binned fit is then
+        affine too (:func:`fit_lattice`'s ``field``).
 
     Returns
     -------
@@ -117,7 +120,7 @@ def binned_start(image: np.ndarray, weights: np.ndarray | None, xi, *, orders, a
     orders = np.asarray(orders)
     if min(Hb, Wb) < 32:
         return None
-    omega = component_frequencies(orders, kappa, theta)
+    omega = component_frequencies(orders, kappa, theta) if carriers is None else orders @ np.asarray(carriers)
     h = _transfer(omega)
     info = np.asarray(amps) ** 2 * np.sum(omega**2, axis=1)  # position information ~ a^2 |w|^2
     if float(info @ h**2) < _MIN_RETAINED * float(info.sum()) or not aliases_apart(omega, min(Hb, Wb)):
@@ -133,10 +136,12 @@ def binned_start(image: np.ndarray, weights: np.ndarray | None, xi, *, orders, a
     fit = fit_lattice(binned, xi_b, wb, kappa=kappa, theta=theta, phi=phi, orders=orders,
                       amps=np.asarray(amps) * h, a0=a0,
                       noise_var=0.25 * noise_var,  # the mean of four pixels of independent noise
-                      weighting="uniform", estimate_variance=False, taper=taper, contraction=contraction, finish=False, sample_noise=False)
+                      weighting="uniform", estimate_variance=False, taper=taper, contraction=contraction, finish=False, sample_noise=False,
+                      field="rigid" if carriers is None else "affine", carriers=carriers)
     if not fit.converged:
         return None
-    h = _transfer(component_frequencies(orders, fit.kappa, fit.theta))
+    h = _transfer(fit.orders @ fit.carrier_matrix() if carriers is not None
+                  else component_frequencies(orders, fit.kappa, fit.theta))
     ok = np.abs(h) >= _MIN_TRANSFER
     back = np.where(ok, fit.amps / np.where(ok, h, 1.0), amps)
     return fit, back
