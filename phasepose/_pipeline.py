@@ -715,15 +715,16 @@ def _affine_field(prep: Prepared, crop: CropFit, model: LatticeModel, weighting:
         h, w = rs.stop - rs.start, cs.stop - cs.start
         whole = (h, w) == (H, W)
         taper = None if taper_px is None and whole else (edge_taper(w, crop.taper_px), edge_taper(h, crop.taper_px))
-        start = dict(kappa=last.kappa, theta=last.theta, phi=last.phi, a0=last.a0, carriers=last.carrier_matrix(),
-                     amps=last.amps if _same_orders(model, last) else model.amps)
+        start = {"kappa": last.kappa, "theta": last.theta, "phi": last.phi, "a0": last.a0,
+                 "carriers": last.carrier_matrix(), "amps": last.amps if _same_orders(model, last) else model.amps}
         first_final = False
         if whole and not crop_like and H * W >= _BIN_MIN_PIXELS:  # as _fit_whole: the start from a binned copy
             binned = binned_start(img, w_all, prep.xi, orders=model.orders, noise_var=noise_var, taper_px=taper_px,
                                   contraction=None, **start)
             if binned is not None:
                 b, amps = binned
-                start = dict(kappa=b.kappa, theta=b.theta, phi=b.phi, a0=b.a0, carriers=b.carriers, amps=amps)
+                start = {"kappa": b.kappa, "theta": b.theta, "phi": b.phi, "a0": b.a0, "carriers": b.carriers,
+                         "amps": amps}
                 first_final = True
         return fit_lattice(img[rs, cs], (prep.xi[0][cs], prep.xi[1][rs]), None if w_all is None else w_all[rs, cs],
                            orders=model.orders, noise_var=noise_var, variance=crop.fit.variance,
