@@ -718,19 +718,25 @@ def _affine_field(prep: Prepared, crop: CropFit, model: LatticeModel, weighting:
         start = {"kappa": last.kappa, "theta": last.theta, "phi": last.phi, "a0": last.a0,
                  "carriers": last.carrier_matrix(), "amps": last.amps if _same_orders(model, last) else model.amps}
         first_final = False
+        # the slowest contraction seen by the fits this one starts from (as _fit_whole): it
+        # keeps the one-step estimate from being trusted where the iterations contract slowly
+        seen = [c for c in (crop.fit.contraction, last.contraction) if math.isfinite(c)]
+        contraction = max(seen) if seen else None
         if whole and not crop_like and H * W >= _BIN_MIN_PIXELS:  # as _fit_whole: the start from a binned copy
             binned = binned_start(img, w_all, prep.xi, orders=model.orders, noise_var=noise_var, taper_px=taper_px,
-                                  contraction=None, **start)
+                                  contraction=contraction, **start)
             if binned is not None:
                 b, amps = binned
                 start = {"kappa": b.kappa, "theta": b.theta, "phi": b.phi, "a0": b.a0, "carriers": b.carriers,
                          "amps": amps}
+                if math.isfinite(b.contraction):
+                    contraction = max(contraction or 0.0, b.contraction)
                 first_final = True
         return fit_lattice(img[rs, cs], (prep.xi[0][cs], prep.xi[1][rs]), None if w_all is None else w_all[rs, cs],
                            orders=model.orders, noise_var=noise_var, variance=crop.fit.variance,
                            weighting="uniform" if crop_like else weighting, estimate_variance=not crop_like,
                            taper=taper, finish=not crop_like or whole, first_final=first_final, field="affine",
-                           **start)
+                           contraction=None if crop_like else contraction, **start)
 
     whole = (slice(0, H), slice(0, W))
     if start is not None:
