@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields, replace
 
-__all__ = ["Measurement", "DecodingInfo", "center_point"]
+__all__ = ["Measurement", "DecodingInfo", "FieldModel", "center_point", "FIELD_KEYS"]
 
 
 def center_point(x_um: float, y_um: float, theta_rad: float) -> tuple[float, float]:
@@ -60,6 +60,68 @@ class DecodingInfo:
     p_wrong: float = math.nan
 
 
+@dataclass(frozen=True)
+class FieldModel:
+    """The local map from pixels to the pattern at the image centre, beside the pose.
+
+    The map is ``J = dp/dx`` (``docs/conventions.md``): the pose's ``theta_rad`` and
+    ``pixel_size_um`` are its nearest rotation and mean scale (polar decomposition ``J = Q
+    P``, ``Q = R(theta)^T``, ``pixel_size = sqrt(det J)``); the stretch ``P`` is the rest.
+
+    Attributes
+    ----------
+    model : str
+        The field model fitted: ``"rigid"`` (``P`` is the pixel size times the identity)
+        or ``"affine"`` (the two lattice carriers free).
+    jacobian_um_per_px : ((float, float), (float, float))
+        ``J``, rows of pattern ``(u, v)``, columns camera ``(x, y)``, um/px.
+    sigma_jacobian_um_per_px : ((float, float), (float, float))
+        Standard uncertainties of its entries, um/px.
+    anisotropy : float
+        ``(P00 - P11) / (P00 + P11)``, dimensionless: the relative difference of the
+        scales along the camera's ``x`` and ``y`` (0 for a rigid model).
+    shear : float
+        ``2 P01 / (P00 + P11)``, dimensionless: the symmetric shear (two perpendicular
+        pattern axes appear ``2 shear`` rad from perpendicular; 0 for a rigid model).
+    sigma_anisotropy, sigma_shear : float
+        Their standard uncertainties (NaN for a rigid model, which does not estimate them).
+    tilt_rad : float
+        Orthographic tilt of the target plane, ``acos(s2 / s1)`` for the singular values
+        ``s1 >= s2`` of ``P``, rad. Its sign is ambiguous: planes tilted by ``+tilt`` and
+        ``-tilt`` project alike. A pixel aspect other than 1 looks the same.
+    tilt_direction_rad : float
+        Direction in the camera frame (from ``x`` towards ``y``) of the larger singular
+        value's vector, in ``(-pi/2, pi/2]``, rad: the direction in which the target is
+        foreshortened; the tilt's axis is perpendicular to it.
+    score : float
+        The score statistic of the affine model at the rigid fit (chi-square with 2 degrees
+        of freedom for a rigid lattice; NaN where the rigid fit was not made or has no
+        noise level).
+    score_threshold : float
+        The threshold above which ``field="auto"`` fits the affine model.
+    """
+
+    model: str
+    jacobian_um_per_px: tuple[tuple[float, float], tuple[float, float]]
+    sigma_jacobian_um_per_px: tuple[tuple[float, float], tuple[float, float]]
+    anisotropy: float = 0.0
+    shear: float = 0.0
+    sigma_anisotropy: float = math.nan
+    sigma_shear: float = math.nan
+    tilt_rad: float = 0.0
+    tilt_direction_rad: float = 0.0
+    score: float = math.nan
+    score_threshold: float = math.nan
+
+
+#: The keys of :meth:`Measurement.to_dict` that come from its :class:`FieldModel` (name in
+#: the dict -> attribute).
+FIELD_KEYS = {"field_model": "model", "field_anisotropy": "anisotropy",
+              "field_sigma_anisotropy": "sigma_anisotropy", "field_shear": "shear",
+              "field_sigma_shear": "sigma_shear", "field_tilt_rad": "tilt_rad",
+              "field_tilt_direction_rad": "tilt_direction_rad", "field_score": "score"}
+
+
 @dataclass(frozen=True, repr=False)
 class Measurement:
     """Pose of a pattern in one image (``docs/conventions.md``), with 1-sigma uncertainties.
@@ -96,6 +158,9 @@ class Measurement:
         The dots the pose refers to: brighter than the background or darker
         (``docs/conventions.md``, "Polarity"); the pattern's, or on a coded target with
         ``polarity="auto"`` the one read from the code.
+    field : FieldModel or None
+        The field model and the affine part of the local map; None where not known (a
+        measurement made or read without it).
     """
 
     x_um: float
@@ -111,10 +176,11 @@ class Measurement:
     snr: float = math.nan
     residual: float = math.nan
     n_periods: float = math.nan
-    decoding: DecodingInfo | None = field(default=None)
+    decoding: DecodingInfo | None = None
     sigma_center_u_um: float = math.nan
     sigma_center_v_um: float = math.nan
     polarity: str = "bright"
+    field: FieldModel | None = None
 
     @property
     def center_um(self) -> tuple[float, float]:
@@ -132,7 +198,8 @@ class Measurement:
             (:attr:`center_um`, micrometres) before their sigmas, then the decoding details
             with a ``decoding_`` prefix (``decoding_row_index``, ..., pairs as ``(row, col)``
             tuples). Without a decoding (a periodic pattern) those keys are present with the
-            value None.
+            value None. Then the field model's figures (:data:`FIELD_KEYS`: ``field_model``,
+            ``field_anisotropy`` ...), None when :attr:`field` is None.
 
         Examples
         --------
@@ -142,8 +209,9 @@ class Measurement:
         >>> d["center_u_um"], d["center_v_um"], d["decoding_row_index"]
         (3.0, -4.0, None)
         """
-        fieldwise = asdict(self)
+        fieldwise = asdict(replace(self, field=None))
         dec = fieldwise.pop("decoding")
+        fieldwise.pop("field")
         d = {}
         for k, v in fieldwise.items():
             if k == "sigma_center_u_um":  # the centre point beside its uncertainty
@@ -151,6 +219,9 @@ class Measurement:
             d[k] = v
         for f in fields(DecodingInfo):
             d[f"decoding_{f.name}"] = None if dec is None else dec[f.name]
+        fm = self.field
+        for k, name in FIELD_KEYS.items():
+            d[k] = None if fm is None else getattr(fm, name)
         return d
 
     def __repr__(self) -> str:
