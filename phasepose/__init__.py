@@ -21,6 +21,8 @@ Lengths are micrometres (``_um``), angles radians (``_rad``). Every name listed 
 from ._version import __version__
 from ._errors import DecodingError, MeasurementError, PatternNotFoundError
 from ._measure import measure
+from ._calibration import CameraCalibration
+from ._calibrate import calibrate
 from ._measurement import DecodingInfo, Measurement
 from ._patterns import MegarenaPattern, PeriodicPattern, load_pattern, save_pattern
 from ._precision import (
@@ -64,6 +66,8 @@ __all__ = [
     "DecodingError",
     "measure",
     "Measurement",
+    "CameraCalibration",
+    "calibrate",
     "DecodingInfo",
     "PeriodicPattern",
     "MegarenaPattern",

@@ -25,6 +25,7 @@ memory does not grow with the stack length.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import math
@@ -36,6 +37,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._version import __version__
+from ._calibrate import measure_lens
+from ._calibration import CameraCalibration
 from ._output import (
     COLUMN_DOCS,
     STATUS_OK,
@@ -265,6 +268,20 @@ def _check_workers(workers, scheduler, chunk_size):
                          "the Dask cluster decides its own number of workers")
 
 
+def _resolve_calibration(calibration, measure_fn):
+    """The calibration (loaded when a path) and the files it was read from."""
+    if calibration is None:
+        return None, []
+    if measure_fn is not None:
+        raise ValueError("give calibration or a measuring function, not both")
+    if isinstance(calibration, (str, os.PathLike)):
+        return CameraCalibration.load(calibration), [os.fspath(calibration)]
+    if not isinstance(calibration, CameraCalibration):
+        raise ValueError(f"calibration must be a phasepose.CameraCalibration or the path of its JSON file (got "
+                         f"{type(calibration).__name__})")
+    return calibration, []
+
+
 def _check_resume(meta_old, meta_new, output):
     """ValueError when a resumed run's pattern, frames or options differ from the recorded ones."""
     if meta_old is None:
@@ -277,7 +294,7 @@ def _check_resume(meta_old, meta_new, output):
                 f"cannot resume {output}: its {what} was {meta_old.get(key)!r}, now {meta_new.get(key)!r}; "
                 "resume only the same inputs with the same pattern, or write to a new output"
             )
-    for key in ("roi", "mask", "period_range_px"):
+    for key in ("roi", "mask", "period_range_px", "calibration"):
         if meta_old.get("options", {}).get(key) != meta_new["options"].get(key):
             raise ValueError(
                 f"cannot resume {output}: option {key} was {meta_old['options'].get(key)!r}, now "
@@ -336,7 +353,7 @@ def _refuse_inputs_as_outputs(outputs, inputs) -> None:
 def measure_stack(frames, pattern=None, *, targets=None, output=None, workers: int = 1, scheduler=None,
                   progress=False, roi=None, mask=None, period_range_px=None, resume: bool = False,
                   overwrite: bool = False, unwrap: bool = True, chunk_size: int = 1, parquet: bool = False,
-                  input_files=(), tracking: bool = True, _measure=None) -> StackResult:
+                  input_files=(), tracking: bool = True, calibration=None, _measure=None) -> StackResult:
     """Measure every frame of a stack; stream one row per frame (and target) to ``output``.
 
     Parameters
@@ -397,6 +414,12 @@ def measure_stack(frames, pattern=None, *, targets=None, output=None, workers: i
         of their standard uncertainties, and the ``tracked`` column says which frames were
         tracked. Each task of the parallel backends (``chunk_size`` frames) starts afresh.
         False: every frame by the single-frame path.
+    calibration : CameraCalibration or path, optional
+        The camera's lens (:func:`phasepose.calibrate`, or a file written by
+        :meth:`CameraCalibration.save`): every frame is undistorted through it and
+        measured, the pose reported at the raw image centre (``docs/method.md``, "Lens
+        calibration"); frames are then measured one by one (no tracking). The sidecar
+        records it, and a resume must use the same.
 
     Returns
     -------
@@ -448,9 +471,12 @@ def measure_stack(frames, pattern=None, *, targets=None, output=None, workers: i
         tset = None
         pattern_files = [os.fspath(pattern)] if isinstance(pattern, (str, os.PathLike)) else []
         pattern = _resolve_pattern(pattern)
+    calibration, calibration_files = _resolve_calibration(calibration, _measure)
+    if calibration is not None:
+        _measure = functools.partial(measure_lens, calibration=calibration)
     src = open_frames(frames)
     if output is not None:
-        inputs = list(src.files()) + [os.fspath(p) for p in input_files] + pattern_files
+        inputs = list(src.files()) + [os.fspath(p) for p in input_files] + pattern_files + calibration_files
         _refuse_inputs_as_outputs(output_paths(output, parquet=parquet), inputs)
     n = len(src)
     if n == 0:
@@ -487,7 +513,8 @@ def measure_stack(frames, pattern=None, *, targets=None, output=None, workers: i
         "frame_shape": None if ref_shape is None else list(ref_shape),
         "options": {"roi": None if roi is None else list(opts["roi"]), "mask": _mask_record(mask),
                     "period_range_px": None if period_range_px is None else list(opts["period_range_px"]),
-                    "unwrap": bool(unwrap), "tracking": bool(tracking) and _measure is None},
+                    "unwrap": bool(unwrap), "tracking": bool(tracking) and _measure is None,
+                    "calibration": None if calibration is None else calibration.to_dict()},
         "columns": COLUMN_DOCS,
         "unwrapping": {"applied": bool(unwrap), "kind": kinds.get(None, kinds),
                        "assumption": assumptions.get(None, assumptions),

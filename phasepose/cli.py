@@ -287,6 +287,9 @@ def _measure_args(p: argparse.ArgumentParser) -> None:
                         "pip install pandas pyarrow, or the project's [parquet] extra)")
     p.add_argument("--no-tracking", action="store_true",
                    help="measure every frame by the single-frame path, not from the previous frame's fit")
+    p.add_argument("--calibration", metavar="CAL.json",
+                   help="the camera's lens calibration ('phasepose calibrate'): every frame is undistorted through "
+                        "it and measured, the pose reported at the raw image centre (frames one by one, no tracking)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -343,7 +346,7 @@ def _measure_run(args) -> int:
             period_range_px=args.period_range, resume=args.resume, overwrite=args.overwrite,
             unwrap=not args.no_unwrap, chunk_size=args.chunk_size, parquet=args.parquet,
             input_files=[f for f in (args.pattern, args.mask) if f] + target_files,
-            tracking=not args.no_tracking,
+            tracking=not args.no_tracking, calibration=args.calibration,
         )
     except ClusterLostError as e:
         print(f"phasepose: error: {e.reason}; the rows measured so far are kept in {e.output}: run the same "
@@ -378,6 +381,7 @@ register(Command(
            "  phasepose measure stack.tif -t ref=ref.json@0,512,0,512 -t stage=stage.json@0,512,512,1024 "
            "-o poses.csv\n"
            "  phasepose measure stack.tif --targets targets.json -o poses.csv\n"
+           "  phasepose measure stack.tif -p pattern.json -o poses.csv --calibration cal.json\n"
            "then: phasepose noise poses.csv --plot noise.png\n"
            "  (several targets: phasepose noise poses.csv --relative-to ref)",
 ))
@@ -643,6 +647,65 @@ register(Command(
     epilog="examples:\n"
            "  phasepose demo\n"
            "  phasepose demo --out /some/folder --visits 6 --frames-per-visit 3",
+))
+
+
+# --------------------------------------------------------------------------- calibrate
+
+
+def _calibrate_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("inputs", nargs="+", metavar="INPUT",
+                   help="images of a target through the camera, as for 'phasepose measure': multi-page TIFF files, "
+                        "NumPy stacks, image files, folders or glob patterns; all frames of one size")
+    p.add_argument("--pattern", "-p", required=True, metavar="PATTERN.json", help="the target's pattern file")
+    p.add_argument("--output", "-o", required=True, metavar="CAL.json", help="the calibration file to write")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing CAL.json")
+    p.add_argument("--roi", type=_roi_arg, metavar="ROW0,ROW1,COL0,COL1",
+                   help="use only rows ROW0:ROW1 and columns COL0:COL1 of every frame (pixels)")
+    p.add_argument("--mask", metavar="MASK",
+                   help="image or .npy of the frame size, non-zero where pixels must be ignored (dust, defects)")
+    p.add_argument("--period-range", type=_range_arg, metavar="MIN,MAX",
+                   help="search the lattice period only in MIN..MAX pixels")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _calibrate_run(args) -> int:
+    from ._calibrate import calibrate
+    from ._patterns import load_pattern
+    from ._readers import open_frames
+
+    if os.path.exists(args.output) and not args.overwrite:
+        raise ValueError(f"{args.output} exists; give --overwrite to replace it, or another --output")
+    src = open_frames(args.inputs)
+    inputs = {os.path.realpath(f) for f in src.files()} | {os.path.realpath(args.pattern)}
+    if os.path.realpath(args.output) in inputs:
+        raise ValueError(f"--output {args.output} is one of the inputs; write the calibration to a new file")
+    pattern = load_pattern(args.pattern)
+    options = {k: v for k, v in (("roi", args.roi), ("mask", _read_mask(args.mask) if args.mask else None),
+                                 ("period_range_px", args.period_range)) if v is not None}
+    cal = calibrate(src, pattern, progress=not args.no_progress, **options)
+    cal.save(args.output)
+    cx, cy = cal.center_px
+    scx, scy = cal.sigma_center_px
+    print(f"{cal.frames} of {len(src)} frames used: k1 = {cal.k1:.6g} +- {cal.sigma_k1:.2g}, "
+          f"k2 = {cal.k2:.6g} +- {cal.sigma_k2:.2g}, centre = ({cx:.2f} +- {scx:.2f}, {cy:.2f} +- {scy:.2f}) px "
+          f"from the image centre (radius {cal.radius_px:.1f} px)")
+    print(f"wrote {args.output}")
+    return EXIT_OK
+
+
+register(Command(
+    name="calibrate",
+    help="estimate the camera's lens distortion from images of a target (JSON)",
+    description="Estimate the radial lens distortion (k1, k2 and the distortion centre, with their "
+                "uncertainties) from one or more images of a target, each frame with its own pose and affine "
+                "part (docs/method.md, 'Lens calibration'). The calibration file is then given to "
+                "'phasepose measure --calibration', which undistorts every frame before measuring it.",
+    add_arguments=_calibrate_args,
+    run=_calibrate_run,
+    epilog="examples:\n"
+           "  phasepose calibrate calib_stack.tif --pattern pattern.json -o cal.json\n"
+           "  phasepose measure stack.tif -p pattern.json -o poses.csv --calibration cal.json",
 ))
 
 

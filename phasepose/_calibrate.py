@@ -1,0 +1,180 @@
+"""Calibrate a camera's lens once from images of a target, then measure through it.
+
+:func:`calibrate` runs the lens estimate of :mod:`phasepose._lens` on each frame, then
+fits one lens (k1, k2, centre) to the tiles of every frame together, each frame with its
+own pose and affine part (``docs/method.md``, "Lens calibration"). :func:`measure_lens`
+measures one image through a lens, estimated from the image itself or calibrated.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+from ._calibration import CameraCalibration, half_diagonal
+from ._errors import MeasurementError
+from ._lens import lens_field, pooled_lens_fit
+from ._measure import check_options, measure_options
+from ._measurement import Measurement
+from ._readers import open_frames
+
+__all__ = ["calibrate", "lens_options", "measure_lens"]
+
+logger = logging.getLogger(__name__)
+
+
+def lens_options(pattern, options: dict) -> dict:
+    """Every option of :func:`phasepose.measure`, ``options`` over its defaults, checked.
+
+    Raises
+    ------
+    TypeError
+        An option :func:`phasepose.measure` does not take.
+    ValueError
+        A bad option value (:func:`phasepose.measure`).
+    """
+    opts = measure_options(options)
+    opts["guard_bits"] = check_options(pattern, weighting=opts["weighting"], max_p_wrong=opts["max_p_wrong"],
+                                       guard_bits=opts["guard_bits"], estimator=opts["estimator"])
+    return opts
+
+
+def measure_lens(image, pattern, calibration: CameraCalibration | None = None, **measure_options) -> Measurement:
+    """The pose at the raw image centre of an image seen through a lens.
+
+    Without ``calibration`` the lens (k1, k2, centre) and the affine part (shear,
+    anisotropic scale) are estimated from the image itself, from the displacements of
+    tiles of the field; with it the image is undistorted by the calibrated lens and
+    measured. Either way the pose is local, at the raw image centre (``docs/method.md``,
+    "Lens distortion"): ``center_um`` the pattern point seen there, ``theta_rad`` and
+    ``pixel_size_um`` from the polar decomposition of the full Jacobian there.
+
+    Parameters
+    ----------
+    image, pattern
+        As for :func:`phasepose.measure`.
+    calibration : CameraCalibration, optional
+        The camera's lens (:func:`phasepose.calibrate`).
+    **measure_options
+        The options of :func:`phasepose.measure` (``estimator="phasepose"`` only).
+
+    Returns
+    -------
+    Measurement
+
+    Raises
+    ------
+    ValueError, PatternNotFoundError, DecodingError
+        As for :func:`phasepose.measure`; a calibration for frames of another shape; too
+        few tiles to estimate a lens.
+    """
+    return lens_field(image, pattern, calibration, options=lens_options(pattern, measure_options)).measurement
+
+
+def _progress(progress, total: int):
+    """``update()`` after each frame: a tqdm bar (``progress=True``, when installed), a callable
+    ``progress(done, total)``, or nothing."""
+    if callable(progress):
+        done = [0]
+
+        def update():
+            done[0] += 1
+            progress(done[0], total)
+
+        return update, lambda: None
+    if progress:
+        try:
+            from tqdm.auto import tqdm
+        except ImportError:
+            logger.info("tqdm is not installed (pip install tqdm); no progress bar")
+        else:
+            bar = tqdm(total=total, unit="frame", desc="calibrate", dynamic_ncols=True)
+            return (lambda: bar.update(1)), bar.close
+    return (lambda: None), (lambda: None)
+
+
+def calibrate(frames, pattern, *, progress=False, **measure_options) -> CameraCalibration:
+    """Estimate a camera's lens distortion from images of a target.
+
+    Each frame is measured through its own lens estimate (tiles of the field, as
+    :func:`measure_lens` without a calibration); then one lens, ``k1``, ``k2`` and the
+    distortion centre, is fitted to the tiles of all the frames together, each frame with
+    its own pose and affine part (a target tilted differently in each view does no harm).
+    Frames at different positions of the target average out the tiles' errors; the centre
+    is best determined with a strong distortion and a field that reaches the corners.
+
+    The pixel aspect is not estimated: each frame's affine part takes it up, together with
+    the target's tilt, which it cannot be told from.
+
+    Parameters
+    ----------
+    frames : array_like (H, W) or (N, H, W), sequence of arrays, FrameSource, or path(s)
+        The images (:func:`phasepose.open_frames`), all of one shape.
+    pattern : PeriodicPattern or MegarenaPattern
+        The target.
+    progress : bool or callable
+        True: a progress bar (tqdm, when installed). A callable is called as
+        ``progress(done, total)`` after each frame.
+    **measure_options
+        The options of :func:`phasepose.measure` (``estimator="phasepose"`` only).
+
+    Returns
+    -------
+    CameraCalibration
+        ``k1``, ``k2``, ``center_px`` with their covariance (scaled up by the fit's reduced
+        chi-square when above one), ``radius_px`` the frames' half-diagonal, ``shape_px``
+        the frames' shape, ``frames`` the number of frames used.
+
+    Raises
+    ------
+    ValueError
+        No frame, frames of different shapes, bad options.
+    PatternNotFoundError, DecodingError
+        No frame could be measured (the first frame's error is raised).
+
+    Examples
+    --------
+    >>> import numpy as np, phasepose
+    >>> yy, xx = np.mgrid[:256, :256] - 127.5
+    >>> img = (1 + np.cos(2 * np.pi * xx / 8)) * (1 + np.cos(2 * np.pi * yy / 8))
+    >>> cal = phasepose.calibrate(img, phasepose.PeriodicPattern(period_um=8.0, profile="cosine"))
+    >>> abs(cal.k1) < 1e-6, cal.shape_px
+    (True, (256, 256))
+    """
+    opts = lens_options(pattern, measure_options)
+    if hasattr(frames, "ndim") and frames.ndim == 2:
+        frames = frames[None]
+    src = open_frames(frames)
+    n = len(src)
+    if n == 0:
+        raise ValueError("no frame to calibrate from")
+    update, close = _progress(progress, n)
+    points, shape, first_error = [], None, None
+    t0 = time.monotonic()
+    try:
+        for i in range(n):
+            img = src[i]
+            if shape is None:
+                shape = tuple(img.shape)
+            elif tuple(img.shape) != shape:
+                raise ValueError(f"frame {i} is {img.shape[0]} x {img.shape[1]} px, the first "
+                                 f"{shape[0]} x {shape[1]} px: a calibration is for one frame size")
+            try:
+                res = lens_field(img, pattern, options=opts)
+            except MeasurementError as exc:
+                logger.warning("frame %d not used for the calibration: %s", i, exc)
+                first_error = first_error or exc
+            else:
+                points.append(res.tile_points)
+            update()
+    finally:
+        close()
+    if not points:
+        raise first_error
+    radius = half_diagonal(shape)
+    lens, cov = pooled_lens_fit(points, radius)
+    logger.info("calibrated from %d of %d frames in %.1f s: k1 = %.3g +- %.2g", len(points), n,
+                time.monotonic() - t0, lens[0], math.sqrt(cov[0, 0]))
+    return CameraCalibration(k1=float(lens[0]), k2=float(lens[1]), center_px=(float(lens[2]), float(lens[3])),
+                             radius_px=radius, shape_px=shape, covariance=cov, frames=len(points))

@@ -1,0 +1,702 @@
+"""The pose through a lens: the field estimated from tiles, the image undistorted, then measured.
+
+The lattice fit is rigid. A lens (and a sheared or tilted target) is handled around it
+(``docs/method.md``, "Lens distortion"):
+
+1. measure the image with the rigid pipeline; measure the displacement of tiles of the
+   field against that fit (:mod:`phasepose._tiles`);
+2. fit the tiles' positions with the field model ``y = b + M L(x_d)`` (``L`` the radial
+   lens of :mod:`phasepose._calibration`, ``M`` an affine map) by weighted least squares;
+3. resample the raw image onto the coordinates ``T(x_d) = S L(x_d)``, where ``S`` is the
+   symmetric unimodular part of ``M`` (its rotation, scale and ``b`` are the rigid fit's
+   to find), and measure that image with the rigid pipeline; repeat from 1 on it until
+   the correction of ``T`` is negligible;
+4. report the pose at the raw image centre: the pattern point ``p(T(0))`` and the polar
+   decomposition of the full Jacobian ``J_r dT/dx_d(0)``.
+
+Resampling correlates and smooths the noise: the fit's white-noise covariance is scaled by
+the kernel's noise gain at the lattice's frequencies (:func:`noise_gain`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.interpolate import RectBivariateSpline
+
+from ._calibration import (
+    CameraCalibration,
+    half_diagonal,
+    radial_distort,
+    radial_jacobian,
+    radial_undistort,
+)
+from ._coded import absolute_measurement, decode_stages, fine_fit
+from ._errors import PatternNotFoundError
+from ._lattice import LatticeFit, component_frequencies
+from ._measurement import Measurement
+from ._patterns import MegarenaPattern
+from ._periodic import periodic_measurement, periodic_stages
+from ._threads import limited_blas
+from ._tiles import TilePhases, tile_phases
+from ._validate import as_grey_image, saturation_level
+
+__all__ = [
+    "INTERPOLATION",
+    "FieldMap",
+    "LensResult",
+    "fit_field_map",
+    "lens_field",
+    "noise_gain",
+    "pooled_lens_fit",
+]
+
+#: The resampling kernel (OpenCV's): Lanczos, 8 taps (docs/method.md for the choice).
+INTERPOLATION = cv2.INTER_LANCZOS4
+# Iterations of the lens estimate, and the correction (px, non-rigid part, over the tiles)
+# below which it stops: 1e-4 px is a tenth of the accuracy aimed at.
+_MAX_ITER = 8
+_TOL_PX = 1e-4
+# Prior on the distortion centre, px: it only matters where the distortion is nil (k1 = k2
+# = 0, where the centre is undetermined), and is otherwise far wider than its sigma.
+_CENTER_PRIOR = 1.0  # in units of the normalising radius
+# The noise gain is averaged over every _GAIN_STEP-th pixel of the maps.
+_GAIN_STEP = 8
+# Step of the coarse grid on which the resampling maps are computed exactly, px.
+_MAP_STEP = 16
+
+
+@dataclass(frozen=True)
+class FieldMap:
+    """``T(x_d) = S L(x_d)``: the radial lens ``L`` then a symmetric unimodular ``S`` (px -> px)."""
+
+    k1: float = 0.0
+    k2: float = 0.0
+    center: tuple[float, float] = (0.0, 0.0)
+    radius: float = 1.0
+    S: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(2))
+
+    @classmethod
+    def of_calibration(cls, cal: CameraCalibration) -> FieldMap:
+        return cls(cal.k1, cal.k2, tuple(cal.center_px), cal.radius_px)
+
+    def forward(self, x_d) -> np.ndarray:
+        return radial_undistort(x_d, self.k1, self.k2, self.center, self.radius) @ self.S.T
+
+    def inverse(self, x_r) -> np.ndarray:
+        z = np.asarray(x_r, float) @ np.linalg.inv(self.S).T
+        return radial_distort(z, self.k1, self.k2, self.center, self.radius)
+
+    def jacobian(self, x_d) -> np.ndarray:
+        return self.S @ radial_jacobian(x_d, self.k1, self.k2, self.center, self.radius)
+
+    @property
+    def identity(self) -> bool:
+        return self.k1 == 0 and self.k2 == 0 and np.array_equal(self.S, np.eye(2))
+
+
+# The field model's parameters: p = [bx, by, M00, M01, M10, M11, cx, cy, k1, k2].
+_N_PARAMS = 10
+# Where (k1, k2, cx, cy), the order of CameraCalibration.covariance, are in p.
+_LENS_INDEX = [8, 9, 6, 7]
+
+
+def _model(p, x_dq, wq, radius):
+    """The field model's mean over each tile: at ``x_dq`` (n, Q, 2) with quadrature weights ``wq`` (Q,)."""
+    M = p[2:6].reshape(2, 2)
+    return p[:2] + np.einsum("q,nqi->ni", wq, radial_undistort(x_dq, p[8], p[9], p[6:8], radius)) @ M.T
+
+
+def _model_jacobian(p, x_dq, wq, radius):
+    """d :func:`_model` / d p, (n, 2, 10)."""
+    n, Q = x_dq.shape[:2]
+    Jp = _point_jacobian(p, x_dq.reshape(-1, 2), radius).reshape(n, Q, 2, _N_PARAMS)
+    return np.einsum("q,nqij->nij", wq, Jp)
+
+
+def _point_jacobian(p, x_d, radius):
+    """d (b + M L(x_d)) / d p at points ``x_d`` (n, 2): (n, 2, 10)."""
+    n = len(x_d)
+    M = p[2:6].reshape(2, 2)
+    c = p[6:8]
+    L = radial_undistort(x_d, p[8], p[9], c, radius)
+    d = x_d - c
+    r2 = np.sum(d * d, axis=1) / radius**2
+    Jm = np.zeros((n, 2, _N_PARAMS))
+    Jm[:, 0, 0] = Jm[:, 1, 1] = 1.0
+    Jm[:, 0, 2], Jm[:, 0, 3] = L[:, 0], L[:, 1]
+    Jm[:, 1, 4], Jm[:, 1, 5] = L[:, 0], L[:, 1]
+    # dL/dc = I - dL/dx_d
+    dLdc = np.eye(2) - radial_jacobian(x_d, p[8], p[9], c, radius)
+    Jm[:, :, 6:8] = M @ dLdc
+    Jm[:, :, 8] = (d * r2[:, None]) @ M.T
+    Jm[:, :, 9] = (d * (r2 * r2)[:, None]) @ M.T
+    return Jm
+
+
+def _whitened(cov):
+    """Per-point whitening matrices ``W`` with ``W cov W^T = I`` (n, 2, 2)."""
+    Lc = np.linalg.cholesky(cov)
+    return np.linalg.inv(Lc)
+
+
+def fit_field_map(x_d, wq, y, cov, radius: float, *, lens: bool = True, p0=None, iterations: int = 20):
+    """Weighted least-squares fit of ``y = b + M L(x_d)`` (module docstring).
+
+    Parameters
+    ----------
+    x_d : numpy.ndarray (n, Q, 2)
+        Raw positions of Q quadrature points over each tile: the tile measures the mean of
+        the field over it (:class:`phasepose._tiles.TilePhases`), px.
+    wq : numpy.ndarray (Q,)
+        The quadrature weights (sum 1).
+    y : numpy.ndarray (n, 2)
+        The tiles' positions in the rigid fit's coordinates, px.
+    cov : numpy.ndarray (n, 2, 2)
+        Covariance of each ``y``, px^2.
+    radius : float
+        The normalising radius, px.
+    lens : bool
+        Fit ``k1, k2`` and the centre; False: the affine part alone.
+    p0 : numpy.ndarray (10,), optional
+        Start.
+
+    Returns
+    -------
+    p : numpy.ndarray (10,)
+        ``[bx, by, M00, M01, M10, M11, cx, cy, k1, k2]``.
+    cov_p : numpy.ndarray (10, 10)
+        Its covariance, scaled by the reduced chi-square when that exceeds 1 (a misfit the
+        tiles' noise does not explain widens the uncertainty).
+    """
+    Wt = _whitened(cov)
+    p = np.array([0, 0, 1, 0, 0, 1, 0, 0, 0, 0], float) if p0 is None else np.array(p0, float)
+    free = np.arange(_N_PARAMS) if lens else np.arange(6)
+    prior_w = 1.0 / (_CENTER_PRIOR * radius)
+    for _ in range(iterations):
+        r = np.einsum("nij,nj->ni", Wt, y - _model(p, x_d, wq, radius)).ravel()
+        A = np.einsum("nij,njk->nik", Wt, _model_jacobian(p, x_d, wq, radius)).reshape(-1, _N_PARAMS)[:, free]
+        if lens:  # the prior rows on the centre
+            prior = np.zeros((2, len(free)))
+            prior[0, 6], prior[1, 7] = prior_w, prior_w
+            A = np.vstack([A, prior])
+            r = np.concatenate([r, -prior_w * p[6:8]])
+        step, *_ = np.linalg.lstsq(A, r, rcond=None)
+        p[free] += step
+        if np.max(np.abs(step[:6])) < 1e-12 and (not lens or np.max(np.abs(step[6:8])) < 1e-9):
+            break
+    r = np.einsum("nij,nj->ni", Wt, y - _model(p, x_d, wq, radius)).ravel()
+    dof = max(len(r) - len(free), 1)
+    chi2 = float(r @ r) / dof
+    cov_p = np.zeros((_N_PARAMS, _N_PARAMS))
+    cov_p[np.ix_(free, free)] = np.linalg.inv(A.T @ A) * max(chi2, 1.0)
+    return p, cov_p
+
+
+def _polar(M):
+    """``M = (s Q) S``: ``Q`` a rotation, ``s > 0``, ``S`` symmetric positive definite of determinant 1."""
+    U, sv, Vt = np.linalg.svd(M)
+    Q = U @ Vt
+    P = Vt.T @ np.diag(sv) @ Vt
+    s = math.sqrt(float(np.prod(sv)))
+    return s, Q, P / s
+
+
+def map_of_params(p, radius: float) -> FieldMap:
+    """The :class:`FieldMap` of the fitted parameters (the symmetric unimodular part of ``M``)."""
+    _, _, S = _polar(p[2:6].reshape(2, 2))
+    return FieldMap(float(p[8]), float(p[9]), (float(p[6]), float(p[7])), radius, S)
+
+
+def _nonrigid(T: FieldMap, T0: FieldMap, pts) -> np.ndarray:
+    """``T - T0`` over ``pts`` less its best similarity (the part the rigid fit does not absorb), px."""
+    d = T.forward(pts) - T0.forward(pts)
+    x, y = pts[:, 0], pts[:, 1]
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    A = np.concatenate([np.stack([one, zero, x, -y], 1), np.stack([zero, one, y, x], 1)])
+    q, *_ = np.linalg.lstsq(A, np.concatenate([d[:, 0], d[:, 1]]), rcond=None)
+    res = np.concatenate([d[:, 0], d[:, 1]]) - A @ q
+    return res.reshape(2, -1).T, q
+
+
+# Resampling ----------------------------------------------------------------------------------
+
+
+def remap_maps(T: FieldMap, shape):
+    """Source positions (columns, rows, float32) of every output pixel of ``T``, and the valid pixels."""
+    H, W = shape
+    xs = np.arange(W) - (W - 1) / 2.0
+    ys = np.arange(H) - (H - 1) / 2.0
+    # the inverse on a coarse grid, then cubic splines: the map is a smooth polynomial field,
+    # which they follow to ~1e-9 px (tests/test_lens.py)
+    gx = np.linspace(xs[0] - 1, xs[-1] + 1, max(4, W // _MAP_STEP + 2))
+    gy = np.linspace(ys[0] - 1, ys[-1] + 1, max(4, H // _MAP_STEP + 2))
+    src = T.inverse(np.stack(np.meshgrid(gx, gy), axis=-1))
+    mx = RectBivariateSpline(gy, gx, src[..., 0])(ys, xs) + (W - 1) / 2.0
+    my = RectBivariateSpline(gy, gx, src[..., 1])(ys, xs) + (H - 1) / 2.0
+    # the kernel reaches three pixels below and four above the source's floor
+    valid = (mx >= 3) & (mx <= W - 5) & (my >= 3) & (my <= H - 5)
+    return mx.astype(np.float32), my.astype(np.float32), mx, my, valid
+
+
+def _lanczos4(t):
+    """OpenCV's Lanczos weights of the 8 taps at offsets ``t`` (..., 8), normalised to sum 1."""
+    w = np.sinc(t) * np.sinc(t / 4.0)
+    return w / np.sum(w, axis=-1, keepdims=True)
+
+
+_TAPS = np.arange(-3, 5)  # the kernel's taps from the source's floor
+
+
+def kernel_weights(mx, my):
+    """The kernel's weights along the columns and rows at source positions ``mx``, ``my``
+    ((N, 8) each), and the mean noise variance gain ``sum w^2`` of the 2-D kernel."""
+    wx = _lanczos4(_TAPS[None, :] - (np.ravel(mx) % 1.0)[:, None])
+    wy = _lanczos4(_TAPS[None, :] - (np.ravel(my) % 1.0)[:, None])
+    return wx, wy, float(np.mean(np.sum(wx**2, 1) * np.sum(wy**2, 1)))
+
+
+def noise_gain(weights, omega, info) -> float:
+    """Variance of the pose from a resampled image over the fit's white-noise variance.
+
+    Resampling at sub-pixel shift ``s`` (per axis, the Lanczos kernel ``w``) turns white
+    noise of variance ``sigma^2`` into noise of variance ``sigma^2 sum w^2`` (what the
+    fit's residual sees, taken as white) whose spectral density at the frequency ``w`` of a
+    lattice component is ``sigma^2 |H_s(w)|^2``; the signal passes with ``H_s(w)`` too. So the
+    variance of the phase of each component is ``mean |H|^2 / mean sum w^2`` times what the
+    fit reports; the pose's, the mean of those ratios weighted by each component's share of
+    the position information.
+
+    Parameters
+    ----------
+    weights : (numpy.ndarray, numpy.ndarray, float)
+        :func:`kernel_weights` at (a sample of) the output pixels.
+    omega : numpy.ndarray (M, 2)
+        Angular frequencies of the fitted components, rad/px.
+    info : numpy.ndarray (M,)
+        Their position information (``a^2 |n|^2``).
+
+    Returns
+    -------
+    float
+        The factor (1 for an identity resampling).
+    """
+    wx, wy, g = weights
+    omega = np.asarray(omega, float)
+    hx = np.abs(wx @ np.exp(1j * np.outer(_TAPS, omega[:, 0]))) ** 2  # (N, M)
+    hy = np.abs(wy @ np.exp(1j * np.outer(_TAPS, omega[:, 1]))) ** 2
+    ratios = np.mean(hx * hy, axis=0) / g
+    return float(np.sum(info * ratios) / np.sum(info))
+
+
+def _valid_window(valid, roi, max_trim: int = 16):
+    """The largest window within ``roi`` (or the image) that shrinks by at most ``max_trim`` px a
+    side to leave out the invalid pixels near the edges (the kernel's reach outside the raw
+    image): an roi costs the fit nothing, a mask makes it weighted. Returns ``(roi, still_invalid)``."""
+    H, W = valid.shape
+    r0, r1, c0, c1 = (0, H, 0, W) if roi is None else (int(v) for v in roi)
+    lim = (r0 + max_trim, r1 - max_trim, c0 + max_trim, c1 - max_trim)
+    while not valid[r0:r1, c0:c1].all():
+        edges = [(~valid[r0, c0:c1]).sum() if r0 < lim[0] else -1, (~valid[r1 - 1, c0:c1]).sum() if r1 > lim[1] else -1,
+                 (~valid[r0:r1, c0]).sum() if c0 < lim[2] else -1, (~valid[r0:r1, c1 - 1]).sum() if c1 > lim[3] else -1]
+        k = int(np.argmax(edges))
+        if edges[k] <= 0:
+            break
+        if k == 0:
+            r0 += 1
+        elif k == 1:
+            r1 -= 1
+        elif k == 2:
+            c0 += 1
+        else:
+            c1 -= 1
+    return (r0, r1, c0, c1), not valid[r0:r1, c0:c1].all()
+
+
+def _resample(arr32, maps, valid, user_mask, sat_mask, roi):
+    """The resampled image, the roi to fit and the pixels to ignore (None: none)."""
+    mx32, my32 = maps
+    out = cv2.remap(arr32, mx32, my32, INTERPOLATION, borderMode=cv2.BORDER_REPLICATE)
+    roi, invalid_left = _valid_window(valid, roi)
+    bad = ~valid if invalid_left else np.zeros(valid.shape, bool)
+    for m in (user_mask, sat_mask):
+        if m is not None:
+            # a pixel is ignored when its kernel touches an ignored raw pixel
+            touch = cv2.remap(m.astype(np.float32), mx32, my32, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            bad |= cv2.dilate((touch > 0).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    return out, roi, (bad if bad.any() else None)
+
+
+# Measuring one resampled image ---------------------------------------------------------------
+
+
+@dataclass
+class _Stage:
+    measurement: Measurement
+    fit: LatticeFit
+    weights: np.ndarray | None  # over the region, in the resampled image
+    region: tuple  # (rows, cols) of the region fitted
+    xi: tuple
+
+
+def _measure_stage(img, pattern, mask, opts, roi) -> _Stage:
+    common = {"roi": roi, "mask": mask, "period_range_px": opts["period_range_px"], "harmonics": opts["harmonics"],
+                  "false_alarm": opts["false_alarm"], "min_snr": opts["min_snr"], "weighting": opts["weighting"]}
+    if isinstance(pattern, MegarenaPattern):
+        s = decode_stages(img, pattern, max_p_wrong=float(opts["max_p_wrong"]), guard_bits=opts["guard_bits"],
+                          max_bit_errors=opts["max_bit_errors"], **common)
+        fine = fine_fit(s, weighting=opts["weighting"], min_snr=opts["min_snr"])
+        m = absolute_measurement(fine, pattern, s.decoded)
+        return _Stage(m, fine, s.weights, (s.prep.rows, s.prep.cols), s.prep.xi)
+    prep, _, _, fit = periodic_stages(img, **common)
+    return _Stage(periodic_measurement(fit, pattern.period_um), fit, prep.weights, (prep.rows, prep.cols), prep.xi)
+
+
+def _information(fit: LatticeFit):
+    omega = component_frequencies(fit.orders, fit.kappa, fit.theta)
+    info = np.asarray(fit.amps, float) ** 2 * np.sum(np.asarray(fit.orders, float) ** 2, axis=1)
+    return omega, info
+
+
+# The result ----------------------------------------------------------------------------------
+
+
+@dataclass
+class LensResult:
+    """What :func:`lens_field` found.
+
+    Attributes
+    ----------
+    measurement : Measurement
+        The pose at the raw image centre (module docstring), with its uncertainty.
+    field_map : FieldMap
+        The map ``T`` the image was resampled with.
+    params, cov_params : numpy.ndarray (10,), (10, 10)
+        The last fit of the tiles (:func:`fit_field_map`), px and dimensionless.
+    tiles : TilePhases
+        The last tiles, measured on the raw image.
+    tile_points : (numpy.ndarray, numpy.ndarray, numpy.ndarray)
+        ``(x_d, wq, y, cov)``: the raw positions of quadrature points over each tile and
+        their weights, the tiles' positions in the last rigid fit's coordinates and their
+        covariance, px (the tiles are measured on the raw image: white noise).
+    iterations : int
+        Rigid measurements made.
+    noise_gain : float
+        :func:`noise_gain` of the last resampling.
+    """
+
+    measurement: Measurement
+    field_map: FieldMap
+    params: np.ndarray
+    cov_params: np.ndarray
+    tiles: TilePhases | None
+    tile_points: tuple | None
+    iterations: int
+    noise_gain: float
+
+    @property
+    def calibration(self) -> CameraCalibration:
+        """The lens part as a :class:`~phasepose.CameraCalibration` (with its covariance)."""
+        T = self.field_map
+        return CameraCalibration(T.k1, T.k2, T.center, T.radius,
+                                 covariance=self.cov_params[np.ix_(_LENS_INDEX, _LENS_INDEX)], frames=1)
+
+
+def _prepare(image, pattern, calibration, opts):
+    if opts["estimator"] != "phasepose":
+        raise ValueError("the lens path measures with estimator='phasepose' only")
+    arr = as_grey_image(image)
+    if calibration is not None:
+        if not isinstance(calibration, CameraCalibration):
+            raise ValueError(f"calibration must be a phasepose.CameraCalibration (got {type(calibration).__name__}); "
+                             "load one with phasepose.CameraCalibration.load(path)")
+        calibration.check_shape(arr.shape)
+    user_mask = None if opts["mask"] is None else np.asarray(opts["mask"], bool)
+    if user_mask is not None and user_mask.shape != arr.shape:
+        raise ValueError(f"mask must have the image's shape {arr.shape} (got {user_mask.shape})")
+    sat = saturation_level(arr)
+    sat_mask = None if sat is None else arr >= sat
+    if sat_mask is not None and not sat_mask.any():
+        sat_mask = None
+    return arr, arr.astype(np.float32), user_mask, sat_mask
+
+
+# The maps of the last few fields (a calibrated lens is the same for every frame).
+_MAP_CACHE: dict = {}
+_MAP_CACHE_SIZE = 4
+
+
+def _cached_maps(T: FieldMap, shape):
+    """``(maps for cv2.remap in fixed point, kernel weights at a sample of them, valid)`` of ``T``."""
+    key = (T.k1, T.k2, T.center, T.radius, T.S.tobytes(), tuple(shape))
+    hit = _MAP_CACHE.get(key)
+    if hit is None:
+        mx32, my32, mx, my, valid = remap_maps(T, shape)
+        # the fixed-point maps OpenCV makes of float ones anyway, made once
+        fixed = cv2.convertMaps(mx32, my32, cv2.CV_16SC2)
+        hit = (fixed, kernel_weights(mx[::_GAIN_STEP, ::_GAIN_STEP], my[::_GAIN_STEP, ::_GAIN_STEP]), valid)
+        if len(_MAP_CACHE) >= _MAP_CACHE_SIZE:
+            _MAP_CACHE.pop(next(iter(_MAP_CACHE)))
+        _MAP_CACHE[key] = hit
+    return hit
+
+
+def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts):
+    """Resample through ``T`` (not at all for the identity) and measure: (stage, noise gain)."""
+    if T.identity:
+        return _measure_stage(arr, pattern, user_mask, opts, opts["roi"]), 1.0
+    fixed, weights, valid = _cached_maps(T, arr.shape)
+    img, roi, bad = _resample(arr32, fixed, valid, user_mask, sat_mask, opts["roi"])
+    st = _measure_stage(img, pattern, bad, opts, roi)
+    omega, info = _information(st.fit)
+    return st, noise_gain(weights, omega, info)
+
+
+def _raw_weights(st: _Stage, T: FieldMap, shape, user_mask, sat_mask):
+    """0/1 weights over the region of the raw image: the resampled image's (its missing
+    dots, masked pixels) carried back through ``T``, and the raw masks."""
+    rows, cols = st.region
+    if st.weights is None and user_mask is None and sat_mask is None:
+        return None
+    H, W = shape
+    w = np.ones((H, W), np.float32)
+    if st.weights is not None:
+        full = np.zeros((H, W), np.float32)
+        full[rows, cols] = st.weights
+        if T.identity:
+            w = full
+        else:
+            xs = np.arange(W) - (W - 1) / 2.0
+            ys = np.arange(H) - (H - 1) / 2.0
+            y = T.forward(np.stack(np.meshgrid(xs, ys), axis=-1))
+            fx = (y[..., 0] + (W - 1) / 2.0).astype(np.float32)
+            fy = (y[..., 1] + (H - 1) / 2.0).astype(np.float32)
+            # valid where every resampled neighbour is (a missing dot moves by < 1 px)
+            w = (cv2.remap(full, fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT) > 0.999).astype(
+                np.float32)
+    for m in (user_mask, sat_mask):
+        if m is not None:
+            w[m] = 0.0
+    return w[rows, cols]
+
+
+# 3 x 3 Gauss-Legendre over a tile: the field's mean over it, exact for its polynomial terms
+# up to the 5th degree per axis.
+_GL_NODES = 0.5 * np.array([-math.sqrt(0.6), 0.0, math.sqrt(0.6)])
+_GL_WEIGHTS = np.outer(*2 * [np.array([5.0, 8.0, 5.0]) / 18.0]).ravel()
+
+
+def _tile_points(st: _Stage, T: FieldMap, arr32, user_mask, sat_mask):
+    """The tiles of the raw image against the rigid fit through ``T``, and their fit points."""
+    rows, cols = st.region
+    w = _raw_weights(st, T, arr32.shape, user_mask, sat_mask)
+    img = arr32[rows, cols].astype(float)
+    if w is not None:
+        img = img * w
+    tiles = tile_phases(img, w, st.xi, st.fit, None if T.identity else T)
+    if len(tiles.centers) < 6:
+        raise PatternNotFoundError(f"only {len(tiles.centers)} tiles of the field could be measured: too few to "
+                                   "estimate a lens (the field is too small or mostly masked)")
+    x0, x1, y0, y1 = (tiles.bounds + np.array([-0.5, 0.5, -0.5, 0.5])).T
+    qx = 0.5 * (x0 + x1)[:, None] + (x1 - x0)[:, None] * _GL_NODES[None, :]
+    qy = 0.5 * (y0 + y1)[:, None] + (y1 - y0)[:, None] * _GL_NODES[None, :]
+    q = np.stack(np.broadcast_arrays(qx[:, None, :], qy[:, :, None]), axis=-1).reshape(len(x0), 9, 2)
+    return tiles, (q, _GL_WEIGHTS, tiles.positions, tiles.cov)
+
+
+@limited_blas
+def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, options: dict,
+               affine: bool = False, max_iter: int = _MAX_ITER, tol_px: float = _TOL_PX) -> LensResult:
+    """Measure an image through its lens (module docstring).
+
+    Parameters
+    ----------
+    image, pattern
+        As for :func:`phasepose.measure`.
+    calibration : CameraCalibration, optional
+        The lens, known: the image is resampled through it and measured (no tiles, unless
+        ``affine``).
+    affine : bool
+        With ``calibration``: estimate the affine part from the tiles too (the lens fixed).
+    options : dict
+        Every option of :func:`phasepose.measure`, checked (``guard_bits`` as an int or None).
+    max_iter : int
+        Most rigid measurements.
+    tol_px : float
+        The iteration stops when the correction's non-rigid part is below this over the
+        tiles, px.
+
+    Returns
+    -------
+    LensResult
+
+    Raises
+    ------
+    ValueError, PatternNotFoundError, DecodingError
+        As for :func:`phasepose.measure`; ``estimator="vernier"``; a calibration for frames
+        of another shape; too few tiles to estimate a lens.
+    """
+    opts = dict(options)
+    arr, arr32, user_mask, sat_mask = _prepare(image, pattern, calibration, opts)
+    H, W = arr.shape
+    if calibration is None:
+        radius, p, cov_lens, fit_lens = half_diagonal((H, W)), None, None, True
+        T = FieldMap(radius=radius)
+    else:
+        T = FieldMap.of_calibration(calibration)
+        radius, fit_lens = T.radius, False
+        cov_lens = np.zeros((_N_PARAMS, _N_PARAMS))
+        if calibration.covariance is not None:
+            cov_lens[np.ix_(_LENS_INDEX, _LENS_INDEX)] = calibration.covariance
+        p = np.array([0, 0, 1, 0, 0, 1, *T.center, T.k1, T.k2], float)
+        if not affine:
+            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
+            m = _raw_centre_measurement(st, T, gain, p, cov_lens, pattern, (H, W))
+            return LensResult(m, T, p, cov_lens, None, None, 1, gain)
+    for it in range(1, max_iter + 1):
+        st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
+        tiles, pts = _tile_points(st, T, arr32, user_mask, sat_mask)
+        p0 = None if p is None else np.array([0, 0, 1, 0, 0, 1, *p[6:]], float)
+        p, cov_p = fit_field_map(*pts, radius, p0=p0, lens=fit_lens)
+        if cov_lens is not None:
+            cov_p = cov_p + cov_lens
+        T_new = map_of_params(p, radius)
+        change, _ = _nonrigid(T_new, T, tiles.centers)
+        if float(np.max(np.hypot(*change.T))) < tol_px:
+            break
+        T = T_new
+    m = _raw_centre_measurement(st, T, gain, p, cov_p, pattern, (H, W))
+    return LensResult(m, T, p, cov_p, tiles, pts, it, gain)
+
+
+def _raw_centre_measurement(st: _Stage, T: FieldMap, gain: float, p, cov_p, pattern, shape) -> Measurement:
+    """The pose at the raw image centre from the rigid measurement of the resampled image."""
+    m = st.measurement
+    s, th = m.pixel_size_um, m.theta_rad
+    c, sn = math.cos(th), math.sin(th)
+    Jr = s * np.array([[c, sn], [-sn, c]])  # dp/dx_r, um/px
+    origin = np.zeros((1, 2))
+    T0 = T.forward(origin)[0]
+    J = Jr @ T.jacobian(origin)[0]
+    centre = np.asarray(m.center_um, float) + Jr @ T0
+    theta = math.atan2(J[0, 1] - J[1, 0], J[0, 0] + J[1, 1])
+    pixel = math.sqrt(float(np.linalg.det(J)))
+    if not isinstance(pattern, MegarenaPattern):  # the dot nearest the centre, as the periodic path reports
+        P = pattern.period_um
+        centre = centre - P * np.round(centre / P)
+    # the rigid fit's uncertainty, with the resampling's noise gain
+    var_c = gain * np.array([m.sigma_center_u_um, m.sigma_center_v_um]) ** 2
+    var_th = gain * m.sigma_theta_rad**2
+    var_s = gain * m.sigma_pixel_size_um**2
+    # the field's: its non-rigid part at the centre (the rigid fit takes up the rest)
+    E = _field_error_jacobian(p, T.radius, shape)  # (4, 10): centre px (2), rotation, log scale
+    cov_e = E @ cov_p @ E.T
+    cov_centre = np.diag(var_c) + Jr @ cov_e[:2, :2] @ Jr.T
+    var_th += cov_e[2, 2]
+    var_s += s * s * cov_e[3, 3]
+    c_th, s_th = math.cos(theta), math.sin(theta)
+    R = np.array([[c_th, -s_th], [s_th, c_th]])
+    dR = np.array([[-s_th, -c_th], [c_th, -s_th]])
+    t = -R @ centre
+    cov_t = R @ cov_centre @ R.T + var_th * np.outer(dR @ centre, dR @ centre)
+    return dataclasses.replace(
+        m, x_um=float(t[0]), y_um=float(t[1]), theta_rad=float(theta), pixel_size_um=pixel,
+        sigma_x_um=float(math.sqrt(cov_t[0, 0])), sigma_y_um=float(math.sqrt(cov_t[1, 1])),
+        sigma_theta_rad=float(math.sqrt(var_th)), sigma_pixel_size_um=float(math.sqrt(var_s)),
+        sigma_center_u_um=float(math.sqrt(cov_centre[0, 0])), sigma_center_v_um=float(math.sqrt(cov_centre[1, 1])),
+        period_px=pattern.period_um / pixel)
+
+
+def _field_error_jacobian(p, radius, shape) -> np.ndarray:
+    """How an error of the field's parameters moves the reported pose (4 x 10).
+
+    A change ``dT`` of the map moves the reported centre by its value at the raw centre
+    less the similarity that the rigid fit of the resampled image takes up (fitted over
+    the field), and turns and scales the reported Jacobian by the non-rigid part of its
+    derivative there. Rows: centre x, y (px), rotation (rad), log scale.
+    """
+    H, W = shape
+    gx = np.linspace(-(W - 1) / 2, (W - 1) / 2, 9)
+    gy = np.linspace(-(H - 1) / 2, (H - 1) / 2, 9)
+    pts = np.stack(np.meshgrid(gx, gy), -1).reshape(-1, 2)
+    pts0 = np.vstack([np.zeros((1, 2)), pts])
+    T0 = map_of_params(p, radius)
+    E = np.zeros((4, _N_PARAMS))
+    h = 1e-3
+    steps = np.array([h, h, h * 1e-3, h * 1e-3, h * 1e-3, h * 1e-3, 1e-2, 1e-2, 1e-6, 1e-6])
+    for k in range(_N_PARAMS):
+        cols = []
+        for sgn in (1, -1):
+            q = np.array(p, float)
+            q[k] += sgn * steps[k]
+            Tk = map_of_params(q, radius)
+            d = Tk.forward(pts0) - T0.forward(pts0)
+            _res, sim = _nonrigid(Tk, T0, pts)
+            # the value at the centre less the similarity's there (its translation)
+            centre = d[0] - sim[:2]
+            Jd = Tk.jacobian(np.zeros((1, 2)))[0] - T0.jacobian(np.zeros((1, 2)))[0]
+            Jd = Jd - np.array([[sim[2], -sim[3]], [sim[3], sim[2]]])
+            cols.append(np.array([centre[0], centre[1], 0.5 * (Jd[1, 0] - Jd[0, 1]), 0.5 * (Jd[0, 0] + Jd[1, 1])]))
+        E[:, k] = (cols[0] - cols[1]) / (2 * steps[k])
+    return E
+
+
+@limited_blas
+def pooled_lens_fit(points, radius: float, iterations: int = 30):
+    """One lens (k1, k2, centre) over several frames, each with its own affine part.
+
+    Parameters
+    ----------
+    points : list of (x_d, wq, y, cov)
+        Each frame's tile points (:class:`LensResult` ``tile_points``), px.
+    radius : float
+        Normalising radius, px.
+
+    Returns
+    -------
+    lens : numpy.ndarray (4,)
+        ``(k1, k2, cx, cy)``.
+    cov : numpy.ndarray (4, 4)
+        Its covariance (scaled by the reduced chi-square when above 1).
+    """
+    F = len(points)
+    n = 4 + 6 * F
+    p = np.zeros(n)
+    for f in range(F):
+        p[4 + 6 * f: 10 + 6 * f] = [0, 0, 1, 0, 0, 1]
+    whit = [_whitened(pt[3]) for pt in points]
+    prior_w = 1.0 / (_CENTER_PRIOR * radius)
+
+    def system(p):
+        rows, rs = [], []
+        for f, (x_d, wq, y, _) in enumerate(points):
+            q = np.concatenate([p[4 + 6 * f: 10 + 6 * f], p[2:4], p[0:2]])
+            r = np.einsum("nij,nj->ni", whit[f], y - _model(q, x_d, wq, radius)).ravel()
+            Jq = np.einsum("nij,njk->nik", whit[f], _model_jacobian(q, x_d, wq, radius)).reshape(-1, _N_PARAMS)
+            A = np.zeros((len(r), n))
+            A[:, 4 + 6 * f: 10 + 6 * f] = Jq[:, :6]
+            A[:, 2:4] = Jq[:, 6:8]
+            A[:, 0:2] = Jq[:, 8:10]
+            rows.append(A)
+            rs.append(r)
+        prior = np.zeros((2, n))
+        prior[0, 2] = prior[1, 3] = prior_w
+        rows.append(prior)
+        rs.append(-prior_w * p[2:4])
+        return np.vstack(rows), np.concatenate(rs)
+
+    for _ in range(iterations):
+        A, r = system(p)
+        step, *_ = np.linalg.lstsq(A, r, rcond=None)
+        p += step
+        if np.max(np.abs(step[2:4])) < 1e-9 and np.max(np.abs(step[:2])) < 1e-12:
+            break
+    A, r = system(p)
+    dof = max(len(r) - 2 - n, 1)
+    chi2 = float(r[:-2] @ r[:-2]) / dof
+    cov = np.linalg.inv(A.T @ A) * max(chi2, 1.0)
+    return p[[0, 1, 2, 3]], cov[:4, :4]

@@ -1,0 +1,201 @@
+"""The local lattice phases of tiles of the field, against a lattice predicted over it.
+
+The lattice predicted is a whole-field (rigid) fit ``psi(y) = K y + phi`` seen through a
+map ``y = T(x)`` of the image's pixels (the identity, or the current estimate of the
+lens and affine field). Each tile is fitted with the whole-field model's components and
+amplitudes, the predicted lattice linearised at the tile centre ``x_c``, and free: the two
+fundamental phases at the centre, their gradients over the tile, a gain and an offset. The
+gradients take up the linear part of the field's misfit, so the phase change ``delta`` at
+the centre is, to second order, the mean of the misfit over the tile. The tile's position
+in the rigid fit's coordinates is ``T(x_c) + K^-1 delta``: the mean over the tile of the
+true map (``docs/method.md``, "Lens distortion").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._lattice import LatticeFit
+
+__all__ = ["TilePhases", "carrier_matrix", "tile_grid", "tile_phases"]
+
+# Tiles across a side: about this many periods each, within [MIN, MAX] tiles.
+_PERIODS_PER_TILE = 12.0
+_MIN_TILES, _MAX_TILES = 4, 8
+# Least share of a tile's pixels that must be valid (unmasked) for it to be fitted.
+_MIN_VALID = 0.5
+_ITERATIONS = 2
+
+
+@dataclass
+class TilePhases:
+    """Tile displacements against a whole-field fit (module docstring).
+
+    Attributes
+    ----------
+    centers : numpy.ndarray (n, 2)
+        Tile centres ``x_c = (x, y)``, px from the image centre.
+    positions : numpy.ndarray (n, 2)
+        ``T(x_c) + K^-1 delta``: the mean of the true map over the tile, in the rigid fit's
+        coordinates, px.
+    cov : numpy.ndarray (n, 2, 2)
+        Covariance of each position from the tile's residual (white-noise model), px^2.
+    bounds : numpy.ndarray (n, 4)
+        ``(x0, x1, y0, y1)``: the tile's first and last pixel centres, px from the image
+        centre.
+    """
+
+    centers: np.ndarray
+    positions: np.ndarray
+    cov: np.ndarray
+    bounds: np.ndarray
+
+
+def carrier_matrix(fit: LatticeFit) -> np.ndarray:
+    """Rows: the two fundamental carriers' vectors ``(k_x, k_y)``, rad/px."""
+    c, s = math.cos(fit.theta), math.sin(fit.theta)
+    return fit.kappa * np.array([[c, s], [-s, c]])
+
+
+def tile_grid(shape, period_px: float, n_tiles=None) -> list[tuple[slice, slice]]:
+    """Tiles ``(rows, cols)`` covering an ``(H, W)`` region: about 12 periods a side, 4 to 8 a side.
+
+    ``n_tiles`` ``(ny, nx)`` overrides the count.
+    """
+    H, W = shape
+    if n_tiles is None:
+        ny, nx = (int(np.clip(round(n / (_PERIODS_PER_TILE * period_px)), _MIN_TILES, _MAX_TILES)) for n in (H, W))
+    else:
+        ny, nx = n_tiles
+    rb = np.linspace(0, H, ny + 1).round().astype(int)
+    cb = np.linspace(0, W, nx + 1).round().astype(int)
+    return [(slice(rb[i], rb[i + 1]), slice(cb[j], cb[j + 1])) for i in range(ny) for j in range(nx)]
+
+
+def tile_phases(image: np.ndarray, weights: np.ndarray | None, xi, fit: LatticeFit, field=None,
+                n_tiles=None) -> TilePhases:
+    """The tiles of a region against a whole-field fit seen through a map (module docstring).
+
+    Parameters
+    ----------
+    image : numpy.ndarray (H, W)
+        The prepared region (mean-subtracted, zero where masked), grey levels.
+    weights : numpy.ndarray (H, W) of 0/1, or None
+        Valid pixels.
+    xi : (numpy.ndarray, numpy.ndarray)
+        Pixel coordinates of the region's columns and rows from the image centre, px.
+    fit : LatticeFit
+        The whole-field fit, over the coordinates ``y = T(x)``.
+    field : object with ``forward`` and ``jacobian``, optional
+        The map ``T`` (vectorised over (..., 2) px); default the identity.
+    n_tiles : (int, int), optional
+        Tiles along the rows and the columns (default :func:`tile_grid`'s).
+
+    Returns
+    -------
+    TilePhases
+        One entry per tile with enough valid pixels.
+    """
+    K = carrier_matrix(fit)
+    Kinv = np.linalg.inv(K)
+    orders = np.asarray(fit.orders, float)
+    amps = np.asarray(fit.amps, float)
+    phi = np.asarray(fit.phi, float)
+    centers, positions, covs, bounds = [], [], [], []
+    for rs, cs in tile_grid(image.shape, 2 * math.pi / fit.kappa, n_tiles):
+        sub = image[rs, cs].astype(float)
+        xs, ys = xi[0][cs], xi[1][rs]
+        w = None
+        if weights is not None:
+            w = (weights[rs, cs] > 0).astype(float)
+            if w.sum() < _MIN_VALID * w.size:
+                continue
+            sub = sub * w
+        xc = np.array([0.5 * (xs[0] + xs[-1]), 0.5 * (ys[0] + ys[-1])])
+        if field is None:
+            yc, Kt = xc, K
+        else:
+            yc = field.forward(xc[None])[0]
+            Kt = K @ field.jacobian(xc[None])[0]  # the predicted carriers over the tile
+        fitted = _fit_tile(sub, w, xs - xc[0], ys - xc[1], K @ yc + phi, Kt, orders, amps)
+        if fitted is None:
+            continue
+        delta, cov = fitted
+        centers.append(xc)
+        bounds.append((xs[0], xs[-1], ys[0], ys[-1]))
+        positions.append(yc + Kinv @ delta)
+        covs.append(Kinv @ cov @ Kinv.T)
+    return TilePhases(np.array(centers).reshape(-1, 2), np.array(positions).reshape(-1, 2),
+                      np.array(covs).reshape(-1, 2, 2), np.array(bounds, float).reshape(-1, 4))
+
+
+def _fit_tile(data, w, dx, dy, psi_c, K, orders, amps):
+    """Gauss-Newton fit of one tile: phases at its centre, their gradients, gain, offset.
+
+    Over the tile the model's phases are linear in position, so every component is a plane
+    wave, the product of a column and a row factor: the model and its derivatives are
+    matrix products.
+
+    Parameters
+    ----------
+    data : numpy.ndarray (h, w)
+        The tile, zero where masked.
+    w : numpy.ndarray (h, w) or None
+        0/1 weights.
+    dx, dy : numpy.ndarray (w,), (h,)
+        Column and row coordinates from the tile centre, px.
+    psi_c : numpy.ndarray (2,)
+        The whole-field fit's phases at the tile centre, rad.
+
+    Returns
+    -------
+    (delta (2,), cov (2, 2)) in rad, rad^2, or None when the fit is singular.
+    """
+    n1, n2 = orders[:, 0], orders[:, 1]
+    coefs = np.stack([amps, amps * n1, amps * n2])  # (3, M)
+    # start: the fundamentals' projections (sign of their amplitudes: the gauge)
+    delta = np.empty(2)
+    for k in (0, 1):
+        col = np.exp(-1j * K[k, 0] * dx)
+        row = np.exp(-1j * K[k, 1] * dy)
+        delta[k] = np.angle((row @ data @ col) * np.exp(-1j * psi_c[k]) * np.sign(amps[k]))
+    G = np.zeros((2, 2))
+    gain, offset = 1.0, 0.0
+    DX, DY = dx[None, :], dy[:, None]
+    n_used = data.size if w is None else float(w.sum())
+    for _ in range(_ITERATIONS):
+        phase0 = orders @ (psi_c + delta)  # (M,)
+        omega = orders @ (K + G)  # (M, 2): each component's frequency over the tile
+        cols = np.exp(1j * np.outer(dx, omega[:, 0]))  # (w, M)
+        rows = np.exp(1j * np.outer(dy, omega[:, 1]))  # (h, M)
+        Z = [rows @ ((c * np.exp(1j * phase0))[:, None] * cols.T) for c in coefs]
+        shape_ = Z[0].real
+        d1, d2 = -gain * Z[1].imag, -gain * Z[2].imag
+        cols8 = [d1, d2, d1 * DX, d1 * DY, d2 * DX, d2 * DY, np.ones_like(d1), shape_]
+        A = np.stack([c.ravel() for c in cols8], axis=1)
+        r = (data - (offset + gain * shape_)).ravel()
+        Aw = A if w is None else A * w.reshape(-1, 1)
+        if w is not None:
+            r = r * w.ravel()
+        AtA = Aw.T @ A
+        Atr = Aw.T @ r
+        try:
+            step = np.linalg.solve(AtA, Atr)
+        except np.linalg.LinAlgError:
+            return None
+        delta = delta + step[:2]
+        G = G + step[2:6].reshape(2, 2)
+        offset += step[6]
+        gain += step[7]
+    # the residual after the last (small) step, to first order
+    rss = max(float(r @ r) - float(step @ Atr), 0.0)
+    var = rss / max(n_used - 8, 1)
+    try:
+        cov = var * np.linalg.inv(AtA)[:2, :2]
+    except np.linalg.LinAlgError:
+        return None
+    delta = (delta + math.pi) % (2 * math.pi) - math.pi
+    return delta, cov
