@@ -67,7 +67,7 @@ _CENTER_PRIOR = 1.0  # in units of the normalising radius
 # The noise gain is averaged over every _GAIN_STEP-th pixel of the maps.
 _GAIN_STEP = 8
 # Step of the coarse grid on which the resampling maps are computed exactly, px.
-_MAP_STEP = 16
+_MAP_STEP = 8
 
 
 @dataclass(frozen=True)
@@ -232,7 +232,7 @@ def remap_maps(T: FieldMap, shape):
     xs = np.arange(W) - (W - 1) / 2.0
     ys = np.arange(H) - (H - 1) / 2.0
     # the inverse on a coarse grid, then cubic splines: the map is a smooth polynomial field,
-    # which they follow to ~1e-9 px (tests/test_lens.py)
+    # which they follow to ~1e-6 px (tests/test_lens.py)
     gx = np.linspace(xs[0] - 1, xs[-1] + 1, max(4, W // _MAP_STEP + 2))
     gy = np.linspace(ys[0] - 1, ys[-1] + 1, max(4, H // _MAP_STEP + 2))
     src = T.inverse(np.stack(np.meshgrid(gx, gy), axis=-1))
@@ -505,7 +505,12 @@ def _tile_points(st: _Stage, T: FieldMap, arr32, user_mask, sat_mask):
     qx = 0.5 * (x0 + x1)[:, None] + (x1 - x0)[:, None] * _GL_NODES[None, :]
     qy = 0.5 * (y0 + y1)[:, None] + (y1 - y0)[:, None] * _GL_NODES[None, :]
     q = np.stack(np.broadcast_arrays(qx[:, None, :], qy[:, :, None]), axis=-1).reshape(len(x0), 9, 2)
-    return tiles, (q, _GL_WEIGHTS, tiles.positions, tiles.cov)
+    # A tile measures T(x_c) plus about the mean of the misfit F - T over it: as data for
+    # the mean of F (the model of fit_field_map), shift it by the mean of T less T(x_c).
+    y = tiles.positions
+    if not T.identity:
+        y = y + np.einsum("q,nqi->ni", _GL_WEIGHTS, T.forward(q)) - T.forward(tiles.centers)
+    return tiles, (q, _GL_WEIGHTS, y, tiles.cov)
 
 
 @limited_blas

@@ -3,12 +3,15 @@
 The lattice predicted is a whole-field (rigid) fit ``psi(y) = K y + phi`` seen through a
 map ``y = T(x)`` of the image's pixels (the identity, or the current estimate of the
 lens and affine field). Each tile is fitted with the whole-field model's components and
-amplitudes, the predicted lattice linearised at the tile centre ``x_c``, and free: the two
-fundamental phases at the centre, their gradients over the tile, a gain and an offset. The
-gradients take up the linear part of the field's misfit, so the phase change ``delta`` at
-the centre is, to second order, the mean of the misfit over the tile. The tile's position
-in the rigid fit's coordinates is ``T(x_c) + K^-1 delta``: the mean over the tile of the
-true map (``docs/method.md``, "Lens distortion").
+amplitudes and the predicted phases, and free: the two fundamental phases at the centre,
+their gradients over the tile, a gain and an offset. Over a tile the predicted phases are
+a plane wave (``T`` linearised at the tile centre ``x_c``: the model is then a matrix
+product) plus the small remainder of ``T``, taken to first order. The gradients take up
+the linear part of the misfit between the true map and ``T``, so the phase change
+``delta`` at the centre is about the mean of the misfit's remainder over the tile. The
+tile's position in the rigid fit's coordinates is ``T(x_c) + K^-1 delta``: the true map at
+``x_c`` once ``T`` is right, whatever the curvature of the field (``docs/method.md``, "Lens
+distortion").
 """
 
 from __future__ import annotations
@@ -104,6 +107,8 @@ def tile_phases(image: np.ndarray, weights: np.ndarray | None, xi, fit: LatticeF
     orders = np.asarray(fit.orders, float)
     amps = np.asarray(fit.amps, float)
     phi = np.asarray(fit.phi, float)
+    if field is not None:
+        Y = field.forward(np.stack(np.meshgrid(xi[0], xi[1]), axis=-1))  # T at every pixel
     centers, positions, covs, bounds = [], [], [], []
     for rs, cs in tile_grid(image.shape, 2 * math.pi / fit.kappa, n_tiles):
         sub = image[rs, cs].astype(float)
@@ -115,12 +120,17 @@ def tile_phases(image: np.ndarray, weights: np.ndarray | None, xi, fit: LatticeF
                 continue
             sub = sub * w
         xc = np.array([0.5 * (xs[0] + xs[-1]), 0.5 * (ys[0] + ys[-1])])
+        dx, dy = xs - xc[0], ys - xc[1]
         if field is None:
-            yc, Kt = xc, K
+            yc, Kt, rem = xc, K, None
         else:
             yc = field.forward(xc[None])[0]
-            Kt = K @ field.jacobian(xc[None])[0]  # the predicted carriers over the tile
-        fitted = _fit_tile(sub, w, xs - xc[0], ys - xc[1], K @ yc + phi, Kt, orders, amps)
+            DT = field.jacobian(xc[None])[0]
+            Kt = K @ DT  # the predicted carriers over the tile
+            # the predicted phases' remainder beyond the plane wave, rad (h, w, 2)
+            lin = yc + dx[None, :, None] * DT[:, 0] + dy[:, None, None] * DT[:, 1]
+            rem = (Y[rs, cs] - lin) @ K.T
+        fitted = _fit_tile(sub, w, dx, dy, K @ yc + phi, Kt, orders, amps, rem)
         if fitted is None:
             continue
         delta, cov = fitted
@@ -132,7 +142,7 @@ def tile_phases(image: np.ndarray, weights: np.ndarray | None, xi, fit: LatticeF
                       np.array(covs).reshape(-1, 2, 2), np.array(bounds, float).reshape(-1, 4))
 
 
-def _fit_tile(data, w, dx, dy, psi_c, K, orders, amps):
+def _fit_tile(data, w, dx, dy, psi_c, K, orders, amps, rem=None):
     """Gauss-Newton fit of one tile: phases at its centre, their gradients, gain, offset.
 
     Over the tile the model's phases are linear in position, so every component is a plane
@@ -149,6 +159,10 @@ def _fit_tile(data, w, dx, dy, psi_c, K, orders, amps):
         Column and row coordinates from the tile centre, px.
     psi_c : numpy.ndarray (2,)
         The whole-field fit's phases at the tile centre, rad.
+    K : numpy.ndarray (2, 2)
+        The predicted carriers over the tile (rows), rad/px.
+    rem : numpy.ndarray (h, w, 2), optional
+        The predicted phases beyond the plane wave, rad (first order: a few 0.01 rad).
 
     Returns
     -------
@@ -176,7 +190,10 @@ def _fit_tile(data, w, dx, dy, psi_c, K, orders, amps):
         d1, d2 = -gain * Z[1].imag, -gain * Z[2].imag
         cols8 = [d1, d2, d1 * DX, d1 * DY, d2 * DX, d2 * DY, np.ones_like(d1), shape_]
         A = np.stack([c.ravel() for c in cols8], axis=1)
-        r = (data - (offset + gain * shape_)).ravel()
+        model = offset + gain * shape_
+        if rem is not None:
+            model = model + d1 * rem[..., 0] + d2 * rem[..., 1]
+        r = (data - model).ravel()
         Aw = A if w is None else A * w.reshape(-1, 1)
         if w is not None:
             r = r * w.ravel()

@@ -1,0 +1,217 @@
+"""The lens path: the radial map, the tiles, the resampling and its noise gain, the pose at the raw centre.
+
+Renders come from examples/lens_render.py: the pattern evaluated analytically at the
+distorted pixel positions, with the exact truth (the pattern point at the raw image centre
+and the polar decomposition of the full Jacobian there).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import phasepose
+from phasepose._calibrate import lens_options, measure_lens
+from phasepose._calibration import (
+    half_diagonal,
+    radial_distort,
+    radial_jacobian,
+    radial_undistort,
+)
+from phasepose._lens import FieldMap, kernel_weights, lens_field, noise_gain, remap_maps
+from phasepose._periodic import periodic_stages
+from phasepose._tiles import tile_phases
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
+import lens_render as lr
+
+PERIODIC = phasepose.PeriodicPattern(period_um=9.0)
+CODED = phasepose.MegarenaPattern(period_um=9.0, code_depth=12)
+
+
+def _centre_error_px(m, fld, shape, period=None):
+    p0, th0, s0, _ = fld.truth(shape)
+    d = np.asarray(m.center_um) - p0
+    if period is not None:
+        d -= period * np.round(d / period)
+    return float(np.hypot(*d)) / s0, m.theta_rad - th0
+
+
+# The radial map ---------------------------------------------------------------------------------
+
+
+def test_radial_map_inverse_jacobian_and_corner_shift():
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-500, 500, (200, 2))
+    k1, k2, c, r = 0.003, -0.0008, (-60.0, 45.0), 667.0
+    xu = radial_undistort(x, k1, k2, c, r)
+    assert np.max(np.abs(radial_distort(xu, k1, k2, c, r) - x)) < 1e-9
+    h = 1e-5
+    J = radial_jacobian(x, k1, k2, c, r)
+    for k in range(2):
+        e = np.zeros(2)
+        e[k] = h
+        fd = (radial_undistort(x + e, k1, k2, c, r) - radial_undistort(x - e, k1, k2, c, r)) / (2 * h)
+        assert np.max(np.abs(J[:, :, k] - fd)) < 1e-8
+    # docs: a centred lens moves a point at the corner (rho = 1) by k1 * r_n px, outwards in x_u
+    corner = np.array([[r / math.sqrt(2), r / math.sqrt(2)]])
+    shift = np.hypot(*(radial_undistort(corner, 0.003, 0.0, (0, 0), r) - corner)[0])
+    assert shift == pytest.approx(0.003 * r, rel=1e-12)
+
+
+def test_resampling_maps_follow_the_exact_inverse():
+    shape = (300, 420)
+    T = FieldMap(0.004, -0.001, (-30.0, 20.0), half_diagonal(shape), np.array([[1.002, 0.0025], [0.0025, 0.998]]))
+    _, _, mx, my, valid = remap_maps(T, shape)
+    H, W = shape
+    X, Y = np.meshgrid(np.arange(W) - (W - 1) / 2, np.arange(H) - (H - 1) / 2)
+    exact = T.inverse(np.stack([X, Y], -1))
+    # splines on an 8 px grid of a smooth polynomial field: far below the 1e-4 px aimed at
+    assert np.max(np.abs(mx - (W - 1) / 2 - exact[..., 0])) < 2e-6
+    assert np.max(np.abs(my - (H - 1) / 2 - exact[..., 1])) < 2e-6
+    assert valid[H // 2, W // 2] and not valid[0, 0]
+
+
+# The noise gain of the resampling ---------------------------------------------------------------
+
+
+def test_noise_gain_against_resampled_white_noise():
+    # A constant sub-pixel shift: the resampled noise's variance is sum w^2 of the kernel, and
+    # its spectral density at a frequency w is |H(w)|^2, both measured on the resampled noise.
+    rng = np.random.default_rng(7)
+    shape = (512, 512)
+    noise = rng.normal(0.0, 1.0, shape).astype(np.float32)
+    s = (0.37, 0.61)
+    X, Y = np.meshgrid(np.arange(shape[1], dtype=np.float32) + s[0], np.arange(shape[0], dtype=np.float32) + s[1])
+    out = cv2.remap(noise, X, Y, cv2.INTER_LANCZOS4, borderMode=cv2.BORDER_REFLECT)[16:-16, 16:-16]
+    wx, wy, g = kernel_weights(np.full(1, s[0]), np.full(1, s[1]))
+    # the variance of 230k samples is known to 0.3 %; OpenCV's 1/32 px table rounds the shift
+    assert out.var() == pytest.approx(g, rel=0.02)
+    # one component at (0.7, 0.3) rad/px: the spectrum of the resampled noise there over that
+    # of the same noise before (so that the realisation cancels), over the variance gain
+    omega = np.array([[0.7, 0.3]])
+    fx = np.fft.fftfreq(out.shape[1]) * 2 * np.pi
+    fy = np.fft.fftfreq(out.shape[0]) * 2 * np.pi
+    near = (np.abs(fx[None, :] - 0.7) < 0.05) & (np.abs(fy[:, None] - 0.3) < 0.05)
+    power = [np.mean(np.abs(np.fft.fft2(a)[near]) ** 2) for a in (out, noise[16:-16, 16:-16])]
+    ratio = noise_gain((wx, wy, g), omega, np.ones(1))
+    # the band's bins share the transfer to ~1 %; the 1/32 px table moves it a little more
+    assert power[0] / power[1] / g == pytest.approx(ratio, rel=0.03)
+    assert ratio > 1.2  # the smoothing lowers the residual's variance more than the carrier's
+    # the identity resampling changes nothing
+    assert noise_gain(kernel_weights(np.zeros(4), np.zeros(4)), omega, np.ones(1)) == pytest.approx(1.0)
+
+
+# The tiles ---------------------------------------------------------------------------------------
+
+
+def test_tiles_measure_the_map_at_their_centres_against_the_prediction():
+    # The rigid fit of an undistorted render, and the same lattice rendered through a lens T.
+    # Against a predicted map T_p, a tile at x_c measures T_p(x_c) plus about the mean over
+    # the tile of the misfit T - T_p: exactly T(x_c) when T_p = T, whatever T's curvature.
+    shape = (400, 480)
+    base = lr.Field(center_um=(2.0, -1.5), theta=0.2, pixel_um=1.0)
+    opts = lens_options(PERIODIC, {})
+    prep, _, _, fit = periodic_stages(lr.render(PERIODIC, base, shape), roi=None, mask=None,
+                                      period_range_px=opts["period_range_px"], harmonics=True,
+                                      false_alarm=opts["false_alarm"], min_snr=opts["min_snr"], weighting="auto")
+    img = lr.render(PERIODIC, lr.Field(center_um=(2.0, -1.5), theta=0.2, pixel_um=1.0, k1=0.006,
+                                       lens_center_px=(-40.0, 30.0)), shape)
+    img = img - img.mean()
+    R = half_diagonal(shape)
+    T = FieldMap(0.006, 0.0, (-40.0, 30.0), R)
+    for pred in (FieldMap(radius=R), FieldMap(0.005, 0.0, (-35.0, 25.0), R), T):
+        tiles = tile_phases(img, None, prep.xi, fit, None if pred.identity else pred)
+        assert len(tiles.centers) == 16
+        misfit_mean, misfit_c = [], []
+        for (x0, x1, y0, y1), xc in zip(tiles.bounds, tiles.centers):
+            g = np.stack(np.meshgrid(np.linspace(x0, x1, 25), np.linspace(y0, y1, 25)), -1).reshape(-1, 2)
+            misfit_mean.append((T.forward(g) - pred.forward(g)).mean(0))
+            misfit_c.append(T.forward(xc[None])[0] - pred.forward(xc[None])[0])
+        expected = pred.forward(tiles.centers) + np.array(misfit_mean)
+        curvature = np.max(np.abs(np.array(misfit_mean) - np.array(misfit_c)))
+        err = np.max(np.abs(tiles.positions - expected))
+        # noise-free: the tile fit's second-order terms leave 2e-4 px; "about the mean" is
+        # within 10 % of the curvature term (0.05 px without a prediction)
+        assert err < 0.1 * curvature + 3e-4, (err, curvature)
+    assert np.max(np.abs(tiles.positions - T.forward(tiles.centers))) < 3e-4
+
+
+# The pose through a lens -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("lens_center, shear, aniso", [((-60.0, -65.0), 0.0, 0.0), ((80.0, -40.0), 0.005, 0.003)])
+def test_periodic_through_lens_and_affine(lens_center, shear, aniso):
+    shape = (448, 512)
+    k1 = lr.lens_for_corner_shift(2.0, shape, lens_center)
+    fld = lr.Field(center_um=(3.3, 1.1), theta=0.25, pixel_um=1.0, strain=lr.strain(shear, aniso, 0.4), k1=k1,
+                   lens_center_px=lens_center)
+    img = lr.render(PERIODIC, fld, shape, noise=20.0, rng=1)
+    rigid = phasepose.measure(img, PERIODIC)
+    m = measure_lens(img, PERIODIC)
+    err, dth = _centre_error_px(m, fld, shape, 9.0)
+    # sigma of the centre ~ 2e-4 px here; the Done-when bound is 0.003 px at most, 20 urad
+    assert err < 0.002, err
+    assert abs(dth) < 20e-6, dth
+    assert err < 0.1 * _centre_error_px(rigid, fld, shape, 9.0)[0]
+    assert abs(dth) < 5 * m.sigma_theta_rad + 1e-6
+    assert -math.pi / 4 < m.theta_rad <= math.pi / 4 and not m.absolute
+
+
+def test_coded_through_lens_decodes_and_measures():
+    shape = (448, 512)
+    lc = (-90.0, 40.0)
+    k1 = lr.lens_for_corner_shift(2.0, shape, lc)
+    fld = lr.Field(center_um=(40_123.4, 35_678.9), theta=1.9, pixel_um=1.0, strain=lr.strain(0.004, -0.002, 1.0),
+                   k1=k1, lens_center_px=lc)
+    img = lr.render(CODED, fld, shape, noise=20.0, rng=2)
+    res = lens_field(img, CODED, options=lens_options(CODED, {}))
+    m = res.measurement
+    err, dth = _centre_error_px(m, fld, shape)
+    assert m.absolute
+    assert m.decoding.col_index == round(fld.truth(shape)[0][0] / 9.0)
+    assert m.decoding.row_index == round(fld.truth(shape)[0][1] / 9.0)
+    assert err < 0.003, err
+    assert abs(dth) < 20e-6, dth
+    # the lens found within a few of its sigmas (noise 20 grey levels of 2400)
+    cal = res.calibration
+    assert abs(cal.k1 - k1) < 4 * cal.sigma_k1 + 1e-5
+    assert np.all(np.abs(np.array(cal.center_px) - lc) < 4 * np.array(cal.sigma_center_px) + 0.5)
+
+
+def test_ideal_image_gives_the_rigid_measurement():
+    shape = (320, 384)
+    fld = lr.Field(center_um=(1.7, -2.2), theta=-0.15, pixel_um=1.0)
+    img = lr.render(PERIODIC, fld, shape, noise=20.0, rng=4)
+    m0 = phasepose.measure(img, PERIODIC)
+    m = measure_lens(img, PERIODIC)
+    d = np.asarray(m.center_um) - np.asarray(m0.center_um)
+    # no lens, no shear: the field found is nil within its noise, the pose the rigid one's
+    assert np.hypot(*d) < 3 * m0.sigma_center_u_um + 1e-4
+    assert abs(m.theta_rad - m0.theta_rad) < 3 * m0.sigma_theta_rad
+    assert m.sigma_center_u_um >= m0.sigma_center_u_um * 0.9
+
+
+def test_calibrated_path_and_its_errors():
+    shape = (320, 384)
+    lc = (30.0, -20.0)
+    k1 = lr.lens_for_corner_shift(2.0, shape, lc)
+    fld = lr.Field(center_um=(1.7, -2.2), theta=-0.15, pixel_um=1.0, k1=k1, lens_center_px=lc)
+    img = lr.render(PERIODIC, fld, shape, noise=20.0, rng=5)
+    cal = phasepose.CameraCalibration(k1=k1, center_px=lc, shape_px=shape)
+    m = measure_lens(img, PERIODIC, calibration=cal)
+    err, dth = _centre_error_px(m, fld, shape, 9.0)
+    assert err < 0.002 and abs(dth) < 20e-6, (err, dth)
+    with pytest.raises(ValueError, match="calibration is for 300 x 384 px frames"):
+        measure_lens(img, PERIODIC, calibration=phasepose.CameraCalibration(k1=k1, shape_px=(300, 384)))
+    with pytest.raises(ValueError, match="calibration must be a phasepose.CameraCalibration"):
+        measure_lens(img, PERIODIC, calibration={"k1": k1})
+    with pytest.raises(ValueError, match="estimator"):
+        measure_lens(img, CODED, estimator="vernier")
+    with pytest.raises(TypeError, match="unknown option"):
+        measure_lens(img, PERIODIC, fiel="lens")
