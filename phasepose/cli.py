@@ -243,6 +243,16 @@ def _read_mask(path):
 # --------------------------------------------------------------------------- measure
 
 
+def _region_args(p: argparse.ArgumentParser, verb: str) -> None:
+    """--roi, --mask and --period-range (``verb`` starts the help of --roi)."""
+    p.add_argument("--roi", type=_roi_arg, metavar="ROW0,ROW1,COL0,COL1",
+                   help=f"{verb} only rows ROW0:ROW1 and columns COL0:COL1 of every frame (pixels)")
+    p.add_argument("--mask", metavar="MASK",
+                   help="image or .npy of the frame size, non-zero where pixels must be ignored (dust, defects)")
+    p.add_argument("--period-range", type=_range_arg, metavar="MIN,MAX",
+                   help="search the lattice period only in MIN..MAX pixels")
+
+
 def _measure_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("inputs", nargs="+", metavar="INPUT",
                    help="image stacks: multi-page TIFF files, NumPy stacks (.npy/.npz), image files "
@@ -274,12 +284,7 @@ def _measure_args(p: argparse.ArgumentParser) -> None:
                         "pip install 'dask[distributed]', or the project's [dask] extra)")
     p.add_argument("--chunk-size", type=_positive_int, default=1, metavar="N",
                    help="frames per task with --workers/--scheduler (default 1)")
-    p.add_argument("--roi", type=_roi_arg, metavar="ROW0,ROW1,COL0,COL1",
-                   help="measure only rows ROW0:ROW1 and columns COL0:COL1 of every frame (pixels)")
-    p.add_argument("--mask", metavar="MASK",
-                   help="image or .npy of the frame size, non-zero where pixels must be ignored (dust, defects)")
-    p.add_argument("--period-range", type=_range_arg, metavar="MIN,MAX",
-                   help="search the lattice period only in MIN..MAX pixels")
+    _region_args(p, "measure")
     p.add_argument("--no-unwrap", action="store_true",
                    help="do not fill the *_unwrapped columns (pose followed over time)")
     p.add_argument("--parquet", action="store_true",
@@ -660,12 +665,7 @@ def _calibrate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pattern", "-p", required=True, metavar="PATTERN.json", help="the target's pattern file")
     p.add_argument("--output", "-o", required=True, metavar="CAL.json", help="the calibration file to write")
     p.add_argument("--overwrite", action="store_true", help="replace an existing CAL.json")
-    p.add_argument("--roi", type=_roi_arg, metavar="ROW0,ROW1,COL0,COL1",
-                   help="use only rows ROW0:ROW1 and columns COL0:COL1 of every frame (pixels)")
-    p.add_argument("--mask", metavar="MASK",
-                   help="image or .npy of the frame size, non-zero where pixels must be ignored (dust, defects)")
-    p.add_argument("--period-range", type=_range_arg, metavar="MIN,MAX",
-                   help="search the lattice period only in MIN..MAX pixels")
+    _region_args(p, "use")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

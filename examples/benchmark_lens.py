@@ -1,0 +1,253 @@
+"""Benchmark of the lens path: accuracy through a lens and an affine field, honest sigmas, calibration, speed.
+
+Renders of examples/lens_render.py (the pattern evaluated at the distorted pixel positions,
+the exact truth at the raw image centre), 856 x 1024 px at 9 px per period, dots from 600 to
+3000 grey levels with white noise of 20 grey levels rms (a 12-bit camera), unless --quick.
+
+Sections:
+
+1. Accuracy (docs/method.md, "Lens distortion"): barrel distortion (corners moved 2 px,
+   distortion centre up to 100 px off the image centre), symmetric shear 0.5 %, anisotropic
+   scale 0.3 % and their combinations, coded target: decoded right, centre error (median and
+   max over the cases and seeds), local rotation error; the rigid measure beside it.
+2. Resampling kernel: the centre error of the rigid fit of a noise-free render resampled
+   through its true map, OpenCV's cubic against Lanczos-4.
+3. Honest sigmas: var / sigma^2 of the centre and the angle over noisy trials, with the
+   lens estimated from each image, and with a calibration.
+4. Calibration: k1, k2 and the centre from a few frames at different poses, each with its
+   own affine part, over several seeds: (estimate - truth) / sigma, and the scatter of the
+   estimates against their mean sigma.
+5. Speed: measure through a calibration against measure on an ideal image of the same size,
+   and the lens estimate from one image, interleaved medians.
+
+Run: python examples/benchmark_lens.py [--quick] [--seeds N] [--trials N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.linalg import polar
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import lens_render as lr
+
+import phasepose
+from phasepose import _lens
+from phasepose._calibrate import lens_options, measure_lens
+
+PERIODIC = phasepose.PeriodicPattern(period_um=9.0)
+CODED = phasepose.MegarenaPattern(period_um=9.0, code_depth=12)
+NOISE = 20.0
+
+
+def centre_error(m, fld, shape, periodic):
+    p0, th0, s0, _ = fld.truth(shape)
+    d = np.asarray(m.center_um) - p0
+    if periodic:
+        d -= 9.0 * np.round(d / 9.0)
+    dth = m.theta_rad - th0
+    if periodic:
+        dth = (dth + math.pi / 4) % (math.pi / 2) - math.pi / 4
+    return float(np.hypot(*d)) / s0, float(dth), d / s0
+
+
+CASES = [  # name, corner shift px, lens centre px, shear, aniso
+    ("barrel 2 px, centred", 2.0, (0.0, 0.0), 0.0, 0.0),
+    ("barrel 2 px, centre (-60, -65)", 2.0, (-60.0, -65.0), 0.0, 0.0),
+    ("barrel 2 px, centre 100 px off", 2.0, (70.7, -70.7), 0.0, 0.0),
+    ("shear 0.5 %", 0.0, (0.0, 0.0), 0.005, 0.0),
+    ("anisotropic scale 0.3 %", 0.0, (0.0, 0.0), 0.0, 0.003),
+    ("barrel + shear + aniso, centre 100 px off", 2.0, (-100.0, 0.0), 0.005, 0.003),
+    ("barrel + shear, centre (-60, -65)", 2.0, (-60.0, -65.0), 0.005, 0.0),
+    ("clean", 0.0, (0.0, 0.0), 0.0, 0.0),
+]
+
+
+def case_field(case, shape, rng, coded):
+    _, shift, lc, shear, aniso = case
+    k1 = lr.lens_for_corner_shift(shift, shape, lc) if shift else 0.0
+    centre = (rng.uniform(20_000, 90_000), rng.uniform(20_000, 90_000)) if coded else tuple(rng.uniform(0, 9, 2))
+    theta = rng.uniform(-math.pi, math.pi) if coded else rng.uniform(-0.7, 0.7)
+    return lr.Field(center_um=centre, theta=theta, pixel_um=1.0, strain=lr.strain(shear, aniso, rng.uniform(0, 3)),
+                    k1=k1, lens_center_px=lc)
+
+
+def section_accuracy(shape, seeds):
+    print("== 1. Accuracy through a lens and an affine field "
+          f"({shape[0]} x {shape[1]} px, 9 px/period, noise {NOISE:g} of 2400 grey levels, {seeds} seeds)")
+    print("| field | target | centre error median / max px | rotation error max urad | decoded | rigid measure max px |")
+    print("|---|---|---|---|---|---|")
+    allerr, allrot, ok = [], [], True
+    for case in CASES:
+        for coded in (False, True):
+            pat = CODED if coded else PERIODIC
+            errs, rots, rig, dec = [], [], [], True
+            for s in range(seeds):
+                rng = np.random.default_rng(1000 * s + 7)
+                fld = case_field(case, shape, rng, coded)
+                img = lr.render(pat, fld, shape, noise=NOISE, rng=rng)
+                m = measure_lens(img, pat)
+                e, dth, _ = centre_error(m, fld, shape, not coded)
+                errs.append(e)
+                rots.append(abs(dth))
+                try:
+                    rig.append(centre_error(phasepose.measure(img, pat), fld, shape, not coded)[0])
+                except phasepose.MeasurementError:
+                    rig.append(math.nan)
+                if coded:
+                    p0 = fld.truth(shape)[0]
+                    dec &= (m.decoding.col_index, m.decoding.row_index) == (round(p0[0] / 9.0), round(p0[1] / 9.0))
+            allerr += errs
+            allrot += rots
+            ok &= dec
+            print(f"| {case[0]} | {'coded' if coded else 'periodic'} | {np.median(errs):.5f} / {np.max(errs):.5f} | "
+                  f"{1e6 * np.max(rots):.2f} | {'yes' if dec else 'NO'} | {np.nanmax(rig):.4f} |")
+    print(f"all cases: centre error median {np.median(allerr):.5f} px, max {np.max(allerr):.5f} px; rotation error "
+          f"max {1e6 * np.max(allrot):.2f} urad; decoded right: {'all' if ok else 'NOT ALL'}")
+
+
+def section_kernel(shape):
+    print("\n== 2. Resampling kernel: rigid fit of a noise-free render resampled through its true map")
+    lc = (-60.0, -65.0)
+    k1 = lr.lens_for_corner_shift(2.0, shape, lc)
+    fld = lr.Field(center_um=(3.3, 1.1), theta=0.2, pixel_um=1.0, strain=lr.strain(0.005, 0.003, 0.4), k1=k1,
+                   lens_center_px=lc)
+    img = lr.render(PERIODIC, fld, shape)
+    # the true T: the lens, then the symmetric unimodular part of the strain (the rest is rigid)
+    _, P = polar(np.eye(2) + fld.strain)
+    S = P / math.sqrt(np.linalg.det(P))
+    T = _lens.FieldMap(k1, 0.0, lc, phasepose.CameraCalibration(shape_px=shape).radius_px, S)
+    mx32, my32, *_ = _lens.remap_maps(T, shape)
+    p0, th0, _, _ = fld.truth(shape)
+    for name, interp in (("cubic (Keys, a = -0.75)", cv2.INTER_CUBIC), ("Lanczos-4", cv2.INTER_LANCZOS4)):
+        out = cv2.remap(img.astype(np.float32), mx32, my32, interp, borderMode=cv2.BORDER_REPLICATE)
+        m = phasepose.measure(out, PERIODIC, roi=(8, shape[0] - 8, 8, shape[1] - 8))
+        # the pattern point at the raw centre: p(T(0)), with p the rigid fit of the resampled image
+        c, sn = math.cos(m.theta_rad), math.sin(m.theta_rad)
+        Jr = m.pixel_size_um * np.array([[c, sn], [-sn, c]])
+        origin = np.zeros((1, 2))
+        centre = np.asarray(m.center_um) + Jr @ T.forward(origin)[0]
+        J = Jr @ T.jacobian(origin)[0]
+        d = centre - p0
+        d -= 9.0 * np.round(d / 9.0)
+        dth = math.atan2(J[0, 1] - J[1, 0], J[0, 0] + J[1, 1]) - th0
+        print(f"  {name:24s} centre error {np.hypot(*d):.6f} px, rotation {1e6 * dth:+.3f} urad")
+
+
+def section_sigmas(shape, trials):
+    print(f"\n== 3. var / sigma^2 over {trials} noisy trials ({shape[0]} x {shape[1]} px, barrel 2 px at (-40, 30), "
+          "shear 0.4 %, aniso 0.2 %)")
+    lc = (-40.0, 30.0)
+    k1 = lr.lens_for_corner_shift(2.0, shape, lc)
+    fld = lr.Field(center_um=(3.3, 1.1), theta=0.25, pixel_um=1.0, strain=lr.strain(0.004, 0.002, 0.5), k1=k1,
+                   lens_center_px=lc)
+    ideal = lr.Field(center_um=(3.3, 1.1), theta=0.25, pixel_um=1.0)
+    clean, clean_ideal = lr.render(PERIODIC, fld, shape), lr.render(PERIODIC, ideal, shape)
+    cal = phasepose.CameraCalibration(k1=k1, center_px=lc, shape_px=shape)
+    opts = lens_options(PERIODIC, {})
+    runs = {
+        "lens estimated from the image": (clean, fld, lambda im: measure_lens(im, PERIODIC)),
+        "calibrated lens, affine from the tiles": (clean, fld, lambda im: _lens.lens_field(
+            im, PERIODIC, cal, options=opts, affine=True).measurement),
+        "ideal image, rigid measure (reference)": (clean_ideal, ideal, lambda im: phasepose.measure(im, PERIODIC)),
+    }
+    print("| path | centre u | centre v | theta | mean sigma_u px |")
+    print("|---|---|---|---|---|")
+    for name, (base, f, fn) in runs.items():
+        rows = []
+        for t in range(trials):
+            im = base + np.random.default_rng(100 + t).normal(0.0, 60.0, shape)
+            m = fn(im)
+            _, dth, d = centre_error(m, f, shape, True)
+            rows.append((d[0], d[1], dth, m.sigma_center_u_um, m.sigma_center_v_um, m.sigma_theta_rad))
+        v = np.array(rows)
+        r = (v[:, :3].std(0, ddof=1) / v[:, 3:].mean(0)) ** 2
+        print(f"| {name} | {r[0]:.2f} | {r[1]:.2f} | {r[2]:.2f} | {v[:, 3].mean():.2e} |")
+    print(f"  (var / sigma^2 from {trials} trials is known to +-{math.sqrt(2 / (trials - 1)):.2f}, 1 sigma)")
+
+
+def section_calibration(shape, seeds, frames):
+    print(f"\n== 4. Calibration from {frames} frames (coded target, each frame its own pose and affine part), "
+          f"{seeds} seeds")
+    lc = (-60.0, 45.0)
+    k1 = lr.lens_for_corner_shift(2.0, shape, lc)
+    k2 = -0.3 * k1
+    truth = np.array([k1, k2, *lc])
+    z, est, sig = [], [], []
+    for s in range(seeds):
+        rng = np.random.default_rng(500 + s)
+        imgs = []
+        for _ in range(frames):
+            fld = lr.Field(center_um=(rng.uniform(20_000, 90_000), rng.uniform(20_000, 90_000)),
+                           theta=rng.uniform(-math.pi, math.pi), pixel_um=1.0,
+                           strain=lr.strain(rng.uniform(-0.005, 0.005), rng.uniform(-0.003, 0.003), rng.uniform(0, 3)),
+                           k1=k1, k2=k2, lens_center_px=lc)
+            imgs.append(lr.render(CODED, fld, shape, noise=NOISE, rng=rng))
+        cal = phasepose.calibrate(np.array(imgs), CODED)
+        e = np.array([cal.k1, cal.k2, *cal.center_px])
+        sd = np.sqrt(np.diag(cal.covariance))
+        est.append(e)
+        sig.append(sd)
+        z.append((e - truth) / sd)
+    z, est, sig = np.array(z), np.array(est), np.array(sig)
+    names = ("k1", "k2", "cx px", "cy px")
+    print("| parameter | truth | mean estimate | mean sigma | scatter | max abs (est - truth)/sigma |")
+    print("|---|---|---|---|---|---|")
+    for k, n in enumerate(names):
+        scatter = est[:, k].std(ddof=1) if seeds > 1 else math.nan
+        print(f"| {n} | {truth[k]:.6g} | {est[:, k].mean():.6g} | {sig[:, k].mean():.3g} | {scatter:.3g} | "
+              f"{np.max(np.abs(z[:, k])):.2f} |")
+
+
+def section_speed(shape, reps):
+    print(f"\n== 5. Speed ({shape[0]} x {shape[1]} px coded target, medians of {reps} interleaved repeats)")
+    lc = (-60.0, -65.0)
+    k1 = lr.lens_for_corner_shift(2.0, shape, lc)
+    fld = lr.Field(center_um=(40_000.0, 30_000.0), theta=0.3, pixel_um=1.0, k1=k1, lens_center_px=lc)
+    ideal = lr.Field(center_um=(40_000.0, 30_000.0), theta=0.3, pixel_um=1.0)
+    img = lr.render(CODED, fld, shape, noise=NOISE, rng=1).astype(np.float32)
+    img_ideal = lr.render(CODED, ideal, shape, noise=NOISE, rng=1).astype(np.float32)
+    cal = phasepose.CameraCalibration(k1=k1, center_px=lc, shape_px=shape)
+    measure_lens(img, CODED, calibration=cal)  # the maps, made once per calibration
+    ratios_cal, ratios_est = [], []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        phasepose.measure(img_ideal, CODED)
+        t1 = time.perf_counter()
+        measure_lens(img, CODED, calibration=cal)
+        t2 = time.perf_counter()
+        measure_lens(img, CODED)
+        t3 = time.perf_counter()
+        ratios_cal.append((t2 - t1) / (t1 - t0))
+        ratios_est.append((t3 - t2) / (t1 - t0))
+    print(f"  through a calibration / measure of an ideal image: {np.median(ratios_cal):.2f}")
+    print(f"  lens estimated from the image / measure of an ideal image: {np.median(ratios_est):.1f}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small images, few seeds and trials (a smoke test)")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--trials", type=int, default=24)
+    ap.add_argument("--reps", type=int, default=5)
+    args = ap.parse_args(argv)
+    shape = (448, 512) if args.quick else (856, 1024)
+    seeds = 1 if args.quick else args.seeds
+    trials = 4 if args.quick else args.trials
+    section_accuracy(shape, seeds)
+    section_kernel(shape)
+    section_sigmas((320, 384) if args.quick else (448, 512), trials)
+    section_calibration((448, 512) if args.quick else (640, 768), 2 if args.quick else max(seeds, 4),
+                        2 if args.quick else 4)
+    section_speed(shape, 2 if args.quick else args.reps)
+
+
+if __name__ == "__main__":
+    main()
