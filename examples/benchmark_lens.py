@@ -19,8 +19,12 @@ Sections:
    estimates against their mean sigma.
 5. Speed: measure through a calibration against measure on an ideal image of the same size,
    and the lens estimate from one image, interleaved medians.
+6. Real image (the shared sample, when present): the pattern point at the image centre and
+   the angle from the whole field, rigid and through its lens estimate, against the
+   measurement of its own central 256 x 256 px crop (all as periodic lattices: the crop is
+   too small to decode).
 
-Run: python examples/benchmark_lens.py [--quick] [--seeds N] [--trials N]
+Run: python examples/benchmark_lens.py [--quick] [--seeds N] [--trials N] [--only 1,3]
 """
 
 from __future__ import annotations
@@ -231,22 +235,56 @@ def section_speed(shape, reps):
     print(f"  lens estimated from the image / measure of an ideal image: {np.median(ratios_est):.1f}")
 
 
+def section_real_image():
+    import os
+
+    root = Path(os.environ.get("PHASEPOSE_SAMPLE_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+    path = root / "megarena-12bit-9um.jpg"
+    print("\n== 6. Real image: whole field against its central 256 x 256 px crop")
+    if not path.exists():
+        print(f"  skipped: {path} not found (PHASEPOSE_SAMPLE_DATA)")
+        return
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    H, W = img.shape
+    P = PERIODIC.period_um
+    crop = phasepose.measure(img[H // 2 - 128: H // 2 + 128, W // 2 - 128: W // 2 + 128], PERIODIC)
+    res = _lens.lens_field(img, PERIODIC, options=lens_options(PERIODIC, {}))
+    for name, m in (("rigid measure", phasepose.measure(img, PERIODIC)), ("through its lens estimate", res.measurement)):
+        d = np.asarray(m.center_um) - np.asarray(crop.center_um)
+        d -= P * np.round(d / P)
+        print(f"  {name:26s} centre point off the crop's by {np.hypot(*d) / P:.4f} period, "
+              f"theta by {1e3 * (m.theta_rad - crop.theta_rad):+.3f} mrad")
+    cal = res.calibration
+    print(f"  lens: k1 = {cal.k1:.4f} +- {cal.sigma_k1:.4f}, k2 = {cal.k2:.4f} +- {cal.sigma_k2:.4f}, centre "
+          f"({cal.center_px[0]:.1f}, {cal.center_px[1]:.1f}) +- ({cal.sigma_center_px[0]:.1f}, "
+          f"{cal.sigma_center_px[1]:.1f}) px")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small images, few seeds and trials (a smoke test)")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--trials", type=int, default=24)
     ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--only", default="1,2,3,4,5,6", help="sections to run, e.g. 1,3")
     args = ap.parse_args(argv)
+    only = {int(v) for v in args.only.split(",")}
     shape = (448, 512) if args.quick else (856, 1024)
     seeds = 1 if args.quick else args.seeds
     trials = 4 if args.quick else args.trials
-    section_accuracy(shape, seeds)
-    section_kernel(shape)
-    section_sigmas((320, 384) if args.quick else (448, 512), trials)
-    section_calibration((448, 512) if args.quick else (640, 768), 2 if args.quick else max(seeds, 4),
-                        2 if args.quick else 4)
-    section_speed(shape, 2 if args.quick else args.reps)
+    if 1 in only:
+        section_accuracy(shape, seeds)
+    if 2 in only:
+        section_kernel(shape)
+    if 3 in only:
+        section_sigmas((320, 384) if args.quick else (448, 512), trials)
+    if 4 in only:
+        section_calibration((448, 512) if args.quick else (640, 768), 2 if args.quick else max(seeds, 4),
+                            2 if args.quick else 4)
+    if 5 in only:
+        section_speed(shape, 2 if args.quick else args.reps)
+    if 6 in only:
+        section_real_image()
 
 
 if __name__ == "__main__":
