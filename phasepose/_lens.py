@@ -3,14 +3,15 @@
 The lattice fit is rigid. A lens (and a sheared or tilted target) is handled around it
 (``docs/method.md``, "Lens distortion"):
 
-1. measure the image with the rigid pipeline; measure the displacement of tiles of the
-   field against that fit (:mod:`phasepose._tiles`);
+1. measure the image with the rigid pipeline; measure tiles of the raw image against the
+   lattice of that fit seen through the current field ``T`` (the identity at first;
+   :mod:`phasepose._tiles`);
 2. fit the tiles' positions with the field model ``y = b + M L(x_d)`` (``L`` the radial
    lens of :mod:`phasepose._calibration`, ``M`` an affine map) by weighted least squares;
 3. resample the raw image onto the coordinates ``T(x_d) = S L(x_d)``, where ``S`` is the
    symmetric unimodular part of ``M`` (its rotation, scale and ``b`` are the rigid fit's
-   to find), and measure that image with the rigid pipeline; repeat from 1 on it until
-   the correction of ``T`` is negligible;
+   to find), and measure that image with the rigid pipeline; repeat from 1 with the new
+   ``T`` until its change is negligible;
 4. report the pose at the raw image centre: the pattern point ``p(T(0))`` and the polar
    decomposition of the full Jacobian ``J_r dT/dx_d(0)``.
 
@@ -50,9 +51,12 @@ __all__ = [
     "FieldMap",
     "LensResult",
     "fit_field_map",
+    "kernel_weights",
     "lens_field",
+    "map_of_params",
     "noise_gain",
     "pooled_lens_fit",
+    "remap_maps",
 ]
 
 #: The resampling kernel (OpenCV's): Lanczos, 8 taps (docs/method.md for the choice).
@@ -226,18 +230,26 @@ def _nonrigid(T: FieldMap, T0: FieldMap, pts) -> np.ndarray:
 # Resampling ----------------------------------------------------------------------------------
 
 
+def _smooth_field(fun, xs, ys):
+    """``fun`` ((..., 2) -> (..., 2), a smooth polynomial field) on the grid ``xs x ys``: exact on
+    an 8 px grid, cubic splines between (they follow it to ~1e-6 px, tests/test_lens.py)."""
+    gx = np.linspace(xs[0] - 1, xs[-1] + 1, max(4, len(xs) // _MAP_STEP + 2))
+    gy = np.linspace(ys[0] - 1, ys[-1] + 1, max(4, len(ys) // _MAP_STEP + 2))
+    coarse = fun(np.stack(np.meshgrid(gx, gy), axis=-1))
+    return np.stack([RectBivariateSpline(gy, gx, coarse[..., k])(ys, xs) for k in (0, 1)], axis=-1)
+
+
+def _pixel_coords(shape):
+    H, W = shape
+    return np.arange(W) - (W - 1) / 2.0, np.arange(H) - (H - 1) / 2.0
+
+
 def remap_maps(T: FieldMap, shape):
     """Source positions (columns, rows, float32) of every output pixel of ``T``, and the valid pixels."""
     H, W = shape
-    xs = np.arange(W) - (W - 1) / 2.0
-    ys = np.arange(H) - (H - 1) / 2.0
-    # the inverse on a coarse grid, then cubic splines: the map is a smooth polynomial field,
-    # which they follow to ~1e-6 px (tests/test_lens.py)
-    gx = np.linspace(xs[0] - 1, xs[-1] + 1, max(4, W // _MAP_STEP + 2))
-    gy = np.linspace(ys[0] - 1, ys[-1] + 1, max(4, H // _MAP_STEP + 2))
-    src = T.inverse(np.stack(np.meshgrid(gx, gy), axis=-1))
-    mx = RectBivariateSpline(gy, gx, src[..., 0])(ys, xs) + (W - 1) / 2.0
-    my = RectBivariateSpline(gy, gx, src[..., 1])(ys, xs) + (H - 1) / 2.0
+    src = _smooth_field(T.inverse, *_pixel_coords(shape))
+    mx = src[..., 0] + (W - 1) / 2.0
+    my = src[..., 1] + (H - 1) / 2.0
     # the kernel reaches three pixels below and four above the source's floor
     valid = (mx >= 3) & (mx <= W - 5) & (my >= 3) & (my <= H - 5)
     return mx.astype(np.float32), my.astype(np.float32), mx, my, valid
@@ -456,9 +468,10 @@ def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts
     return st, noise_gain(weights, omega, info)
 
 
-def _raw_weights(st: _Stage, T: FieldMap, shape, user_mask, sat_mask):
+def _raw_weights(st: _Stage, T: FieldMap, shape, Y, user_mask, sat_mask):
     """0/1 weights over the region of the raw image: the resampled image's (its missing
-    dots, masked pixels) carried back through ``T``, and the raw masks."""
+    dots, masked pixels) carried back through ``T`` (``Y``: ``T`` at every pixel), and the raw
+    masks."""
     rows, cols = st.region
     if st.weights is None and user_mask is None and sat_mask is None:
         return None
@@ -470,11 +483,8 @@ def _raw_weights(st: _Stage, T: FieldMap, shape, user_mask, sat_mask):
         if T.identity:
             w = full
         else:
-            xs = np.arange(W) - (W - 1) / 2.0
-            ys = np.arange(H) - (H - 1) / 2.0
-            y = T.forward(np.stack(np.meshgrid(xs, ys), axis=-1))
-            fx = (y[..., 0] + (W - 1) / 2.0).astype(np.float32)
-            fy = (y[..., 1] + (H - 1) / 2.0).astype(np.float32)
+            fx = (Y[..., 0] + (W - 1) / 2.0).astype(np.float32)
+            fy = (Y[..., 1] + (H - 1) / 2.0).astype(np.float32)
             # valid where every resampled neighbour is (a missing dot moves by < 1 px)
             w = (cv2.remap(full, fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT) > 0.999).astype(
                 np.float32)
@@ -493,11 +503,13 @@ _GL_WEIGHTS = np.outer(*2 * [np.array([5.0, 8.0, 5.0]) / 18.0]).ravel()
 def _tile_points(st: _Stage, T: FieldMap, arr32, user_mask, sat_mask):
     """The tiles of the raw image against the rigid fit through ``T``, and their fit points."""
     rows, cols = st.region
-    w = _raw_weights(st, T, arr32.shape, user_mask, sat_mask)
+    Y = None if T.identity else _smooth_field(T.forward, *_pixel_coords(arr32.shape))  # T at every pixel
+    w = _raw_weights(st, T, arr32.shape, Y, user_mask, sat_mask)
     img = arr32[rows, cols].astype(float)
     if w is not None:
         img = img * w
-    tiles = tile_phases(img, w, st.xi, st.fit, None if T.identity else T)
+    tiles = tile_phases(img, w, st.xi, st.fit, None if T.identity else T,
+                        mapped=None if Y is None else Y[rows, cols])
     if len(tiles.centers) < 6:
         raise PatternNotFoundError(f"only {len(tiles.centers)} tiles of the field could be measured: too few to "
                                    "estimate a lens (the field is too small or mostly masked)")

@@ -79,7 +79,7 @@ def tile_grid(shape, period_px: float, n_tiles=None) -> list[tuple[slice, slice]
 
 
 def tile_phases(image: np.ndarray, weights: np.ndarray | None, xi, fit: LatticeFit, field=None,
-                n_tiles=None) -> TilePhases:
+                n_tiles=None, mapped=None) -> TilePhases:
     """The tiles of a region against a whole-field fit seen through a map (module docstring).
 
     Parameters
@@ -96,6 +96,8 @@ def tile_phases(image: np.ndarray, weights: np.ndarray | None, xi, fit: LatticeF
         The map ``T`` (vectorised over (..., 2) px); default the identity.
     n_tiles : (int, int), optional
         Tiles along the rows and the columns (default :func:`tile_grid`'s).
+    mapped : numpy.ndarray (H, W, 2), optional
+        ``T`` at every pixel of the region, px, if already known (default: computed).
 
     Returns
     -------
@@ -107,8 +109,8 @@ def tile_phases(image: np.ndarray, weights: np.ndarray | None, xi, fit: LatticeF
     orders = np.asarray(fit.orders, float)
     amps = np.asarray(fit.amps, float)
     phi = np.asarray(fit.phi, float)
-    if field is not None:
-        Y = field.forward(np.stack(np.meshgrid(xi[0], xi[1]), axis=-1))  # T at every pixel
+    if field is not None:  # T at every pixel
+        Y = mapped if mapped is not None else field.forward(np.stack(np.meshgrid(xi[0], xi[1]), axis=-1))
     centers, positions, covs, bounds = [], [], [], []
     for rs, cs in tile_grid(image.shape, 2 * math.pi / fit.kappa, n_tiles):
         sub = image[rs, cs].astype(float)
