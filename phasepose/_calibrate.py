@@ -17,7 +17,7 @@ from ._errors import MeasurementError
 from ._lens import lens_field, pooled_lens_fit
 from ._measure import check_options, measure_options
 from ._measurement import Measurement
-from ._readers import open_frames
+from ._readers import FrameReadError, open_frames
 
 __all__ = ["calibrate", "lens_options", "measure_lens"]
 
@@ -131,7 +131,8 @@ def calibrate(frames, pattern, *, progress=False, **measure_options) -> CameraCa
     ValueError
         No frame, frames of different shapes, bad options.
     PatternNotFoundError, DecodingError
-        No frame could be measured (the first frame's error is raised).
+        No frame could be measured (the first frame's error is raised); frames that cannot
+        be read or measured are otherwise left out with a warning.
 
     Examples
     --------
@@ -154,7 +155,12 @@ def calibrate(frames, pattern, *, progress=False, **measure_options) -> CameraCa
     t0 = time.monotonic()
     try:
         for i in range(n):
-            img = src[i]
+            try:
+                img = src[i]
+            except FrameReadError as exc:
+                logger.warning("frame %d not used for the calibration: %s", i, exc)
+                update()
+                continue
             if shape is None:
                 shape = tuple(img.shape)
             elif tuple(img.shape) != shape:
@@ -171,6 +177,8 @@ def calibrate(frames, pattern, *, progress=False, **measure_options) -> CameraCa
     finally:
         close()
     if not points:
+        if first_error is None:
+            raise ValueError("no frame of the input could be read")
         raise first_error
     radius = half_diagonal(shape)
     lens, cov = pooled_lens_fit(points, radius)
