@@ -215,3 +215,28 @@ def test_calibrated_path_and_its_errors():
         measure_lens(img, CODED, estimator="vernier")
     with pytest.raises(TypeError, match="unknown option"):
         measure_lens(img, PERIODIC, fiel="lens")
+
+
+def test_lanczos_resampling_is_the_accurate_choice():
+    # A noise-free render resampled through its true map, measured by the rigid path: the
+    # pose at the raw centre with each kernel (docs/method.md, "Lens distortion", 3.)
+    shape = (448, 512)
+    lc = (-60.0, -65.0)
+    k1 = lr.lens_for_corner_shift(2.0, shape, lc)
+    fld = lr.Field(center_um=(3.3, 1.1), theta=0.2, pixel_um=1.0, k1=k1, lens_center_px=lc)
+    img = lr.render(PERIODIC, fld, shape).astype(np.float32)
+    T = FieldMap(k1, 0.0, lc, half_diagonal(shape))
+    mx, my, *_ = remap_maps(T, shape)
+    p0 = fld.truth(shape)[0]
+    errors = {}
+    for kernel in (cv2.INTER_CUBIC, cv2.INTER_LANCZOS4):
+        out = cv2.remap(img, mx, my, kernel, borderMode=cv2.BORDER_REPLICATE)
+        m = phasepose.measure(out, PERIODIC, roi=(8, shape[0] - 8, 8, shape[1] - 8))
+        c, s = math.cos(m.theta_rad), math.sin(m.theta_rad)
+        centre = np.asarray(m.center_um) + m.pixel_size_um * np.array([[c, s], [-s, c]]) @ T.forward(np.zeros((1, 2)))[0]
+        d = centre - p0
+        errors[kernel] = float(np.hypot(*(d - 9.0 * np.round(d / 9.0))))
+    # measured here: cubic 3.7e-3 px, Lanczos-4 1.6e-4 px (at 856 x 1024 px with shear 4e-4 and
+    # 2e-5 px, docs/benchmarks.md, "Lens"); the bound is half the 1e-3 px aimed at
+    assert errors[cv2.INTER_LANCZOS4] < 5e-4, errors
+    assert errors[cv2.INTER_LANCZOS4] < errors[cv2.INTER_CUBIC] / 4
