@@ -30,7 +30,11 @@ _PERIODS_PER_TILE = 12.0
 _MIN_TILES, _MAX_TILES = 4, 8
 # Least share of a tile's pixels that must be valid (unmasked) for it to be fitted.
 _MIN_VALID = 0.5
-_ITERATIONS = 2
+# Gauss-Newton iterations of a tile, from the fundamentals' projections without a
+# prediction, from the predicted phases with one: at least _MIN_ITER without, and until the
+# phase step is below _PHASE_TOL rad (the error left is about its square), at most _MAX_ITER.
+_MIN_ITER, _MAX_ITER = 2, 4
+_PHASE_TOL = 1e-3
 
 
 @dataclass
@@ -173,8 +177,8 @@ def _fit_tile(data, w, dx, dy, psi_c, K, orders, amps, rem=None):
     n1, n2 = orders[:, 0], orders[:, 1]
     coefs = np.stack([amps, amps * n1, amps * n2])  # (3, M)
     # start: the fundamentals' projections (sign of their amplitudes: the gauge)
-    delta = np.empty(2)
-    for k in (0, 1):
+    delta = np.zeros(2)
+    for k in (0, 1) if rem is None else ():
         col = np.exp(-1j * K[k, 0] * dx)
         row = np.exp(-1j * K[k, 1] * dy)
         delta[k] = np.angle((row @ data @ col) * np.exp(-1j * psi_c[k]) * np.sign(amps[k]))
@@ -182,7 +186,7 @@ def _fit_tile(data, w, dx, dy, psi_c, K, orders, amps, rem=None):
     gain, offset = 1.0, 0.0
     DX, DY = dx[None, :], dy[:, None]
     n_used = data.size if w is None else float(w.sum())
-    for _ in range(_ITERATIONS):
+    for it in range(1, _MAX_ITER + 1):
         phase0 = orders @ (psi_c + delta)  # (M,)
         omega = orders @ (K + G)  # (M, 2): each component's frequency over the tile
         cols = np.exp(1j * np.outer(dx, omega[:, 0]))  # (w, M)
@@ -209,6 +213,8 @@ def _fit_tile(data, w, dx, dy, psi_c, K, orders, amps, rem=None):
         G = G + step[2:6].reshape(2, 2)
         offset += step[6]
         gain += step[7]
+        if np.max(np.abs(step[:2])) < _PHASE_TOL and (rem is not None or it >= _MIN_ITER):
+            break
     # the residual after the last (small) step, to first order
     rss = max(float(r @ r) - float(step @ Atr), 0.0)
     var = rss / max(n_used - 8, 1)
