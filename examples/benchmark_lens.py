@@ -44,7 +44,7 @@ import lens_render as lr
 
 import phasepose
 from phasepose import _lens
-from phasepose._calibrate import lens_options, measure_lens
+from phasepose._calibrate import lens_options
 
 PERIODIC = phasepose.PeriodicPattern(period_um=9.0)
 CODED = phasepose.MegarenaPattern(period_um=9.0, code_depth=12)
@@ -97,7 +97,7 @@ def section_accuracy(shape, seeds):
                 rng = np.random.default_rng(1000 * s + 7)
                 fld = case_field(case, shape, rng, coded)
                 img = lr.render(pat, fld, shape, noise=NOISE, rng=rng)
-                m = measure_lens(img, pat)
+                m = phasepose.measure(img, pat, field="lens")
                 e, dth, _ = centre_error(m, fld, shape, not coded)
                 errs.append(e)
                 rots.append(abs(dth))
@@ -157,7 +157,7 @@ def section_sigmas(shape, trials):
     cal = phasepose.CameraCalibration(k1=k1, center_px=lc, shape_px=shape)
     opts = lens_options(PERIODIC, {})
     runs = {
-        "lens estimated from the image": (clean, fld, lambda im: measure_lens(im, PERIODIC)),
+        "lens estimated from the image": (clean, fld, lambda im: phasepose.measure(im, PERIODIC, field="lens")),
         "calibrated lens, affine from the tiles": (clean, fld, lambda im: _lens.lens_field(
             im, PERIODIC, cal, options=opts, affine=True).measurement),
         "ideal image, rigid measure (reference)": (clean_ideal, ideal, lambda im: phasepose.measure(im, PERIODIC)),
@@ -219,15 +219,15 @@ def section_speed(shape, reps):
     img = lr.render(CODED, fld, shape, noise=NOISE, rng=1).astype(np.float32)
     img_ideal = lr.render(CODED, ideal, shape, noise=NOISE, rng=1).astype(np.float32)
     cal = phasepose.CameraCalibration(k1=k1, center_px=lc, shape_px=shape)
-    measure_lens(img, CODED, calibration=cal)  # the maps, made once per calibration
+    phasepose.measure(img, CODED, calibration=cal)  # the maps, made once per calibration
     ratios_cal, ratios_est = [], []
     for _ in range(reps):
         t0 = time.perf_counter()
         phasepose.measure(img_ideal, CODED)
         t1 = time.perf_counter()
-        measure_lens(img, CODED, calibration=cal)
+        phasepose.measure(img, CODED, calibration=cal)
         t2 = time.perf_counter()
-        measure_lens(img, CODED)
+        phasepose.measure(img, CODED, field="lens")
         t3 = time.perf_counter()
         ratios_cal.append((t2 - t1) / (t1 - t0))
         ratios_est.append((t3 - t2) / (t1 - t0))

@@ -2,8 +2,9 @@
 
 :func:`calibrate` runs the lens estimate of :mod:`phasepose._lens` on each frame, then
 fits one lens (k1, k2, centre) to the tiles of every frame together, each frame with its
-own pose and affine part (``docs/method.md``, "Lens calibration"). :func:`measure_lens`
-measures one image through a lens, estimated from the image itself or calibrated.
+own pose and affine part (``docs/method.md``, "Lens calibration"). :func:`phasepose.measure`
+measures an image through a lens with ``field="lens"`` (estimated from the image itself)
+or ``calibration=`` (calibrated).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from ._measure import check_options, measure_options
 from ._measurement import Measurement
 from ._readers import FrameReadError, open_frames
 
-__all__ = ["calibrate", "lens_options", "measure_lens"]
+__all__ = ["calibrate", "lens_options"]
 
 logger = logging.getLogger(__name__)
 
@@ -34,42 +35,15 @@ def lens_options(pattern, options: dict) -> dict:
     ValueError
         A bad option value (:func:`phasepose.measure`).
     """
+    for name in ("calibration", "field"):  # the lens path sets both itself
+        if name in options:
+            raise TypeError(f"unknown option {name!r} here: the lens path chooses the field model and takes the "
+                            "calibration as its own argument")
     opts = measure_options(options)
+    del opts["calibration"]
     opts["guard_bits"] = check_options(pattern, weighting=opts["weighting"], max_p_wrong=opts["max_p_wrong"],
                                        guard_bits=opts["guard_bits"], estimator=opts["estimator"])
     return opts
-
-
-def measure_lens(image, pattern, calibration: CameraCalibration | None = None, **measure_options) -> Measurement:
-    """The pose at the raw image centre of an image seen through a lens.
-
-    Without ``calibration`` the lens (k1, k2, centre) and the affine part (shear,
-    anisotropic scale) are estimated from the image itself, from the displacements of
-    tiles of the field; with it the image is undistorted by the calibrated lens and
-    measured. Either way the pose is local, at the raw image centre (``docs/method.md``,
-    "Lens distortion"): ``center_um`` the pattern point seen there, ``theta_rad`` and
-    ``pixel_size_um`` from the polar decomposition of the full Jacobian there.
-
-    Parameters
-    ----------
-    image, pattern
-        As for :func:`phasepose.measure`.
-    calibration : CameraCalibration, optional
-        The camera's lens (:func:`phasepose.calibrate`).
-    **measure_options
-        The options of :func:`phasepose.measure` (``estimator="phasepose"`` only).
-
-    Returns
-    -------
-    Measurement
-
-    Raises
-    ------
-    ValueError, PatternNotFoundError, DecodingError
-        As for :func:`phasepose.measure`; a calibration for frames of another shape; too
-        few tiles to estimate a lens.
-    """
-    return lens_field(image, pattern, calibration, options=lens_options(pattern, measure_options)).measurement
 
 
 def _progress(progress, total: int):
@@ -98,7 +72,7 @@ def calibrate(frames, pattern, *, progress=False, **measure_options) -> CameraCa
     """Estimate a camera's lens distortion from images of a target.
 
     Each frame is measured through its own lens estimate (tiles of the field, as
-    :func:`measure_lens` without a calibration); then one lens, ``k1``, ``k2`` and the
+    :func:`phasepose.measure` with ``field="lens"``); then one lens, ``k1``, ``k2`` and the
     distortion centre, is fitted to the tiles of all the frames together, each frame with
     its own pose and affine part (a target tilted differently in each view does no harm).
     Frames at different positions of the target average out the tiles' errors; the centre

@@ -39,7 +39,8 @@ from ._calibration import (
 from ._coded import absolute_measurement, decode_stages, fine_fit
 from ._errors import PatternNotFoundError
 from ._lattice import LatticeFit, component_frequencies
-from ._measurement import Measurement
+from ._geometry import local_pose
+from ._measurement import FieldModel, Measurement
 from ._patterns import MegarenaPattern
 from ._periodic import periodic_measurement, periodic_stages
 from ._threads import limited_blas
@@ -356,8 +357,10 @@ class _Stage:
 
 
 def _measure_stage(img, pattern, mask, opts, roi) -> _Stage:
+    # the map T takes up the affine part: what is left of the resampled image is rigid
     common = {"roi": roi, "mask": mask, "period_range_px": opts["period_range_px"], "harmonics": opts["harmonics"],
-                  "false_alarm": opts["false_alarm"], "min_snr": opts["min_snr"], "weighting": opts["weighting"]}
+              "false_alarm": opts["false_alarm"], "min_snr": opts["min_snr"], "weighting": opts["weighting"],
+              "field": "rigid"}
     if isinstance(pattern, MegarenaPattern):
         s = decode_stages(img, pattern, max_p_wrong=float(opts["max_p_wrong"]), guard_bits=opts["guard_bits"],
                           max_bit_errors=opts["max_bit_errors"], **common)
@@ -365,7 +368,7 @@ def _measure_stage(img, pattern, mask, opts, roi) -> _Stage:
         m = absolute_measurement(fine, pattern, s.decoded)
         return _Stage(m, fine, s.weights, (s.prep.rows, s.prep.cols), s.prep.xi)
     prep, _, _, fit = periodic_stages(img, **common)
-    return _Stage(periodic_measurement(fit, pattern.period_um), fit, prep.weights, (prep.rows, prep.cols), prep.xi)
+    return _Stage(periodic_measurement(fit, pattern.period_um, pattern.polarity), fit, prep.weights, (prep.rows, prep.cols), prep.xi)
 
 
 def _information(fit: LatticeFit):
@@ -622,10 +625,23 @@ def _raw_centre_measurement(st: _Stage, T: FieldMap, gain: float, p, cov_p, patt
     cov_t = R @ cov_centre @ R.T + var_th * np.outer(dR @ centre, dR @ centre)
     return dataclasses.replace(
         m, x_um=float(t[0]), y_um=float(t[1]), theta_rad=float(theta), pixel_size_um=pixel,
+        field=lens_field_model(J, T, cov_p),
         sigma_x_um=float(math.sqrt(cov_t[0, 0])), sigma_y_um=float(math.sqrt(cov_t[1, 1])),
         sigma_theta_rad=float(math.sqrt(var_th)), sigma_pixel_size_um=float(math.sqrt(var_s)),
         sigma_center_u_um=float(math.sqrt(cov_centre[0, 0])), sigma_center_v_um=float(math.sqrt(cov_centre[1, 1])),
         period_px=pattern.period_um / pixel)
+
+
+def lens_field_model(J: np.ndarray, T: FieldMap, cov_p: np.ndarray) -> FieldModel:
+    """The :class:`~phasepose.FieldModel` of a measurement through a lens: the local map ``J``
+    at the raw centre (um/px), its stretch, and the lens (k1, k2, centre) with its covariance."""
+    lp = local_pose(J)
+    lens = CameraCalibration(T.k1, T.k2, T.center, T.radius, covariance=cov_p[np.ix_(_LENS_INDEX, _LENS_INDEX)],
+                             frames=1)
+    nan2 = ((math.nan, math.nan), (math.nan, math.nan))
+    return FieldModel(model="lens", jacobian_um_per_px=tuple(map(tuple, np.asarray(J, float).tolist())),
+                      sigma_jacobian_um_per_px=nan2, anisotropy=lp.anisotropy, shear=lp.shear,
+                      tilt_rad=lp.tilt, tilt_direction_rad=lp.tilt_direction, lens=lens)
 
 
 def _field_error_jacobian(p, radius, shape) -> np.ndarray:

@@ -11,6 +11,7 @@ import inspect
 import warnings
 
 from ._coded import measure_coded
+from ._lens import lens_field
 from ._measurement import Measurement
 from ._megarena import DEFAULT_MAX_P_WRONG
 from ._patterns import MegarenaPattern, PeriodicPattern
@@ -41,6 +42,7 @@ def measure(
     max_bit_errors: int | None = None,
     estimator: str = "phasepose",
     field: str = "auto",
+    calibration=None,
 ) -> Measurement:
     """Measure the pose of a lattice pattern in one image.
 
@@ -102,7 +104,7 @@ def measure(
         the two carriers independently, ``theta`` from the first pattern axis, the pixel
         size from the second. The two agree on undistorted images; on a distorted or
         sheared one they are different averages over the field.
-    field : {"auto", "rigid", "affine"}
+    field : {"auto", "rigid", "affine", "lens"}
         The field model: how pixels map to the pattern (``docs/method.md``, "The field
         model"). ``"rigid"``: one rotation and one pixel size. ``"affine"``: the two lattice
         carriers free (a tilted or sheared target, pixels that are not square); the pose
@@ -113,6 +115,19 @@ def measure(
         probability 1e-3 on a rigid lattice) and large enough to move the field's corners
         by 0.01 px, or the rigid model does not hold over the field while the affine one
         does; a rigid choice gives the same result, to the bit, as ``"rigid"``.
+        ``"lens"``: a radial lens distortion (k1, k2 about a free centre) and the affine
+        part are estimated from the displacements of tiles of the field, the image is
+        undistorted through them and measured (``docs/method.md``, "Lens distortion"); the
+        pose is the local one at the raw image centre and ``m.field.lens`` holds the lens.
+        It costs several measurements: calibrate a camera once instead
+        (:func:`phasepose.calibrate`) and pass ``calibration``. ``"auto"`` does not
+        choose ``"lens"`` by itself.
+    calibration : CameraCalibration, optional
+        The camera's lens (:func:`phasepose.calibrate`, or
+        ``CameraCalibration.load(path)``): the image is undistorted through it and
+        measured, the pose reported at the raw image centre. With ``field="affine"`` the
+        affine part (a tilted target) is estimated from the image too; with ``"auto"`` or
+        ``"rigid"`` it is not. ``field="lens"`` with a calibration is refused.
 
     Returns
     -------
@@ -168,6 +183,13 @@ def measure(
                    false_alarm=false_alarm, min_snr=min_snr, weighting=weighting, field=field)
     guard_bits = check_options(pattern, weighting=weighting, max_p_wrong=max_p_wrong, guard_bits=guard_bits,
                                estimator=estimator, field=field)
+    if field == "lens" or calibration is not None:
+        if field == "lens" and calibration is not None:
+            raise ValueError("field='lens' estimates the lens from the image, which a calibration already gives: "
+                             "pass field='auto' with the calibration (or drop the calibration)")
+        opts = dict(options, max_p_wrong=float(max_p_wrong), guard_bits=guard_bits, max_bit_errors=max_bit_errors,
+                    estimator=estimator)
+        return lens_field(image, pattern, calibration, options=opts, affine=field == "affine").measurement
     if isinstance(pattern, MegarenaPattern):
         return measure_coded(image, pattern, max_p_wrong=float(max_p_wrong), guard_bits=guard_bits,
                              max_bit_errors=max_bit_errors, estimator=estimator, **options)
@@ -195,9 +217,9 @@ def check_options(pattern, *, weighting: str, max_p_wrong: float = DEFAULT_MAX_P
         ``estimator="vernier"`` for a periodic pattern, ``max_p_wrong`` outside ``(0, 1)``,
         ``guard_bits`` below 1, a ``pattern`` of another type.
     """
-    # the field models of measure; "lens" (radial distortion) is to join them here and in
-    # phasepose._pipeline.FIELDS
-    check_field(field)
+    # the lattice fit's field models, and the lens, which is measured around the fit
+    if field != "lens":
+        check_field(field)
     if isinstance(pattern, MegarenaPattern):
         check_weighting(weighting)
         if estimator not in _ESTIMATORS:

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields, replace
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from ._calibration import CameraCalibration
 
 __all__ = ["Measurement", "DecodingInfo", "FieldModel", "center_point", "FIELD_KEYS"]
 
@@ -71,8 +75,10 @@ class FieldModel:
     Attributes
     ----------
     model : str
-        The field model fitted: ``"rigid"`` (``P`` is the pixel size times the identity)
-        or ``"affine"`` (the two lattice carriers free).
+        The field model fitted: ``"rigid"`` (``P`` is the pixel size times the identity),
+        ``"affine"`` (the two lattice carriers free) or ``"lens"`` (the image undistorted
+        through a lens and an affine map, then measured: ``docs/method.md``, "Lens
+        distortion"; ``J`` is then the full map at the raw image centre).
     jacobian_um_per_px : ((float, float), (float, float))
         ``J``, rows of pattern ``(u, v)``, columns camera ``(x, y)``, um/px.
     sigma_jacobian_um_per_px : ((float, float), (float, float))
@@ -99,6 +105,9 @@ class FieldModel:
         noise level).
     score_threshold : float
         The threshold above which ``field="auto"`` fits the affine model.
+    lens : CameraCalibration or None
+        The lens the image was measured through (``model="lens"``: estimated from the
+        image, or the calibration given), with its covariance; None without one.
     """
 
     model: str
@@ -112,6 +121,27 @@ class FieldModel:
     tilt_direction_rad: float = 0.0
     score: float = math.nan
     score_threshold: float = math.nan
+    lens: CameraCalibration | None = None
+
+    @property
+    def lens_k1(self) -> float:
+        """The lens's ``k1`` (dimensionless), NaN without a lens."""
+        return math.nan if self.lens is None else self.lens.k1
+
+    @property
+    def lens_k2(self) -> float:
+        """The lens's ``k2`` (dimensionless), NaN without a lens."""
+        return math.nan if self.lens is None else self.lens.k2
+
+    @property
+    def lens_center_x_px(self) -> float:
+        """The lens's distortion centre, px right of the image centre; NaN without a lens."""
+        return math.nan if self.lens is None else float(self.lens.center_px[0])
+
+    @property
+    def lens_center_y_px(self) -> float:
+        """The lens's distortion centre, px below the image centre; NaN without a lens."""
+        return math.nan if self.lens is None else float(self.lens.center_px[1])
 
 
 #: The keys of :meth:`Measurement.to_dict` that come from its :class:`FieldModel` (name in
@@ -119,7 +149,9 @@ class FieldModel:
 FIELD_KEYS = {"field_model": "model", "field_anisotropy": "anisotropy",
               "field_sigma_anisotropy": "sigma_anisotropy", "field_shear": "shear",
               "field_sigma_shear": "sigma_shear", "field_tilt_rad": "tilt_rad",
-              "field_tilt_direction_rad": "tilt_direction_rad", "field_score": "score"}
+              "field_tilt_direction_rad": "tilt_direction_rad", "field_score": "score",
+              "field_lens_k1": "lens_k1", "field_lens_k2": "lens_k2", "field_lens_center_x_px": "lens_center_x_px",
+              "field_lens_center_y_px": "lens_center_y_px"}
 
 
 @dataclass(frozen=True, repr=False)

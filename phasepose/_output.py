@@ -106,7 +106,7 @@ COLUMN_DOCS = {
     "decoding_quadrant": "coded target: quarter turns resolved from the super-cell",
     "decoding_p_wrong": "coded target: probability, given the model of the cells read, that another "
                         "position is the true one",
-    "field_model": "the field model fitted: 'rigid' or 'affine' (measure's field option)",
+    "field_model": "the field model fitted: 'rigid', 'affine' or 'lens' (measure's field option)",
     "field_anisotropy": "affine part of the local map at the image centre: (P00 - P11) / (P00 + P11) of its "
                         "stretch P (camera axes), dimensionless; 0 for a rigid model",
     "field_sigma_anisotropy": "1-sigma uncertainty of field_anisotropy (empty for a rigid model)",
@@ -119,6 +119,11 @@ COLUMN_DOCS = {
                                 "axis is perpendicular to it), rad",
     "field_score": "score statistic of the affine model at the rigid fit (chi-square, 2 degrees of freedom, "
                    "on a rigid lattice)",
+    "field_lens_k1": "radial distortion k1 of the lens the image was measured through (docs/lens.md), "
+                     "dimensionless; empty without a lens",
+    "field_lens_k2": "radial distortion k2 of that lens, dimensionless; empty without a lens",
+    "field_lens_center_x_px": "the lens's distortion centre, px right of the image centre; empty without a lens",
+    "field_lens_center_y_px": "the lens's distortion centre, px below the image centre; empty without a lens",
     "tracked": "true when the frame was measured from the previous frame's fit (tracking), false when "
                "by the full single-frame path (first frame, a fallback, or tracking off)",
     "x_unwrapped_um": "x of one material point of the pattern followed over time, um "
@@ -158,7 +163,8 @@ def table_columns(targets: bool = False) -> tuple:
 #: resumed.
 ADDED_COLUMNS = ("center_u_um", "center_v_um", "decoding_p_wrong", "field_model", "field_anisotropy",
                  "field_sigma_anisotropy", "field_shear", "field_sigma_shear", "field_tilt_rad",
-                 "field_tilt_direction_rad", "field_score", "tracked", "polarity")
+                 "field_tilt_direction_rad", "field_score", "field_lens_k1", "field_lens_k2",
+                 "field_lens_center_x_px", "field_lens_center_y_px", "tracked", "polarity")
 
 
 def now_iso() -> str:

@@ -170,7 +170,7 @@ def check_field(field: str) -> None:
         Not one of :data:`FIELDS`.
     """
     if field not in FIELDS:
-        raise ValueError(f"field must be 'auto', 'rigid' or 'affine' (got {field!r})")
+        raise ValueError(f"field must be 'auto', 'rigid', 'affine' or 'lens' (got {field!r})")
 
 
 def affine_supported(fit: LatticeFit, xi) -> bool:

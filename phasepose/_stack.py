@@ -37,8 +37,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._version import __version__
-from ._calibrate import measure_lens
 from ._calibration import CameraCalibration
+from ._measure import measure
 from ._output import (
     COLUMN_DOCS,
     STATUS_OK,
@@ -473,7 +473,7 @@ def measure_stack(frames, pattern=None, *, targets=None, output=None, workers: i
         pattern = _resolve_pattern(pattern)
     calibration, calibration_files = _resolve_calibration(calibration, _measure)
     if calibration is not None:
-        _measure = functools.partial(measure_lens, calibration=calibration)
+        _measure = functools.partial(measure, calibration=calibration)
     src = open_frames(frames)
     if output is not None:
         inputs = list(src.files()) + [os.fspath(p) for p in input_files] + pattern_files + calibration_files

@@ -259,7 +259,7 @@ def _track_periodic(image, pattern, state: TrackState, o: dict) -> tuple[Measure
     start = _start(prep, state)
     crop = _fit_tracked_crop(prep, start, state, o)
     model, kept = _harmonics(crop, state, o["harmonics"])
-    fit = fit_field(prep, crop, model, weighting=o["weighting"])
+    fit = fit_field(prep, crop, model, weighting=o["weighting"], field=o["field"])
     _check_tracked(fit, start, state.fit, _half_width(prep), o["min_snr"])
     m = periodic_measurement(fit, pattern.period_um, pattern.polarity)
     return m, _next_state(fit, prep, None, crop.fit, state, _kept_selection(crop, model, fit, kept, o["harmonics"]))
@@ -298,7 +298,7 @@ def _track_coded(image, pattern: MegarenaPattern, state: TrackState, o: dict) ->
     _check_tracked(crop.fit, start, state.fit, _half_width(prep), o["min_snr"], residual=False)
     masked = prep.img
     masked *= w  # the prepared image is not needed any more (as in the single-frame path)
-    fit = fit_field(prep, crop, model, weighting=o["weighting"], weights=w, masked_image=masked)
+    fit = fit_field(prep, crop, model, weighting=o["weighting"], weights=w, masked_image=masked, field=o["field"])
     _check_tracked(fit, start, state.fit, _half_width(prep), o["min_snr"])
     m = absolute_measurement(fit, pattern, decoded)
     return m, _next_state(fit, prep, decoded, crop.fit, state, _kept_selection(crop, model, fit, kept, o["harmonics"]))
@@ -323,11 +323,11 @@ def _next_state(fit: LatticeFit, prep: Prepared, decoded: Decoded | None, crop: 
 def _full_path(image, pattern, o: dict) -> tuple[Measurement, TrackState]:
     """The single-frame measurement, and the state that starts the next frame."""
     stage_opts = {k: o[k] for k in ("roi", "mask", "period_range_px", "harmonics", "false_alarm", "min_snr",
-                                    "weighting")}
+                                    "weighting", "field")}
     if isinstance(pattern, MegarenaPattern):
         s = decode_stages(image, pattern, max_p_wrong=o["max_p_wrong"], guard_bits=o["guard_bits"],
                           max_bit_errors=o["max_bit_errors"], **stage_opts)
-        fit = fine_fit(s, weighting=o["weighting"], min_snr=o["min_snr"])
+        fit = fine_fit(s, weighting=o["weighting"], min_snr=o["min_snr"], field=o["field"])
         sel = _selection(s.crop, s.model, fit, o["harmonics"])
         return absolute_measurement(fit, pattern, s.decoded), _next_state(fit, s.prep, s.decoded, s.crop.fit, None, sel)
     prep, crop, model, fit = periodic_stages(image, **stage_opts)
@@ -384,9 +384,11 @@ def measure_tracked(image, pattern, state: TrackState | None = None, **options
     o = measure_options(options)
     estimator = o.pop("estimator")
     o["guard_bits"] = check_options(pattern, weighting=o["weighting"], max_p_wrong=o["max_p_wrong"],
-                                    guard_bits=o["guard_bits"], estimator=estimator)
-    if estimator != "phasepose":
+                                    guard_bits=o["guard_bits"], estimator=estimator, field=o["field"])
+    # the reference estimator and the lens path (resampled frames) are measured frame by frame
+    if estimator != "phasepose" or o["field"] == "lens" or o["calibration"] is not None:
         return measure(image, pattern, estimator=estimator, **o), None, False
+    del o["calibration"]
     if state is not None and tuple(np.shape(image)) == state.shape:
         try:
             if isinstance(pattern, MegarenaPattern):

@@ -16,7 +16,6 @@ import pytest
 
 import phasepose
 from phasepose import cli
-from phasepose._calibrate import measure_lens
 from phasepose._output import read_poses
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
@@ -114,7 +113,7 @@ def test_calibrate_recovers_the_lens_within_its_sigma(calibration):
 
 def test_measure_through_the_calibration(frames, calibration):
     for img, fld in frames[:2]:
-        m = measure_lens(img, PERIODIC, calibration=calibration)
+        m = phasepose.measure(img, PERIODIC, calibration=calibration)
         p0 = fld.truth(SHAPE)[0]
         d = np.asarray(m.center_um) - p0
         d -= 9.0 * np.round(d / 9.0)
@@ -163,7 +162,7 @@ def test_stack_and_command_line(tmp_path, frames, calibration, capsys):
     t = read_poses(poses)
     assert list(t["status"]) == ["ok"] * 3
     for k, (img, _) in enumerate(frames):
-        m = measure_lens(img.astype(np.float32), PERIODIC, calibration=cal)
+        m = phasepose.measure(img.astype(np.float32), PERIODIC, calibration=cal)
         assert t["x_um"][k] == pytest.approx(m.x_um, abs=1e-9)
     meta = json.loads((tmp_path / "poses.csv.json").read_text())
     assert meta["options"]["calibration"]["k1"] == cal.k1

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import phasepose
-from phasepose._calibrate import lens_options, measure_lens
+from phasepose._calibrate import lens_options
 from phasepose._calibration import (
     half_diagonal,
     radial_distort,
@@ -153,7 +153,7 @@ def test_periodic_through_lens_and_affine(lens_center, shear, aniso):
                    lens_center_px=lens_center)
     img = lr.render(PERIODIC, fld, shape, noise=20.0, rng=1)
     rigid = phasepose.measure(img, PERIODIC)
-    m = measure_lens(img, PERIODIC)
+    m = phasepose.measure(img, PERIODIC, field="lens")
     err, dth = _centre_error_px(m, fld, shape, 9.0)
     # sigma of the centre ~ 2e-4 px here; the Done-when bound is 0.003 px at most, 20 urad
     assert err < 0.002, err
@@ -189,7 +189,7 @@ def test_ideal_image_gives_the_rigid_measurement():
     fld = lr.Field(center_um=(1.7, -2.2), theta=-0.15, pixel_um=1.0)
     img = lr.render(PERIODIC, fld, shape, noise=20.0, rng=4)
     m0 = phasepose.measure(img, PERIODIC)
-    m = measure_lens(img, PERIODIC)
+    m = phasepose.measure(img, PERIODIC, field="lens")
     d = np.asarray(m.center_um) - np.asarray(m0.center_um)
     # no lens, no shear: the field found is nil within its noise, the pose the rigid one's
     assert np.hypot(*d) < 3 * m0.sigma_center_u_um + 1e-4
@@ -204,17 +204,17 @@ def test_calibrated_path_and_its_errors():
     fld = lr.Field(center_um=(1.7, -2.2), theta=-0.15, pixel_um=1.0, k1=k1, lens_center_px=lc)
     img = lr.render(PERIODIC, fld, shape, noise=20.0, rng=5)
     cal = phasepose.CameraCalibration(k1=k1, center_px=lc, shape_px=shape)
-    m = measure_lens(img, PERIODIC, calibration=cal)
+    m = phasepose.measure(img, PERIODIC, calibration=cal)
     err, dth = _centre_error_px(m, fld, shape, 9.0)
     assert err < 0.002 and abs(dth) < 20e-6, (err, dth)
     with pytest.raises(ValueError, match="calibration is for 300 x 384 px frames"):
-        measure_lens(img, PERIODIC, calibration=phasepose.CameraCalibration(k1=k1, shape_px=(300, 384)))
+        phasepose.measure(img, PERIODIC, calibration=phasepose.CameraCalibration(k1=k1, shape_px=(300, 384)))
     with pytest.raises(ValueError, match="calibration must be a phasepose.CameraCalibration"):
-        measure_lens(img, PERIODIC, calibration={"k1": k1})
+        phasepose.measure(img, PERIODIC, calibration={"k1": k1})
     with pytest.raises(ValueError, match="estimator"):
-        measure_lens(img, CODED, estimator="vernier")
-    with pytest.raises(TypeError, match="unknown option"):
-        measure_lens(img, PERIODIC, fiel="lens")
+        phasepose.measure(img, CODED, field="lens", estimator="vernier")
+    with pytest.raises(ValueError, match="field='lens' estimates the lens"):
+        phasepose.measure(img, PERIODIC, field="lens", calibration=cal)
 
 
 def test_lanczos_resampling_is_the_accurate_choice():
