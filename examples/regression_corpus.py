@@ -29,6 +29,8 @@ def hexed(v):
         return v.hex()
     if isinstance(v, (np.floating,)):
         return float(v).hex()
+    if isinstance(v, np.ndarray):
+        return hexed(v.tolist())
     if isinstance(v, (list, tuple)):
         return [hexed(x) for x in v]
     if isinstance(v, dict):

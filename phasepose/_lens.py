@@ -356,15 +356,16 @@ class _Stage:
     xi: tuple
 
 
-def _measure_stage(img, pattern, mask, opts, roi) -> _Stage:
-    # the map T takes up the affine part: what is left of the resampled image is rigid
+def _measure_stage(img, pattern, mask, opts, roi, field: str = "rigid") -> _Stage:
+    # rigid by default: the map T takes up the affine part, what is left of the resampled
+    # image is rigid
     common = {"roi": roi, "mask": mask, "period_range_px": opts["period_range_px"], "harmonics": opts["harmonics"],
               "false_alarm": opts["false_alarm"], "min_snr": opts["min_snr"], "weighting": opts["weighting"],
-              "field": "rigid"}
+              "field": field}
     if isinstance(pattern, MegarenaPattern):
         s = decode_stages(img, pattern, max_p_wrong=float(opts["max_p_wrong"]), guard_bits=opts["guard_bits"],
                           max_bit_errors=opts["max_bit_errors"], **common)
-        fine = fine_fit(s, weighting=opts["weighting"], min_snr=opts["min_snr"])
+        fine = fine_fit(s, weighting=opts["weighting"], min_snr=opts["min_snr"], field=field)
         m = absolute_measurement(fine, pattern, s.decoded)
         return _Stage(m, fine, s.weights, (s.prep.rows, s.prep.cols), s.prep.xi)
     prep, _, _, fit = periodic_stages(img, **common)
@@ -460,13 +461,13 @@ def _cached_maps(T: FieldMap, shape):
     return hit
 
 
-def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts):
+def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts, field: str = "rigid"):
     """Resample through ``T`` (not at all for the identity) and measure: (stage, noise gain)."""
     if T.identity:
-        return _measure_stage(arr, pattern, user_mask, opts, opts["roi"]), 1.0
+        return _measure_stage(arr, pattern, user_mask, opts, opts["roi"], field), 1.0
     fixed, weights, valid = _cached_maps(T, arr.shape)
     img, roi, bad = _resample(arr32, fixed, valid, user_mask, sat_mask, opts["roi"])
-    st = _measure_stage(img, pattern, bad, opts, roi)
+    st = _measure_stage(img, pattern, bad, opts, roi, field)
     omega, info = _information(st.fit)
     return st, noise_gain(weights, omega, info)
 
@@ -528,9 +529,113 @@ def _tile_points(st: _Stage, T: FieldMap, arr32, user_mask, sat_mask):
     return tiles, (q, _GL_WEIGHTS, y, tiles.cov)
 
 
+# The test of field="auto" for a lens: a 3 x 3 set of small tiles (about 8 periods a side,
+# a few per cent of the pixels) at the corners, the edges' middles and the centre of the
+# field, measured against the whole-field fit. An affine field leaves them on an affine
+# map; a lens bends it (the cubic term of a radial distortion, whatever its centre). The
+# lens is called for when the centred radial term fitted to them is significant (z-score)
+# and moves the frame's corners by more than a floor: noise-free renders of rigid lattices
+# show |k1| r_n of a few 1e-5 px from the tiles' own aliasing errors, and a lens that moves
+# the corners by 0.005 px moves the centre point by ~0.0004 px at a centre 100 px off.
+LENS_TEST_Z = 5.0
+LENS_TEST_MIN_CORNER_PX = 0.005
+_LENS_TEST_PERIODS = 8.0
+# Tiles of the 3 x 3 that must be measured, and the least share of valid pixels in each (a
+# coded target's missing dots mask up to about half of a small tile)
+_LENS_TEST_MIN_TILES = 7
+_LENS_TEST_MIN_VALID = 0.25
+
+
+def lens_test(image, st: _Stage, shape) -> tuple[float, float] | None:
+    """The test statistic of ``field="auto"`` for a lens (comment above).
+
+    Parameters
+    ----------
+    image : numpy.ndarray (H, W)
+        The raw image (already validated).
+    st : _Stage
+        Its measurement with the lattice fit's field model (rigid or affine).
+    shape : (int, int)
+        ``(H, W)`` of the frame, px.
+
+    Returns
+    -------
+    (z, corner_px) or None
+        The z-score of the centred radial term and its displacement at the frame's corners
+        (``|k1| r_n``, px); None where the field is too small for the 3 x 3 tiles.
+    """
+    rows, cols = st.region
+    H, W = rows.stop - rows.start, cols.stop - cols.start
+    side = int(round(_LENS_TEST_PERIODS * 2 * math.pi / st.fit.kappa))
+    if 3 * side > min(H, W):
+        return None
+    r0s = np.linspace(0, H - side, 3).round().astype(int)
+    c0s = np.linspace(0, W - side, 3).round().astype(int)
+    tiles = [(slice(r, r + side), slice(c, c + side)) for r in r0s for c in c0s]
+    region = np.asarray(image)[rows, cols]
+    tp = tile_phases(region, st.weights, st.xi, st.fit, tiles=tiles, min_valid=_LENS_TEST_MIN_VALID)
+    if len(tp.centers) < _LENS_TEST_MIN_TILES:
+        return None
+    radius = half_diagonal(shape)
+    x = tp.centers
+    d = tp.positions - x  # displacements from the fit's map, px
+    r2 = (x**2).sum(axis=1) / radius**2
+    # d = a + B x + k1 x r^2 (r in units of r_n), generalised least squares over the tiles
+    n = len(x)
+    A = np.zeros((2 * n, 7))
+    A[0::2, 0], A[1::2, 1] = 1.0, 1.0
+    A[0::2, 2], A[0::2, 3] = x[:, 0], x[:, 1]
+    A[1::2, 4], A[1::2, 5] = x[:, 0], x[:, 1]
+    A[0::2, 6], A[1::2, 6] = x[:, 0] * r2, x[:, 1] * r2
+    Winv = np.zeros((2 * n, 2 * n))
+    for i, c in enumerate(tp.cov):
+        Winv[2 * i:2 * i + 2, 2 * i:2 * i + 2] = np.linalg.inv(c)
+    F = A.T @ Winv @ A
+    try:
+        cov = np.linalg.inv(F)
+    except np.linalg.LinAlgError:
+        return None
+    k1 = float((cov @ (A.T @ Winv @ d.ravel()))[6])
+    sigma = math.sqrt(max(float(cov[6, 6]), 0.0))
+    z = abs(k1) / sigma if sigma > 0 else math.inf
+    return z, abs(k1) * radius
+
+
+def lens_supported(image, st: _Stage, shape) -> bool:
+    """Whether ``field="auto"`` measures through a lens (:func:`lens_test`)."""
+    t = lens_test(image, st, shape)
+    return t is not None and t[0] > LENS_TEST_Z and t[1] > LENS_TEST_MIN_CORNER_PX
+
+
+def measure_auto(image, pattern, options: dict) -> Measurement:
+    """``measure(..., field="auto")``: the lattice fit's own choice (rigid or affine), or, where
+    it chose the affine model, the lens path if :func:`lens_supported` finds a lens.
+
+    Parameters
+    ----------
+    image, pattern
+        As for :func:`phasepose.measure`.
+    options : dict
+        Every option of :func:`phasepose.measure`, checked.
+
+    Returns
+    -------
+    Measurement
+    """
+    arr = np.asarray(image)
+    st = _measure_stage(image, pattern, options["mask"], options, options["roi"], field="auto")
+    # Only where the affine model was called for: a lens strains the field too (its radial
+    # term projects onto the affine strains over any field but a centred square one), and
+    # rigid images (all but the affine test's false alarms) pay nothing for the tiles.
+    if st.measurement.field.model != "affine" or not lens_supported(arr, st, arr.shape[:2]):
+        return st.measurement
+    return lens_field(image, pattern, None, options=options).measurement
+
+
 @limited_blas
 def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, options: dict,
-               affine: bool = False, max_iter: int = _MAX_ITER, tol_px: float = _TOL_PX) -> LensResult:
+               affine: bool = False, max_iter: int = _MAX_ITER, tol_px: float = _TOL_PX,
+               stage_field: str = "rigid") -> LensResult:
     """Measure an image through its lens (module docstring).
 
     Parameters
@@ -544,6 +649,10 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
         With ``calibration``: estimate the affine part from the tiles too (the lens fixed).
     options : dict
         Every option of :func:`phasepose.measure`, checked (``guard_bits`` as an int or None).
+    stage_field : {"rigid", "auto", "affine"}
+        With ``calibration`` and not ``affine``: the field model of the lattice fit of the
+        resampled image (the tiles' path always fits it rigidly: their map takes up the
+        affine part).
     max_iter : int
         Most rigid measurements.
     tol_px : float
@@ -574,7 +683,9 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
             cov_lens[np.ix_(_LENS_INDEX, _LENS_INDEX)] = calibration.covariance
         p = np.array([0, 0, 1, 0, 0, 1, *T.center, T.k1, T.k2], float)
         if not affine:
-            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
+            # the resampled image measured with the lattice fit's own field model: a tilted
+            # target is affine once the lens is taken out
+            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, stage_field)
             m = _raw_centre_measurement(st, T, gain, p, cov_lens, pattern, (H, W))
             return LensResult(m, T, p, cov_lens, None, None, 1, gain)
     for it in range(1, max_iter + 1):
@@ -599,6 +710,8 @@ def _raw_centre_measurement(st: _Stage, T: FieldMap, gain: float, p, cov_p, patt
     s, th = m.pixel_size_um, m.theta_rad
     c, sn = math.cos(th), math.sin(th)
     Jr = s * np.array([[c, sn], [-sn, c]])  # dp/dx_r, um/px
+    if m.field is not None and m.field.model == "affine":  # the resampled image's own affine map
+        Jr = np.array(m.field.jacobian_um_per_px, float)
     origin = np.zeros((1, 2))
     T0 = T.forward(origin)[0]
     J = Jr @ T.jacobian(origin)[0]

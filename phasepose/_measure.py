@@ -11,7 +11,7 @@ import inspect
 import warnings
 
 from ._coded import measure_coded
-from ._lens import lens_field
+from ._lens import lens_field, measure_auto
 from ._measurement import Measurement
 from ._megarena import DEFAULT_MAX_P_WRONG
 from ._patterns import MegarenaPattern, PeriodicPattern
@@ -120,14 +120,17 @@ def measure(
         undistorted through them and measured (``docs/method.md``, "Lens distortion"); the
         pose is the local one at the raw image centre and ``m.field.lens`` holds the lens.
         It costs several measurements: calibrate a camera once instead
-        (:func:`phasepose.calibrate`) and pass ``calibration``. ``"auto"`` does not
-        choose ``"lens"`` by itself.
+        (:func:`phasepose.calibrate`) and pass ``calibration``. ``"auto"`` chooses the lens
+        where it chose the affine model and 3 x 3 small tiles of the field show a
+        significant radial term (z-score above 5) that moves the frame's corners by more
+        than 0.005 px.
     calibration : CameraCalibration, optional
         The camera's lens (:func:`phasepose.calibrate`, or
         ``CameraCalibration.load(path)``): the image is undistorted through it and
-        measured, the pose reported at the raw image centre. With ``field="affine"`` the
-        affine part (a tilted target) is estimated from the image too; with ``"auto"`` or
-        ``"rigid"`` it is not. ``field="lens"`` with a calibration is refused.
+        measured, the pose reported at the raw image centre. The undistorted image is
+        fitted with ``field``'s model: ``"auto"`` (rigid or affine, as without a lens) or
+        ``"rigid"``; ``"affine"`` estimates the affine part from tiles of the image.
+        ``field="lens"`` with a calibration is refused.
 
     Returns
     -------
@@ -183,13 +186,16 @@ def measure(
                    false_alarm=false_alarm, min_snr=min_snr, weighting=weighting, field=field)
     guard_bits = check_options(pattern, weighting=weighting, max_p_wrong=max_p_wrong, guard_bits=guard_bits,
                                estimator=estimator, field=field)
+    opts = dict(options, max_p_wrong=float(max_p_wrong), guard_bits=guard_bits, max_bit_errors=max_bit_errors,
+                estimator=estimator)
     if field == "lens" or calibration is not None:
         if field == "lens" and calibration is not None:
             raise ValueError("field='lens' estimates the lens from the image, which a calibration already gives: "
                              "pass field='auto' with the calibration (or drop the calibration)")
-        opts = dict(options, max_p_wrong=float(max_p_wrong), guard_bits=guard_bits, max_bit_errors=max_bit_errors,
-                    estimator=estimator)
-        return lens_field(image, pattern, calibration, options=opts, affine=field == "affine").measurement
+        return lens_field(image, pattern, calibration, options=opts, affine=field == "affine",
+                          stage_field="rigid" if field == "rigid" else "auto").measurement
+    if field == "auto" and estimator == "phasepose":
+        return measure_auto(image, pattern, opts)
     if isinstance(pattern, MegarenaPattern):
         return measure_coded(image, pattern, max_p_wrong=float(max_p_wrong), guard_bits=guard_bits,
                              max_bit_errors=max_bit_errors, estimator=estimator, **options)

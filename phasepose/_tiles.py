@@ -23,7 +23,7 @@ import numpy as np
 
 from ._lattice import LatticeFit
 
-__all__ = ["TilePhases", "carrier_matrix", "tile_grid", "tile_phases"]
+__all__ = ["TilePhases", "tile_grid", "tile_phases"]
 
 # Tiles across a side: about this many periods each, within [MIN, MAX] tiles.
 _PERIODS_PER_TILE = 12.0
@@ -61,12 +61,6 @@ class TilePhases:
     bounds: np.ndarray
 
 
-def carrier_matrix(fit: LatticeFit) -> np.ndarray:
-    """Rows: the two fundamental carriers' vectors ``(k_x, k_y)``, rad/px."""
-    c, s = math.cos(fit.theta), math.sin(fit.theta)
-    return fit.kappa * np.array([[c, s], [-s, c]])
-
-
 def tile_grid(shape, period_px: float, n_tiles=None) -> list[tuple[slice, slice]]:
     """Tiles ``(rows, cols)`` covering an ``(H, W)`` region: about 12 periods a side, 4 to 8 a side.
 
@@ -83,7 +77,7 @@ def tile_grid(shape, period_px: float, n_tiles=None) -> list[tuple[slice, slice]
 
 
 def tile_phases(image: np.ndarray, weights: np.ndarray | None, xi, fit: LatticeFit, field=None,
-                n_tiles=None, mapped=None) -> TilePhases:
+                n_tiles=None, mapped=None, tiles=None, min_valid: float = _MIN_VALID) -> TilePhases:
     """The tiles of a region against a whole-field fit seen through a map (module docstring).
 
     Parameters
@@ -102,13 +96,18 @@ def tile_phases(image: np.ndarray, weights: np.ndarray | None, xi, fit: LatticeF
         Tiles along the rows and the columns (default :func:`tile_grid`'s).
     mapped : numpy.ndarray (H, W, 2), optional
         ``T`` at every pixel of the region, px, if already known (default: computed).
+    tiles : list of (slice, slice), optional
+        The tiles ``(rows, cols)`` of the region to measure (default: :func:`tile_grid`'s,
+        covering it).
+    min_valid : float
+        Least share of a tile's pixels that must be valid for it to be fitted.
 
     Returns
     -------
     TilePhases
         One entry per tile with enough valid pixels.
     """
-    K = carrier_matrix(fit)
+    K = fit.carrier_matrix()
     Kinv = np.linalg.inv(K)
     orders = np.asarray(fit.orders, float)
     amps = np.asarray(fit.amps, float)
@@ -116,13 +115,15 @@ def tile_phases(image: np.ndarray, weights: np.ndarray | None, xi, fit: LatticeF
     if field is not None:  # T at every pixel
         Y = mapped if mapped is not None else field.forward(np.stack(np.meshgrid(xi[0], xi[1]), axis=-1))
     centers, positions, covs, bounds = [], [], [], []
-    for rs, cs in tile_grid(image.shape, 2 * math.pi / fit.kappa, n_tiles):
+    if tiles is None:
+        tiles = tile_grid(image.shape, 2 * math.pi / fit.kappa, n_tiles)
+    for rs, cs in tiles:
         sub = image[rs, cs].astype(float)
         xs, ys = xi[0][cs], xi[1][rs]
         w = None
         if weights is not None:
             w = (weights[rs, cs] > 0).astype(float)
-            if w.sum() < _MIN_VALID * w.size:
+            if w.sum() < min_valid * w.size:
                 continue
             sub = sub * w
         xc = np.array([0.5 * (xs[0] + xs[-1]), 0.5 * (ys[0] + ys[-1])])

@@ -117,10 +117,10 @@ def test_measure_through_the_calibration(frames, calibration):
         p0 = fld.truth(SHAPE)[0]
         d = np.asarray(m.center_um) - p0
         d -= 9.0 * np.round(d / 9.0)
-        # the rigid fit of the undistorted frame keeps the frame's shear (up to 0.4 %): its bias
-        # at the centre is a few 1e-3 px; the lens's own (0.16 px uncorrected) is gone
-        assert np.hypot(*d) < 0.01
-        rigid = phasepose.measure(img, PERIODIC)
+        # the undistorted frame keeps its shear (up to 0.4 %), which the affine model of its
+        # fit takes up; the lens's own error (0.16 px uncorrected) is gone
+        assert np.hypot(*d) < 0.003
+        rigid = phasepose.measure(img, PERIODIC, field="rigid")
         assert np.hypot(*d) < np.hypot(*(np.asarray(rigid.center_um) - p0 - 9.0 * np.round(
             (np.asarray(rigid.center_um) - p0) / 9.0))) / 5
 

@@ -152,8 +152,11 @@ def test_periodic_through_lens_and_affine(lens_center, shear, aniso):
     fld = lr.Field(center_um=(3.3, 1.1), theta=0.25, pixel_um=1.0, strain=lr.strain(shear, aniso, 0.4), k1=k1,
                    lens_center_px=lens_center)
     img = lr.render(PERIODIC, fld, shape, noise=20.0, rng=1)
-    rigid = phasepose.measure(img, PERIODIC)
+    rigid = phasepose.measure(img, PERIODIC, field="rigid")
     m = phasepose.measure(img, PERIODIC, field="lens")
+    # the default finds the lens by itself (the affine test, then the tiles' curvature)
+    auto = phasepose.measure(img, PERIODIC)
+    assert auto.field.model == "lens" and auto.center_um == pytest.approx(m.center_um, abs=1e-9)
     err, dth = _centre_error_px(m, fld, shape, 9.0)
     # sigma of the centre ~ 2e-4 px here; the Done-when bound is 0.003 px at most, 20 urad
     assert err < 0.002, err
