@@ -121,17 +121,17 @@ def draw_trial(seed, k, args):
                 render_seed=int(rng.integers(2**31)), dust_seed=int(rng.integers(2**31)))
 
 
-def add_dust(img, cover, period_px, rng, mask_share=0.5):
-    """Dark specks (random discs, transmission 0-0.5) multiplied into the image until
-    ``cover`` of the field is covered. Returns (image, covered fraction, mask of a random
+def speck_map(shape, cover, period_px, rng, mask_share=0.5):
+    """Transmission of dark specks (random discs, transmission 0-0.5) drawn until ``cover``
+    of the field is covered. Returns (transmission, covered fraction, mask of a random
     ``mask_share`` of the discs)."""
-    H, W = img.shape
+    H, W = shape
+    trans = np.ones(shape)
+    mask = np.zeros(shape, bool)
     if cover <= 0:
-        return img, 0.0, np.zeros(img.shape, bool)
+        return trans, 0.0, mask
     yy, xx = np.mgrid[:H, :W]
-    trans = np.ones(img.shape)
-    mask = np.zeros(img.shape, bool)
-    covered = np.zeros(img.shape, bool)
+    covered = np.zeros(shape, bool)
     while covered.mean() < cover:
         y0, x0 = rng.uniform(0, H), rng.uniform(0, W)
         r = rng.uniform(0.2, 1.5) * period_px  # specks from a fifth of a dot to three periods wide
@@ -140,22 +140,26 @@ def add_dust(img, cover, period_px, rng, mask_share=0.5):
         covered |= disc
         if rng.random() < mask_share:
             mask |= disc
-    out = np.rint(img.astype(float) * trans).astype(img.dtype)
-    return out, float(covered.mean()), mask
+    return trans, float(covered.mean()), mask
 
 
-def run_trial(spec):
-    """Render, dust, measure and classify one trial."""
-    t0 = time.perf_counter()
-    pat = MegarenaPattern(P_UM, spec["depth"])
-    cam = synth.Camera(shape=(spec["side"], spec["side"]), pixel_size_um=P_UM / spec["period_px"],
-                       illumination_photons=LIGHT[spec["light"]])
-    img = synth.render(pat, pose_looking_at(spec["cu"], spec["cv"], spec["theta"]), cam, rng=spec["render_seed"])
-    img, cover, mask = add_dust(img, spec["dust_target"], spec["period_px"], np.random.default_rng(spec["dust_seed"]))
-    t1 = time.perf_counter()
-    out = dict(spec, cover=cover, masked=float(mask.mean()) if spec["use_mask"] else 0.0)
+def add_dust(img, cover, period_px, rng, mask_share=0.5):
+    """Dark specks (:func:`speck_map`) multiplied into the image until ``cover`` of the field
+    is covered. Returns (image, covered fraction, mask of a random ``mask_share`` of the
+    discs)."""
+    if cover <= 0:
+        return img, 0.0, np.zeros(img.shape, bool)
+    trans, covered, mask = speck_map(img.shape, cover, period_px, rng, mask_share)
+    return np.rint(img.astype(float) * trans).astype(img.dtype), covered, mask
+
+
+def measure_outcome(img, pat, spec, mask=None):
+    """Measure one trial's image and classify it against the truth in ``spec`` (``cu``,
+    ``cv``, ``theta``): ``ok`` (the right lattice index, centre error below ``P/2``),
+    ``WRONG``, ``decoding_error``, ``not_found`` or ``other_error`` (a bug of its own)."""
+    out = {}
     try:
-        m = phasepose.measure(img, pat, mask=mask if spec["use_mask"] else None)
+        m = phasepose.measure(img, pat, mask=mask)
     except DecodingError as e:
         out.update(outcome="decoding_error", message=str(e)[:160])
     except PatternNotFoundError as e:
@@ -175,6 +179,21 @@ def run_trial(spec):
         out.update(outcome="ok" if ok else "WRONG", err_um=err, dtheta_rad=float(dth), got=got, want=want,
                    bit_errors=m.decoding.bit_errors, margin=m.decoding.margin,
                    p_wrong=m.decoding.p_wrong)
+    return out
+
+
+def run_trial(spec):
+    """Render, dust, measure and classify one trial."""
+    t0 = time.perf_counter()
+    pat = MegarenaPattern(P_UM, spec["depth"])
+    optics = {} if spec.get("blur_px") is None else {"psf_sigma_um": spec["blur_px"] * P_UM / spec["period_px"]}
+    cam = synth.Camera(shape=(spec["side"], spec["side"]), pixel_size_um=P_UM / spec["period_px"],
+                       illumination_photons=LIGHT[spec["light"]], **optics)
+    img = synth.render(pat, pose_looking_at(spec["cu"], spec["cv"], spec["theta"]), cam, rng=spec["render_seed"])
+    img, cover, mask = add_dust(img, spec["dust_target"], spec["period_px"], np.random.default_rng(spec["dust_seed"]))
+    t1 = time.perf_counter()
+    out = dict(spec, cover=cover, masked=float(mask.mean()) if spec["use_mask"] else 0.0)
+    out.update(measure_outcome(img, pat, spec, mask=mask if spec["use_mask"] else None))
     out.update(t_render=t1 - t0, t_measure=time.perf_counter() - t1)
     return out
 
@@ -664,7 +683,276 @@ def calibration(args, pool):
     return bad
 
 
+# ----------------------------------------------------------------------------- 6. stress table
+
+#: Conditions of the stress table; each is applied alone to an otherwise default camera.
+STRESS = ("none", "gradient", "vignetting", "blur", "jpeg", "occlusion", "dark dots", "dust")
+STRESS_PERIODS = (6.0, 10.0, 15.0, 20.0, 25.0)  # px per period
+#: A view is readable when it spans at least 3(n + 2) periods per axis (n + 2 coding lines:
+#: the n bits of a code word and a spare line at each edge, whatever the view's phase) and
+#: a lone dot's noise-free contrast at its centre, where the field is dimmest (occluder and
+#: specks aside), is at least this many sigmas of the pixel noise there.
+READABLE_SNR = 5.0
+GRADIENT = 0.5  # light falls by half from one edge of the field to the other
+VIGNETTING = 0.5  # corners at half the light (synth.Camera(vignetting=...))
+BLUR_PX = 2.0  # Gaussian point-spread function, sigma in px
+JPEG_QUALITY = 50
+OCCLUSION = 0.10  # share of the field under an opaque blob or band
+DUST_COVER = 0.03  # share of the field under dark specks
+
+
+def gradient_map(shape, drop, direction_rad):
+    """Relative light falling linearly by ``drop`` across the field along ``direction_rad``."""
+    H, W = shape
+    yy, xx = np.mgrid[:H, :W]
+    t = math.cos(direction_rad) * xx + math.sin(direction_rad) * yy
+    return 1.0 - drop * (t - t.min()) / (t.max() - t.min())
+
+
+def occluder_map(shape, share, rng):
+    """Transmission 0 on an opaque disc or band (even odds) covering ``share`` of the field."""
+    H, W = shape
+    yy, xx = np.mgrid[:H, :W].astype(float)
+    if rng.random() < 0.5:  # a disc at a random place inside the field
+        r = math.sqrt(share * H * W / math.pi)
+        y0, x0 = rng.uniform(r, H - r), rng.uniform(r, W - r)
+        d = (yy - y0) ** 2 + (xx - x0) ** 2
+    else:  # a band at a random angle through a random point
+        a = rng.uniform(0, math.pi)
+        y0, x0 = rng.uniform(0.2 * H, 0.8 * H), rng.uniform(0.2 * W, 0.8 * W)
+        d = np.abs(-math.sin(a) * (xx - x0) + math.cos(a) * (yy - y0))
+    return (d > np.quantile(d, share)).astype(float)
+
+
+def expose_lit(inten, cam, light, rng):
+    """The camera's frame of the optical image ``inten`` with the light at each pixel scaled
+    by ``light`` (a gradient, an occluder, specks on the target: before the shot noise),
+    through synth's sensor model (fixed-pattern maps, Poisson, full well, read noise, ADC)."""
+    gain, offset = synth.fixed_pattern_maps(cam)
+    signal = synth.mean_electrons(inten, cam, fixed_pattern=False) - cam.dark_electrons
+    lam = np.maximum(signal * light * gain + cam.dark_electrons, 0.0)
+    e = np.minimum(rng.poisson(lam).astype(float), cam.full_well_e)
+    e += cam.read_noise_e * rng.standard_normal(e.shape) + offset
+    dn = np.rint(cam.gain_dn_per_e * e + cam.offset_dn)
+    return np.clip(dn, 0, cam.max_dn).astype(cam.dtype)
+
+
+def dot_snr(pat, cam, light):
+    """A lone dot's noise-free contrast at its centre over the pixel noise there (read and
+    shot noise), at the worst pixel of the field; pixels under less than half the light
+    (occluder, specks) are left out."""
+    e0, e1 = (synth.mean_electrons(np.full(cam.shape, v), cam, fixed_pattern=False) - cam.dark_electrons
+              for v in (0.0, 1.0))  # background and dot levels, vignetting included
+    e0, e1 = e0 * light, e1 * light
+    sig = math.hypot(cam.psf_sigma_px, math.sqrt(1.0 / 12.0))  # optics and the pixel's box
+    peak = math.erf(pat.dot_size_um / cam.pixel_size_um / (2 * math.sqrt(2) * sig)) ** 2  # blurred square dot
+    snr = np.abs(e1 - e0) * peak / np.sqrt(cam.read_noise_e**2 + np.maximum(e0, e1))
+    return float(snr[light > 0.5 * light.max()].min())
+
+
+def draw_stress(seed, cond, k):
+    """Trial ``k`` of stress condition ``cond``: a readable view (3(n + 2) to 3(n + 2) + 3
+    periods a side) anywhere on the target, at any rotation."""
+    rng = np.random.default_rng([seed, 7, STRESS.index(cond), k])
+    depth = int(DEPTHS[k % len(DEPTHS)])
+    ppx = STRESS_PERIODS[(k // len(DEPTHS)) % len(STRESS_PERIODS)]
+    fov = float(rng.uniform(3 * (depth + 2), 3 * (depth + 2) + 3))
+    side = math.ceil(fov * ppx)
+    pat = MegarenaPattern(P_UM, depth)
+    half_diag_um = side * (P_UM / ppx) / math.sqrt(2) + 3 * P_UM
+    cu, cv = rng.uniform(half_diag_um, pat.size_um - half_diag_um, 2)
+    return {"k": k, "condition": cond, "depth": depth, "period_px": ppx, "fov_periods": side / ppx, "side": side,
+            "cu": float(cu), "cv": float(cv), "theta": float(rng.uniform(-math.pi, math.pi)),
+            "render_seed": int(rng.integers(2**31))}
+
+
+def stress_camera(spec):
+    cond, px = spec["condition"], P_UM / spec["period_px"]
+    kw = {"vignetting": {"vignetting": VIGNETTING}, "blur": {"psf_sigma_um": BLUR_PX * px},
+          "jpeg": {"bit_depth": 8}, "dark dots": {"pattern_contrast": -0.8}}.get(cond, {})
+    return synth.Camera(shape=(spec["side"], spec["side"]), pixel_size_um=px, **kw)
+
+
+def run_stress_trial(spec):
+    """Render one view under its stress condition, measure it with the default pattern
+    (``MegarenaPattern(period, depth)``, nothing passed as ``mask=``) and classify it."""
+    pat = MegarenaPattern(P_UM, spec["depth"])
+    cam = stress_camera(spec)
+    rng = np.random.default_rng(spec["render_seed"])
+    cond = spec["condition"]
+    light = np.ones(cam.shape)
+    if cond == "gradient":
+        light = gradient_map(cam.shape, GRADIENT, rng.uniform(-math.pi, math.pi))
+    elif cond == "occlusion":
+        light = occluder_map(cam.shape, OCCLUSION, rng)
+    elif cond == "dust":
+        light = speck_map(cam.shape, DUST_COVER, spec["period_px"], rng)[0]
+    inten = synth.intensity(pat, pose_looking_at(spec["cu"], spec["cv"], spec["theta"]), cam)
+    img = expose_lit(inten, cam, light, rng)
+    if cond == "jpeg":  # the camera's 8-bit frame through a JPEG file
+        import cv2
+
+        _, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    snr = dot_snr(pat, cam, light)
+    out = dict(spec, snr=snr, readable=bool(spec["fov_periods"] >= 3 * (spec["depth"] + 2) and snr >= READABLE_SNR))
+    out.update(measure_outcome(img, pat, spec))
+    return out
+
+
+def count_line(rs):
+    """(right, refused, wrong) counts of trials."""
+    right = sum(r["outcome"] == "ok" for r in rs)
+    wrong = sum(r["outcome"] in ("WRONG", "other_error") for r in rs)
+    return right, len(rs) - right - wrong, wrong
+
+
+def triple(rs):
+    return "/".join(str(v) for v in count_line(rs))
+
+
+def stress(args, pool):
+    say(f"\n== 6. Stress table: {args.stress_trials} readable views per condition ({DEPTHS} bits x "
+        f"{'/'.join(f'{p:g}' for p in STRESS_PERIODS)} px/period, views of 3(n+2) to 3(n+2)+3 periods, any rotation, "
+        "default camera otherwise); right / refused / wrong")
+    say(f"conditions: gradient {GRADIENT:.0%} across the field (random direction, before the noise); vignetting "
+        f"{VIGNETTING:g} (synth.Camera); Gaussian blur sigma {BLUR_PX:g} px; JPEG quality {JPEG_QUALITY} of the "
+        f"8-bit frame; an opaque disc or band over {OCCLUSION:.0%} of the field (not masked); dark dots "
+        f"(pattern_contrast -0.8, default pattern); dark specks over {DUST_COVER:.0%} of the field (not masked)")
+    say(f"readable: >= 3(n+2) periods per axis and a lone dot's contrast >= {READABLE_SNR:g} sigma of the pixel "
+        "noise at the dimmest point of the field")
+    specs = [draw_stress(args.seed, c, k) for c in args.stress_conditions for k in range(args.stress_trials)]
+    t0 = time.perf_counter()
+    it = pool.imap_unordered(run_stress_trial, specs, chunksize=2) if pool else map(run_stress_trial, specs)
+    res = list(progress(it, len(specs), "stress"))
+    say(f"wall time {time.perf_counter() - t0:.0f} s for {len(res)} renders")
+    head = "".join(f" {f'{d}-bit':>15}" for d in DEPTHS) + "".join(f" {f'{p:g} px':>12}" for p in STRESS_PERIODS)
+    say(f"\n{'condition':<11} {'right/refused/wrong':>20} {'right %':>8}{head}   (readable views)")
+    bad, failed = [], []
+    for cond in args.stress_conditions:
+        rs = [r for r in res if r["condition"] == cond]
+        rr = [r for r in rs if r["readable"]]
+        right, refused, wrong = count_line(rr)
+        cols = "".join(f" {triple([r for r in rr if r['depth'] == d]):>15}" for d in DEPTHS)
+        cols += "".join(f" {triple([r for r in rr if r['period_px'] == p]):>12}" for p in STRESS_PERIODS)
+        share = right / len(rr) if rr else math.nan
+        say(f"{cond:<11} {f'{right}/{refused}/{wrong}':>20} {100 * share:>8.1f}{cols}")
+        unread = [r for r in rs if not r["readable"]]
+        if unread:
+            say(f"{'':<11} not readable: {triple(unread)} (dot contrast "
+                f"{min(r['snr'] for r in unread):.1f}-{max(r['snr'] for r in unread):.1f} sigma)")
+        bad += [r for r in rs if r["outcome"] in ("WRONG", "other_error")]
+        if not share >= 0.95:
+            failed.append(cond)
+    say("\nrefusals of readable views by reason (first words of the message):")
+    reasons = defaultdict(int)
+    for r in res:
+        if r["readable"] and r["outcome"] in ("decoding_error", "not_found"):
+            reasons[(r["condition"], r["message"][:70])] += 1
+    for (cond, msg), v in sorted(reasons.items(), key=lambda kv: (kv[0][0], -kv[1])):
+        say(f"  {cond:<11} {v:>4}  {msg}")
+    snrs = np.array([r["snr"] for r in res])
+    say(f"lone-dot contrast over the field's worst pixel noise: {snrs.min():.1f}-{snrs.max():.1f} sigma")
+    for r in bad:
+        say(f"\n!!! {r['outcome']} stress trial: {r}")
+    say(f"\nstress: {'0 wrong' if not bad else f'{len(bad)} WRONG'}; conditions below 95 % right where readable: "
+        f"{', '.join(failed) if failed else 'none'}")
+    return res, bad
+
+
+# ----------------------------------------------------------------------------- 7. minimum view
+
+MINVIEW_PERIODS = (6.0, 10.0, 15.0, 20.0, 25.0)  # px per period
+MINVIEW_STEPS = 6  # views 3(n+2) - 1.5 k periods, k = 0 .. MINVIEW_STEPS - 1
+MINVIEW_BLUR_PX = 1.0  # Gaussian optics, sigma in px (a focused microscope; sharper renders cost more)
+
+
+def minview_ladder(depth):
+    return [3.0 * (depth + 2) - 1.5 * k for k in range(MINVIEW_STEPS)][::-1]
+
+
+def draw_minview(seed, depth, ppx, fov, k, few_bits=False):
+    """A default-camera view of ``fov`` periods a side (trial ``k``). ``few_bits``: the view
+    is drawn so that its extent along both lattice axes stays below 3(n - 1) periods, which
+    at most n - 1 coding lines per axis cross: fewer bits than a code word."""
+    rng = np.random.default_rng([seed, 8, depth, round(ppx * 10), round(fov * 10), k, few_bits])
+    theta = float(rng.uniform(-math.pi, math.pi))
+    if few_bits:  # extent along each lattice axis fov (|cos| + |sin|), drawn in [2n, 3(n - 1))
+        ext = float(rng.uniform(2 * depth, 3 * (depth - 1)))
+        fov = ext / (abs(math.cos(theta)) + abs(math.sin(theta)))
+    side = round(fov * ppx)
+    pat = MegarenaPattern(P_UM, depth)
+    half_diag_um = side * (P_UM / ppx) / math.sqrt(2) + 3 * P_UM
+    cu, cv = rng.uniform(half_diag_um, pat.size_um - half_diag_um, 2)
+    return {"k": k, "depth": depth, "period_px": ppx, "fov_periods": side / ppx, "fov_step": fov, "few_bits": few_bits,
+            "side": side, "cu": float(cu), "cv": float(cv), "theta": theta, "light": "high", "blur_px": MINVIEW_BLUR_PX,
+            "dust_target": 0.0, "use_mask": False, "render_seed": int(rng.integers(2**31)), "dust_seed": 0}
+
+
+def min_view(args, pool):
+    n_few = args.mv_trials * len(MINVIEW_PERIODS)  # per depth
+    say(f"\n== 7. Minimum view: {args.mv_trials} renders per depth x px/period x view "
+        f"({'/'.join(f'{p:g}' for p in MINVIEW_PERIODS)} px/period; views 3(n+2) - 1.5k periods, k = 0..{MINVIEW_STEPS - 1}), "
+        f"plus {n_few} per depth with fewer bits than a code word; default camera with {MINVIEW_BLUR_PX:g} px of blur, full "
+        "rotation, anywhere on the target")
+    specs = [draw_minview(args.seed, d, p, f, k) for d in DEPTHS for p in MINVIEW_PERIODS for f in minview_ladder(d)
+             for k in range(args.mv_trials)]
+    specs += [draw_minview(args.seed, d, MINVIEW_PERIODS[k % len(MINVIEW_PERIODS)], 0.0, k, few_bits=True)
+              for d in DEPTHS for k in range(n_few)]
+    t0 = time.perf_counter()
+    it = pool.imap_unordered(run_trial, specs, chunksize=4) if pool else map(run_trial, specs)
+    res = list(progress(it, len(specs), "min view"))
+    wall = time.perf_counter() - t0
+    counts = defaultdict(int)
+    for r in res:
+        counts[r["outcome"]] += 1
+    say(f"wall time {wall:.0f} s ({args.workers} workers) for {len(res)} renders; outcomes: "
+        + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    say(f"\nshare decoded (right) per view, periods a side [{args.mv_trials} trials each]; the minimum view is the "
+        f"smallest from which this and every larger view decode in >= {RELIABLE:.0%}")
+    mins = {}
+    for d in DEPTHS:
+        ladder = minview_ladder(d)
+        say(f"\n{d}-bit, 3(n+2) = {3 * (d + 2)} periods")
+        say(f"{'px/period':>9} " + " ".join(f"{f:>6.1f}" for f in ladder) + f"  {'minimum':>8}")
+        for p in MINVIEW_PERIODS + (None,):
+            shares = []
+            for f in ladder:
+                sel = [r for r in res if r["depth"] == d and not r["few_bits"] and r["fov_step"] == f
+                       and (p is None or r["period_px"] == p)]
+                shares.append(sum(r["outcome"] == "ok" for r in sel) / len(sel))
+            mv = None
+            for i in range(len(ladder) - 1, -1, -1):
+                if shares[i] < RELIABLE:
+                    break
+                mv = ladder[i]
+            mins[(d, p)] = mv
+            name = "all" if p is None else f"{p:g}"
+            say(f"{name:>9} " + " ".join(f"{100 * s:>5.1f}%" for s in shares) + f"  {'> ' + str(ladder[-1]) if mv is None else mv:>8}")
+        few = [r for r in res if r["depth"] == d and r["few_bits"]]
+        right, refused, wrong = count_line(few)
+        say(f"fewer bits than a code word (extent along the lattice axes {2 * d}-{3 * (d - 1)} periods): "
+            f"{len(few)} renders, right {right}, refused {refused}, wrong {wrong}")
+    bad = [r for r in res if r["outcome"] in ("WRONG", "other_error")]
+    for r in bad:
+        say(f"\n!!! {r['outcome']} min-view trial: {r}")
+        say(reproduction(r))
+    say("\nminimum view (periods a side) per depth, all px/period pooled: "
+        + ", ".join(f"{d}-bit {mins[(d, None)]} (3(n+2) = {3 * (d + 2)})" for d in DEPTHS)
+        + f"; {len(bad)} wrong in {len(res)} renders")
+    return res, bad
+
+
 # ----------------------------------------------------------------------------- main
+
+def save_trials(res, path):
+    """One JSON line per trial."""
+    import json
+
+    with open(path, "w") as fh:
+        fh.writelines(json.dumps(r, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)) + "\n" for r in res)
+    say(f"per-trial results written to {path}")
+
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -681,21 +969,37 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--profile", action="store_true", help="profile the speed test even when the ratio is met")
-    ap.add_argument("--save", default="", help="write one JSON line per robustness trial to this file "
-                    "(keep it outside the repository)")
+    ap.add_argument("--save", default="", help="write one JSON line per robustness trial to this file, and per "
+                    "minimum-view trial to FILE.minview (keep them outside the repository)")
     ap.add_argument("--cal-trials", type=int, default=20000, help="calibration: simulated cell tables (default 20000)")
     ap.add_argument("--cal-renders", type=int, default=300, help="calibration: corrupted renders (default 300)")
     ap.add_argument("--calibration", action="store_true", help="run only the calibration of p_wrong (section 5)")
+    ap.add_argument("--stress", action="store_true", help="run only the stress table (section 6)")
+    ap.add_argument("--stress-trials", type=int, default=150,
+                    help="stress table: views per condition (default 150: 10 per depth and px/period)")
+    ap.add_argument("--stress-conditions", default=",".join(STRESS),
+                    help=f"stress table: comma-separated conditions (default all: {','.join(STRESS)})")
+    ap.add_argument("--min-view", action="store_true", help="run only the minimum-view trials (section 7)")
+    ap.add_argument("--mv-trials", type=int, default=100,
+                    help="minimum view: renders per depth, px/period and view (default 100: 10500 renders in all)")
     ap.add_argument("--skip", default="", help="comma-separated sections to skip: robustness,precision,speed,real,"
-                    "calibration")
+                    "calibration,stress,minview")
     args = ap.parse_args(argv)
     if args.quick:
         args.trials, args.max_side, args.prec_trials = min(args.trials, 12), min(args.max_side, 320), min(args.prec_trials, 8)
         args.speed_side, args.reps = min(args.speed_side, 512), min(args.reps, 3)
         args.cal_trials, args.cal_renders = min(args.cal_trials, 1000), min(args.cal_renders, 8)
+        args.stress_trials, args.mv_trials = min(args.stress_trials, 6), min(args.mv_trials, 1)
+    args.stress_conditions = [c.strip() for c in args.stress_conditions.split(",") if c.strip()]
+    unknown = [c for c in args.stress_conditions if c not in STRESS]
+    if unknown:
+        ap.error(f"unknown stress conditions {unknown}; known: {', '.join(STRESS)}")
+    sections = {"robustness", "precision", "speed", "real", "calibration", "stress", "minview"}
     skip = {s for s in args.skip.split(",") if s}
-    if args.calibration:
-        skip |= {"robustness", "precision", "speed", "real"}
+    only = {name for flag, name in ((args.calibration, "calibration"), (args.stress, "stress"),
+                                    (args.min_view, "minview")) if flag}
+    if only:
+        skip |= sections - only
     say(f"phasepose {phasepose.__version__}, numpy {np.__version__}, seed {args.seed}, workers {args.workers}")
     bad = []
     pool = get_context("fork").Pool(args.workers) if args.workers > 1 else None
@@ -703,16 +1007,18 @@ def main(argv=None):
         if "robustness" not in skip:
             res, bad = robustness(args, pool)
             if args.save:
-                import json
-
-                with open(args.save, "w") as fh:
-                    for r in res:
-                        fh.write(json.dumps(r, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)) + "\n")
-                say(f"per-trial results written to {args.save}")
+                save_trials(res, args.save)
         if "precision" not in skip:
             precision(args, pool)
         if "calibration" not in skip:
             bad += calibration(args, pool)
+        if "stress" not in skip:
+            bad += stress(args, pool)[1]
+        if "minview" not in skip:
+            res, mv_bad = min_view(args, pool)
+            bad += mv_bad
+            if args.save:
+                save_trials(res, args.save + ".minview")
     finally:
         if pool:
             pool.close()

@@ -16,6 +16,7 @@ mask the missing dots, refit (``docs/megarena.md``, "What decoding has to find")
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -52,6 +53,8 @@ from ._pipeline import (
 )
 
 __all__ = ["measure_coded", "CodedStages", "decode_stages", "fine_fit", "phase_change", "absolute_measurement"]
+
+log = logging.getLogger(__name__)
 
 
 def measure_coded(image, pattern: MegarenaPattern, *, roi, mask, period_range_px, harmonics: bool,
@@ -139,6 +142,82 @@ def decode_stages(image, pattern: MegarenaPattern, *, roi, mask, period_range_px
     prep = prepare_image(image, roi, mask)
     carriers = locate_carriers(prep, period_range_px=period_range_px, false_alarm=false_alarm, superlattice=3,
                                dot_fraction=frac)
+    opts = {"harmonics": harmonics, "min_snr": min_snr, "weighting": weighting, "max_p_wrong": max_p_wrong,
+            "guard_bits": guard_bits, "max_bit_errors": max_bit_errors}
+    try:
+        return stages_from_carriers(prep, pattern, carriers, **opts)
+    except DecodingError as err:
+        # Under heavy blur the 3x3 super-cell's harmonic can outweigh the dots' own
+        # fundamental so far that the carrier search takes it for the lattice: the cells
+        # read at that period follow no code. The dots' lattice, three times finer, is then
+        # looked for on its own, and must decode as any other would.
+        finer = finer_carriers(prep, carriers, period_range_px, false_alarm, frac)
+        if finer is None:
+            raise
+        try:
+            return stages_from_carriers(prep, pattern, finer, **opts)
+        except (DecodingError, PatternNotFoundError):
+            raise err from None
+
+
+def finer_carriers(prep: Prepared, carriers, period_range_px, false_alarm: float, dot_fraction: float):
+    """The carriers of a lattice three times finer than ``carriers`` with the same axes, or None.
+
+    Parameters
+    ----------
+    prep : Prepared
+    carriers : CarrierEstimate
+        A lattice found whose cells follow no code.
+    period_range_px, false_alarm
+        As for :func:`phasepose.measure`.
+    dot_fraction : float
+        Dot side over period.
+
+    Returns
+    -------
+    CarrierEstimate or None
+        The strongest lattice at periods below 0.4 of the one found (beyond the super-cell's
+        second harmonic, at half of it), if its period is a third of it (within 5 %) and
+        its axes are the same (within 0.05 rad); None otherwise.
+    """
+    period = 2 * math.pi / carriers.kappa
+    lo = float(period_range_px[0])
+    if period / 3 < lo:
+        return None
+    try:
+        finer = locate_carriers(prep, period_range_px=(lo, 0.4 * period), false_alarm=false_alarm, superlattice=3,
+                                dot_fraction=dot_fraction)
+    except PatternNotFoundError:
+        return None
+    turn = (finer.theta - carriers.theta + math.pi / 4) % (math.pi / 2) - math.pi / 4
+    if abs(finer.kappa / (3 * carriers.kappa) - 1) < 0.05 and abs(turn) < 0.05:
+        return finer
+    return None
+
+
+def stages_from_carriers(prep: Prepared, pattern: MegarenaPattern, carriers, *, harmonics: bool, min_snr: float,
+                         weighting: str, max_p_wrong: float, guard_bits, max_bit_errors) -> CodedStages:
+    """:func:`decode_stages` from the carriers on: the crop fits, the cells and the code.
+
+    Parameters
+    ----------
+    prep : Prepared
+    pattern : MegarenaPattern
+    carriers : CarrierEstimate
+        Starting rotation and wavenumber.
+    harmonics, min_snr, weighting, max_p_wrong, guard_bits, max_bit_errors
+        As for :func:`measure_coded`.
+
+    Returns
+    -------
+    CodedStages
+
+    Raises
+    ------
+    PatternNotFoundError, DecodingError
+        As for :func:`measure_coded`.
+    """
+    frac = pattern.dot_size_um / pattern.period_um
     crop = fit_crop(prep, carriers.kappa, carriers.theta, harmonics=harmonics, weighting=weighting)
     fit = crop.fit
     check_fit(fit, min_snr)
@@ -194,6 +273,13 @@ def fine_fit(stages: CodedStages, *, weighting: str, min_snr: float) -> LatticeF
     masked = prep.img
     masked *= w
     fine = fit_field(prep, crop, model, weighting=weighting, weights=w, masked_image=masked)
+    if not fine.converged and crop.shape == prep.img.shape and crop.fit.converged:
+        # The crop is the whole field (a small image): where the lattice is not rigid over it
+        # (axes not perpendicular, a pixel size that varies), the untapered field fit can
+        # fail to converge where the crop's tapered fit, missing dots masked, did.
+        log.warning("the fit of the %d x %d px field did not converge; its fit with tapered edges is the "
+                    "result (the lattice is not rigid over the field)", *prep.img.shape)
+        fine = crop.fit
     check_fit(fine, min_snr)
     # the fine fit must stay on the cells it was decoded on (phase change below a quarter cell)
     fine.phi = fit.phi + phase_change(fine.phi, fit.phi, "the fine fit")

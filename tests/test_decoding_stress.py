@@ -1,0 +1,271 @@
+"""Coded targets as real microscopes show them decode to the right position.
+
+Two classes of images that a rigid, clean render does not cover:
+
+- an 8-bit target at ~9.3 px per period: small bright dots on a dark background, dust,
+  many empty coding lines (the view centred on the code's longest run of 0-bits), a pixel
+  size that varies by 2.5 % over the field and lattice axes 22 mrad from perpendicular;
+  1024 x 1024 px, and its 256 x 256 px tiles;
+- a 12-bit target at ~20 px per period rotated by -2.86 rad, under uneven light (a
+  gradient and vignetting) and debris; 1024 x 1024 px.
+
+The renders are built here: Gaussian dots evaluated at the pixel positions mapped through
+a smooth, non-rigid warp (:func:`warped_dots`), then light, dust and the sensor's noise.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import pytest
+
+import phasepose
+from phasepose import DecodingError, MegarenaPattern
+
+# ---- a non-uniform field of Gaussian dots ------------------------------------------------------
+
+
+def warped_dots(pattern, shape, pixel_um, pose, *, dot_sigma, scale_change=0.0, shear=0.0):
+    """Noise-free intensity (0..1) of Gaussian dots seen through a non-rigid warp.
+
+    Pixel ``(x, y)`` (px from the image centre, ``x`` along columns) sees object point
+    ``pixel_um * warp(x, y)``, with ``warp(x, y) = (x + shear y + g x^2 / (2 L),
+    y + g x y / L)``, ``L`` the image width and ``g = scale_change``: the local pixel size
+    grows by ``g`` from the left edge to the right one, and the image axes map to object
+    directions ``shear`` rad from perpendicular. The object point is mapped to the pattern
+    by the pose (``X = R(theta) p + t``, docs/conventions.md) and every present dot within
+    one cell contributes ``exp(-r^2 / (2 (dot_sigma P)^2))``.
+    """
+    H, W = shape
+    y, x = np.mgrid[:H, :W].astype(float)
+    x -= (W - 1) / 2.0
+    y -= (H - 1) / 2.0
+    X, Y = object_point(x, y, pixel_um, W, scale_change, shear)
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    u = c * (X - pose[0]) + s * (Y - pose[1])  # p = R^T (X - t)
+    v = -s * (X - pose[0]) + c * (Y - pose[1])
+    P = pattern.period_um
+    j0, i0 = np.rint(u / P).astype(np.int64), np.rint(v / P).astype(np.int64)
+    ilo, jlo = i0.min() - 1, j0.min() - 1
+    present = pattern.dot_present(np.arange(ilo, i0.max() + 2)[:, None], np.arange(jlo, j0.max() + 2)[None, :])
+    k = -0.5 / (dot_sigma * P) ** 2
+    eu = {d: np.exp(k * (u - (j0 + d) * P) ** 2) for d in (-1, 0, 1)}  # the dots' profile is separable
+    ev = {d: np.exp(k * (v - (i0 + d) * P) ** 2) for d in (-1, 0, 1)}
+    out = np.zeros(shape)
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            out += present[i0 + di - ilo, j0 + dj - jlo] * eu[dj] * ev[di]
+    return out
+
+
+def object_point(x, y, pixel_um, width, scale_change, shear):
+    """The object point (um, camera frame) seen at pixel offset ``(x, y)`` (see :func:`warped_dots`)."""
+    g = scale_change / width
+    return pixel_um * (x + shear * y + 0.5 * g * x * x), pixel_um * (y + g * x * y)
+
+
+def truth_at(pose, x, y, pixel_um, width, scale_change, shear):
+    """The pattern point (u, v), um, seen at pixel offset ``(x, y)`` from the image centre."""
+    X, Y = object_point(x, y, pixel_um, width, scale_change, shear)
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return (c * (X - pose[0]) + s * (Y - pose[1]), -s * (X - pose[0]) + c * (Y - pose[1]))
+
+
+def pose_looking_at(cu, cv, theta):
+    c, s = math.cos(theta), math.sin(theta)
+    return (-(c * cu - s * cv), -(s * cu + c * cv), theta)
+
+
+def blobs(shape, n, r_range, rng):
+    """``n`` Gaussian blobs (peak 1) at random places, radii in ``r_range`` px, one per plane."""
+    H, W = shape
+    y, x = np.arange(H), np.arange(W)
+    for _ in range(n):
+        r = rng.uniform(*r_range)
+        y0, x0 = rng.uniform(0, H), rng.uniform(0, W)
+        yield np.outer(np.exp(-((y - y0) ** 2) / (2 * r * r)), np.exp(-((x - x0) ** 2) / (2 * r * r)))
+
+
+def sensor(photons, rng, *, read_e=3.0, bits=8, full_e=None):
+    """Shot and read noise, then an ADC whose top is ``full_e`` electrons (default the
+    brightest mean): an image of ``bits`` bits."""
+    full_e = float(photons.max()) if full_e is None else full_e
+    e = rng.poisson(np.maximum(photons, 0.0)) + read_e * rng.standard_normal(photons.shape)
+    top = 2**bits - 1
+    return np.clip(np.rint(e * (top / full_e)), 0, top).astype(np.uint8 if bits == 8 else np.uint16)
+
+
+# ---- an 8-bit target at ~9.3 px per period in a non-uniform field ----------------------------
+
+P8 = 140.0  # um
+PX8 = 15.0  # um per px at the centre: 9.33 px per period
+CODED8 = MegarenaPattern(period_um=P8, code_depth=8, dot_size_um=0.4 * P8)
+SCALE_CHANGE, SHEAR = 0.025, 0.022
+
+
+def longest_zero_run(bits):
+    """Start and length of the longest run of 0-bits of the code."""
+    best, start, run = (0, 0), 0, 0
+    for k, b in enumerate(bits):
+        run = run + 1 if b == 0 else 0
+        start = k - run + 1 if b == 0 else start
+        best = max(best, (run, start))
+    return best[1], best[0]
+
+
+@functools.lru_cache(maxsize=1)
+def eight_bit_view(seed, n=1024):
+    """The 8-bit class: returns the uint8 image and its pose (``pose[2]`` random).
+
+    The view is centred on the code's longest run of 0-bits along both axes (within two
+    periods): a third of the coding lines in view are empty, two thirds of those of a
+    central 256 px tile. Small Gaussian dots (sigma 0.12 P) at 15 % background, light
+    falling by 25 % across the field, 30 dark specks and 8 bright debris blobs, shot and
+    read noise, 8 bits.
+    """
+    rng = np.random.default_rng([seed, 8])
+    k0, run = longest_zero_run(CODED8.bits)
+    mid = (3 * (k0 + run / 2.0)) * P8  # the middle of the empty lines, um
+    cu, cv = mid + rng.uniform(-2, 2) * P8, mid + rng.uniform(-2, 2) * P8
+    pose = pose_looking_at(cu, cv, float(rng.uniform(-math.pi, math.pi)))
+    dots = warped_dots(CODED8, (n, n), PX8, pose, dot_sigma=0.12, scale_change=SCALE_CHANGE, shear=SHEAR)
+    y, x = np.mgrid[:n, :n] / n
+    light = 1.0 - 0.25 * (0.6 * x + 0.4 * y)
+    for blob in blobs((n, n), int(30 * (n / 1024) ** 2) + 2, (0.2 * P8 / PX8, 2.0 * P8 / PX8), rng):
+        light *= 1.0 - rng.uniform(0.6, 1.0) * blob  # dark specks: dust on the target
+    photons = 3000.0 * light * (0.15 + 0.85 * dots)
+    for blob in blobs((n, n), int(8 * (n / 1024) ** 2) + 1, (2.0, 12.0), rng):
+        photons += rng.uniform(500.0, 3000.0) * blob  # bright debris scattering light
+    return sensor(photons, rng, full_e=3200.0), pose
+
+
+def check_view(m, pose, x, y, period_um, *, pixel_um, width, scale_change, shear, tol_um):
+    """The decoded index is the one under the pixel (x, y) and the centre error is below tol."""
+    u, v = truth_at(pose, x, y, pixel_um, width, scale_change, shear)
+    assert (m.decoding.row_index, m.decoding.col_index) == (round(v / period_um), round(u / period_um))
+    err = float(np.hypot(m.center_um[0] - u, m.center_um[1] - v))
+    assert err < tol_um, err
+    return err
+
+
+# The rigid fit of a warped field: the centre point is off by the warp's mean quadratic term
+# over the fitted window, g L^2 / (6 W) px for a window of half-width L (the 1024 px field:
+# 1.1 px = 16 um; a 256 px tile: 0.07 px), plus the dust's bias; a quarter period (35 um) is
+# far below the half period at which the index would change.
+TOL8 = 0.25 * P8
+
+
+@pytest.mark.parametrize("seed", [0])
+def test_eight_bit_non_uniform_field_decodes(seed):
+    img, pose = eight_bit_view(seed)
+    m = phasepose.measure(img, CODED8)
+    check_view(m, pose, 0.0, 0.0, P8, pixel_um=PX8, width=1024, scale_change=SCALE_CHANGE, shear=SHEAR, tol_um=TOL8)
+    assert m.decoding.p_wrong <= 1e-12
+
+
+TILE, STRIDE = 256, 384  # a 3 x 3 grid of tiles, corners to corners
+
+
+def tiles(img):
+    for a in range(3):
+        for b in range(3):
+            r0, c0 = a * STRIDE, b * STRIDE
+            yield (r0, c0), img[r0:r0 + TILE, c0:c0 + TILE]
+
+
+@pytest.mark.parametrize("seed", [0])
+def test_eight_bit_non_uniform_field_tiles_decode(seed):
+    # 27.4 periods a side, 9 coding lines per axis (8 bits need 3(n + 2) = 30 periods to
+    # decode in 99 % of views): each tile must decode to the cell under its centre or
+    # refuse, never converge nowhere and never be wrong; most decode.
+    img, pose = eight_bit_view(seed)
+    n = img.shape[0]
+    decoded = 0
+    for (r0, c0), tile in tiles(img):
+        x, y = c0 + (TILE - 1) / 2 - (n - 1) / 2, r0 + (TILE - 1) / 2 - (n - 1) / 2
+        try:
+            m = phasepose.measure(tile, CODED8)
+        except DecodingError:
+            continue
+        check_view(m, pose, x, y, P8, pixel_um=PX8, width=n, scale_change=SCALE_CHANGE, shear=SHEAR, tol_um=TOL8)
+        decoded += 1
+    assert decoded >= 7
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(1, 7))
+def test_eight_bit_non_uniform_field_more_views(seed):
+    img, pose = eight_bit_view(seed)
+    n = img.shape[0]
+    m = phasepose.measure(img, CODED8)
+    check_view(m, pose, 0.0, 0.0, P8, pixel_um=PX8, width=n, scale_change=SCALE_CHANGE, shear=SHEAR, tol_um=TOL8)
+    for (r0, c0), tile in tiles(img):
+        x, y = c0 + (TILE - 1) / 2 - (n - 1) / 2, r0 + (TILE - 1) / 2 - (n - 1) / 2
+        try:
+            m = phasepose.measure(tile, CODED8)
+        except DecodingError:
+            continue
+        check_view(m, pose, x, y, P8, pixel_um=PX8, width=n, scale_change=SCALE_CHANGE, shear=SHEAR, tol_um=TOL8)
+
+
+# ---- a 12-bit target at ~20 px per period, rotated, under uneven light and debris ------------
+
+CODED12 = MegarenaPattern(period_um=9.0, code_depth=12)
+
+
+def twelve_bit_view(c_um, theta, seed, n=1024):
+    """The 12-bit class: a 1024 px view at 20 px per period (default optics), light falling
+    by half across the field and vignetting to 60 % in the corners, 25 dark specks and 10
+    bright debris blobs up to four periods wide, shot and read noise, an 8-bit JPEG file
+    (quality 75), as the real image of this class is."""
+    import cv2
+    import synth
+
+    rng = np.random.default_rng([seed, 12])
+    cam = synth.Camera(shape=(n, n), pixel_size_um=9.0 / 20.0)
+    inten = synth.intensity(CODED12, pose_looking_at(*c_um, theta), cam)
+    y, x = (np.mgrid[:n, :n] - (n - 1) / 2) / n
+    light = (1.0 - 0.5 * (x * math.cos(0.7) + y * math.sin(0.7) + 0.71) / 1.42) * (1.0 - 0.8 * (x * x + y * y))
+    for blob in blobs((n, n), 25, (4.0, 40.0), rng):
+        light *= 1.0 - rng.uniform(0.5, 0.9) * blob
+    photons = 6000.0 * light * (0.2 + 0.8 * inten)
+    for blob in blobs((n, n), 10, (4.0, 40.0), rng):
+        photons += rng.uniform(1000.0, 4000.0) * blob
+    img = sensor(photons, rng, full_e=6500.0)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 75])
+    assert ok
+    return cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+
+
+@pytest.mark.parametrize("c_um, seed", [((34_827.7, 26_760.1), 0),
+                                        pytest.param((81_234.5, 12_345.6), 1, marks=pytest.mark.slow)])
+def test_twelve_bit_rotated_view_under_uneven_light_decodes(c_um, seed):
+    theta = -2.86
+    m = phasepose.measure(twelve_bit_view(c_um, theta, seed), CODED12)
+    assert (m.decoding.row_index, m.decoding.col_index) == (round(c_um[1] / 9.0), round(c_um[0] / 9.0))
+    # dust and the JPEG file bias the fine fit by a few nm (0.1 um is 1/90 of the period)
+    assert np.hypot(*(np.array(m.center_um) - c_um)) < 0.1
+    assert abs((m.theta_rad - theta + math.pi) % (2 * math.pi) - math.pi) < 1e-3
+    assert m.decoding.p_wrong <= 1e-12
+
+
+# ---- heavy blur on a fine lattice -------------------------------------------------------------
+
+
+@pytest.mark.parametrize("theta, seed", [(0.4, 0), (-2.2, 1)])
+def test_heavy_blur_at_six_px_per_period_decodes(theta, seed):
+    # A Gaussian blur of 2 px at 6 px per period keeps 11 % of the dots' fundamental
+    # (exp(-2 pi^2 sigma^2 / p^2)) and 78 % of the 3x3 super-cell's at 18 px: the strongest
+    # lattice in the spectrum is the super-cell. The dots themselves still stand 25 sigma
+    # above the noise, and the code is read on the lattice three times finer.
+    import synth
+
+    c = (45_678.9, 23_456.7)
+    cam = synth.Camera(shape=(270, 270), pixel_size_um=1.5, psf_sigma_um=3.0)  # 45 periods
+    img = synth.render(CODED12, pose_looking_at(*c, theta), cam, rng=seed)
+    m = phasepose.measure(img, CODED12)
+    assert abs(m.period_px - 6.0) < 1e-3
+    assert (m.decoding.row_index, m.decoding.col_index) == (round(c[1] / 9.0), round(c[0] / 9.0))
+    assert np.hypot(*(np.array(m.center_um) - c)) < 0.05
