@@ -186,7 +186,8 @@ def run_trial(spec):
     """Render, dust, measure and classify one trial."""
     t0 = time.perf_counter()
     pat = MegarenaPattern(P_UM, spec["depth"])
-    optics = {} if spec.get("blur_px") is None else {"psf_sigma_um": spec["blur_px"] * P_UM / spec["period_px"]}
+    blur = spec.get("blur_px")
+    optics = {} if blur is None else {"psf": "none"} if blur == 0 else {"psf_sigma_um": blur * P_UM / spec["period_px"]}
     cam = synth.Camera(shape=(spec["side"], spec["side"]), pixel_size_um=P_UM / spec["period_px"],
                        illumination_photons=LIGHT[spec["light"]], **optics)
     img = synth.render(pat, pose_looking_at(spec["cu"], spec["cv"], spec["theta"]), cam, rng=spec["render_seed"])
@@ -863,12 +864,14 @@ def stress(args, pool):
 # ----------------------------------------------------------------------------- 7. minimum view
 
 MINVIEW_PERIODS = (6.0, 10.0, 15.0, 20.0, 25.0)  # px per period
-MINVIEW_STEPS = 6  # views 3(n+2) - 1.5 k periods, k = 0 .. MINVIEW_STEPS - 1
-MINVIEW_BLUR_PX = 1.0  # Gaussian optics, sigma in px (a focused microscope; sharper renders cost more)
+MINVIEW_STEPS = 4  # views 3(n+2) - 3 k periods (one coding line less each), k = 0 .. MINVIEW_STEPS - 1
+#: Optics blur, sigma in px; 0: sharp square dots integrated over each pixel, which renders
+#: several times faster than a Gaussian point-spread function (the stress table has blur).
+MINVIEW_BLUR_PX = 0.0
 
 
 def minview_ladder(depth):
-    return [3.0 * (depth + 2) - 1.5 * k for k in range(MINVIEW_STEPS)][::-1]
+    return [3.0 * (depth + 2) - 3.0 * k for k in range(MINVIEW_STEPS)][::-1]
 
 
 def draw_minview(seed, depth, ppx, fov, k, few_bits=False):
@@ -890,45 +893,64 @@ def draw_minview(seed, depth, ppx, fov, k, few_bits=False):
 
 
 def min_view(args, pool):
-    n_few = args.mv_trials * len(MINVIEW_PERIODS)  # per depth
+    n_few = args.mv_few  # per depth
     say(f"\n== 7. Minimum view: {args.mv_trials} renders per depth x px/period x view "
-        f"({'/'.join(f'{p:g}' for p in MINVIEW_PERIODS)} px/period; views 3(n+2) - 1.5k periods, k = 0..{MINVIEW_STEPS - 1}), "
-        f"plus {n_few} per depth with fewer bits than a code word; default camera with {MINVIEW_BLUR_PX:g} px of blur, full "
-        "rotation, anywhere on the target")
+        f"({'/'.join(f'{p:g}' for p in MINVIEW_PERIODS)} px/period; views 3(n+2) - 3k periods, k = 0..{MINVIEW_STEPS - 1}), "
+        f"plus {n_few} per depth with fewer bits than a code word; default camera, "
+        + (f"{MINVIEW_BLUR_PX:g} px of blur" if MINVIEW_BLUR_PX else "sharp optics (pixel aperture alone)")
+        + ", full rotation, anywhere on the target")
     specs = [draw_minview(args.seed, d, p, f, k) for d in DEPTHS for p in MINVIEW_PERIODS for f in minview_ladder(d)
              for k in range(args.mv_trials)]
     specs += [draw_minview(args.seed, d, MINVIEW_PERIODS[k % len(MINVIEW_PERIODS)], 0.0, k, few_bits=True)
               for d in DEPTHS for k in range(n_few)]
+    # a fixed shuffle: a run cut short has sampled every condition alike
+    specs = [specs[i] for i in np.random.default_rng([args.seed, 9]).permutation(len(specs))]
     t0 = time.perf_counter()
     it = pool.imap_unordered(run_trial, specs, chunksize=4) if pool else map(run_trial, specs)
-    res = list(progress(it, len(specs), "min view"))
-    wall = time.perf_counter() - t0
+    res = []
+    sink = open(args.save + ".minview", "w") if args.save else None  # noqa: SIM115 - written as trials arrive
+    try:
+        for r in progress(it, len(specs), "min view"):
+            res.append(r)
+            if sink:
+                sink.write(trial_json(r) + "\n")
+                sink.flush()
+    finally:
+        if sink:
+            sink.close()
+    say(f"wall time {time.perf_counter() - t0:.0f} s ({args.workers} workers) for {len(res)} renders")
+    return res, min_view_tables(res)
+
+
+def min_view_tables(res):
+    """Print the minimum-view tables of trials (also of a saved, partial run); returns the wrong ones."""
     counts = defaultdict(int)
     for r in res:
         counts[r["outcome"]] += 1
-    say(f"wall time {wall:.0f} s ({args.workers} workers) for {len(res)} renders; outcomes: "
-        + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
-    say(f"\nshare decoded (right) per view, periods a side [{args.mv_trials} trials each]; the minimum view is the "
-        f"smallest from which this and every larger view decode in >= {RELIABLE:.0%}")
+    say(f"{len(res)} renders; outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    say(f"\nshare decoded (right) per view, periods a side [trials]; the minimum view is the smallest from which "
+        f"this and every larger view decode in >= {RELIABLE:.0%}")
     mins = {}
     for d in DEPTHS:
         ladder = minview_ladder(d)
         say(f"\n{d}-bit, 3(n+2) = {3 * (d + 2)} periods")
-        say(f"{'px/period':>9} " + " ".join(f"{f:>6.1f}" for f in ladder) + f"  {'minimum':>8}")
-        for p in MINVIEW_PERIODS + (None,):
-            shares = []
+        say(f"{'px/period':>9} " + " ".join(f"{f:>12.1f}" for f in ladder) + f"  {'minimum':>8}")
+        for p in (*MINVIEW_PERIODS, None):
+            shares, cells = [], []
             for f in ladder:
                 sel = [r for r in res if r["depth"] == d and not r["few_bits"] and r["fov_step"] == f
                        and (p is None or r["period_px"] == p)]
-                shares.append(sum(r["outcome"] == "ok" for r in sel) / len(sel))
+                ok = sum(r["outcome"] == "ok" for r in sel)
+                shares.append(ok / len(sel) if sel else math.nan)
+                cells.append(f"{100 * shares[-1]:.1f}% [{len(sel)}]")
             mv = None
             for i in range(len(ladder) - 1, -1, -1):
-                if shares[i] < RELIABLE:
+                if not shares[i] >= RELIABLE:
                     break
                 mv = ladder[i]
             mins[(d, p)] = mv
             name = "all" if p is None else f"{p:g}"
-            say(f"{name:>9} " + " ".join(f"{100 * s:>5.1f}%" for s in shares) + f"  {'> ' + str(ladder[-1]) if mv is None else mv:>8}")
+            say(f"{name:>9} " + " ".join(f"{c:>12}" for c in cells) + f"  {'> ' + str(ladder[-1]) if mv is None else mv:>8}")
         few = [r for r in res if r["depth"] == d and r["few_bits"]]
         right, refused, wrong = count_line(few)
         say(f"fewer bits than a code word (extent along the lattice axes {2 * d}-{3 * (d - 1)} periods): "
@@ -940,17 +962,21 @@ def min_view(args, pool):
     say("\nminimum view (periods a side) per depth, all px/period pooled: "
         + ", ".join(f"{d}-bit {mins[(d, None)]} (3(n+2) = {3 * (d + 2)})" for d in DEPTHS)
         + f"; {len(bad)} wrong in {len(res)} renders")
-    return res, bad
+    return bad
 
 
 # ----------------------------------------------------------------------------- main
 
-def save_trials(res, path):
-    """One JSON line per trial."""
+def trial_json(r):
     import json
 
+    return json.dumps(r, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v))
+
+
+def save_trials(res, path):
+    """One JSON line per trial."""
     with open(path, "w") as fh:
-        fh.writelines(json.dumps(r, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)) + "\n" for r in res)
+        fh.writelines(trial_json(r) + "\n" for r in res)
     say(f"per-trial results written to {path}")
 
 
@@ -970,18 +996,22 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--profile", action="store_true", help="profile the speed test even when the ratio is met")
     ap.add_argument("--save", default="", help="write one JSON line per robustness trial to this file, and per "
-                    "minimum-view trial to FILE.minview (keep them outside the repository)")
+                    "minimum-view trial to FILE.minview as they end (keep them outside the repository)")
     ap.add_argument("--cal-trials", type=int, default=20000, help="calibration: simulated cell tables (default 20000)")
     ap.add_argument("--cal-renders", type=int, default=300, help="calibration: corrupted renders (default 300)")
     ap.add_argument("--calibration", action="store_true", help="run only the calibration of p_wrong (section 5)")
     ap.add_argument("--stress", action="store_true", help="run only the stress table (section 6)")
-    ap.add_argument("--stress-trials", type=int, default=150,
-                    help="stress table: views per condition (default 150: 10 per depth and px/period)")
+    ap.add_argument("--stress-trials", type=int, default=75,
+                    help="stress table: views per condition (default 75: 5 per depth and px/period)")
     ap.add_argument("--stress-conditions", default=",".join(STRESS),
                     help=f"stress table: comma-separated conditions (default all: {','.join(STRESS)})")
     ap.add_argument("--min-view", action="store_true", help="run only the minimum-view trials (section 7)")
     ap.add_argument("--mv-trials", type=int, default=100,
-                    help="minimum view: renders per depth, px/period and view (default 100: 10500 renders in all)")
+                    help="minimum view: renders per depth, px/period and view (default 100: 6000 renders)")
+    ap.add_argument("--mv-few", type=int, default=1335,
+                    help="minimum view: renders per depth with fewer bits than a code word (default 1335: 4005)")
+    ap.add_argument("--mv-tables", default="", metavar="FILE",
+                    help="print the minimum-view tables of the trials saved in FILE (--save ... --min-view) and exit")
     ap.add_argument("--skip", default="", help="comma-separated sections to skip: robustness,precision,speed,real,"
                     "calibration,stress,minview")
     args = ap.parse_args(argv)
@@ -989,7 +1019,12 @@ def main(argv=None):
         args.trials, args.max_side, args.prec_trials = min(args.trials, 12), min(args.max_side, 320), min(args.prec_trials, 8)
         args.speed_side, args.reps = min(args.speed_side, 512), min(args.reps, 3)
         args.cal_trials, args.cal_renders = min(args.cal_trials, 1000), min(args.cal_renders, 8)
-        args.stress_trials, args.mv_trials = min(args.stress_trials, 6), min(args.mv_trials, 1)
+        args.stress_trials, args.mv_trials, args.mv_few = min(args.stress_trials, 6), min(args.mv_trials, 1), min(args.mv_few, 5)
+    if args.mv_tables:
+        import json
+
+        with open(args.mv_tables) as fh:
+            return 1 if min_view_tables([json.loads(line) for line in fh if line.strip()]) else 0
     args.stress_conditions = [c.strip() for c in args.stress_conditions.split(",") if c.strip()]
     unknown = [c for c in args.stress_conditions if c not in STRESS]
     if unknown:
@@ -1015,10 +1050,7 @@ def main(argv=None):
         if "stress" not in skip:
             bad += stress(args, pool)[1]
         if "minview" not in skip:
-            res, mv_bad = min_view(args, pool)
-            bad += mv_bad
-            if args.save:
-                save_trials(res, args.save + ".minview")
+            bad += min_view(args, pool)[1]
     finally:
         if pool:
             pool.close()
