@@ -28,6 +28,22 @@
    neighbouring cells, a light gradient, dust blobs, unread cells; ``--cal-trials``) and
    fewer *full renders* through the whole pipeline (blur, low light, dust;
    ``--cal-renders``), which check that the simulation behaves as real renders do.
+6. Stress table (``--stress`` runs it alone): one condition at a time on readable views
+   (3(n + 2) to 3(n + 2) + 3 periods a side; a lone dot at least ``READABLE_SNR`` sigmas of
+   the pixel noise above its background where the field is dimmest) of 8-, 10- and
+   12-bit targets at 6-25 px per period: a light gradient of 50 % across the field,
+   vignetting, a Gaussian blur of sigma 2 px, the 8-bit frame through a JPEG file of
+   quality 50, an opaque disc or band over 10 % of the field, dark dots on a bright
+   background, dark specks over 3 % of the field (occluder and specks not passed as
+   ``mask=``). Light changes (gradient, occluder, specks) multiply the light before the
+   sensor's noise. Right / refused / wrong counts per condition, depth and px per period.
+7. Minimum view (``--min-view`` runs it alone): renders of every depth at 6-25 px per
+   period and views of 3(n + 2) - 3k periods (one coding line less per step), and views
+   whose extent along the lattice axes holds fewer coding lines than a code word has bits
+   (those must refuse or, where the few bits are unique in the code, decode right): the
+   share decoded per view and the smallest view from which every larger one decodes in
+   >= 99 %. ``--save FILE`` writes each trial to ``FILE.minview`` as it ends, and
+   ``--mv-tables FILE.minview`` prints the tables of such a file (of a run cut short, too).
 
 Image sizes: a view of ``F`` periods at ``p`` px per period is ``F p`` px wide; the side
 is capped at ``--max-side`` (1024 px) by drawing ``p`` in ``[5, min(25, max_side / F)]``.
@@ -36,9 +52,11 @@ drawn from ``(seed, index)`` alone, so the figures do not depend on the number o
 
 Usage::
 
-    python examples/benchmark_decoding.py            # every figure (~25 min on 2 shared cores)
+    python examples/benchmark_decoding.py            # every figure (hours on 2 shared cores)
     python examples/benchmark_decoding.py --quick    # smoke run, under a minute
     python examples/benchmark_decoding.py --calibration [--quick]   # section 5 only
+    python examples/benchmark_decoding.py --stress [--quick]        # section 6 only
+    python examples/benchmark_decoding.py --min-view [--quick]      # section 7 only (10^4 renders)
 """
 
 from __future__ import annotations
@@ -887,7 +905,7 @@ def draw_minview(seed, depth, ppx, fov, k, few_bits=False):
     pat = MegarenaPattern(P_UM, depth)
     half_diag_um = side * (P_UM / ppx) / math.sqrt(2) + 3 * P_UM
     cu, cv = rng.uniform(half_diag_um, pat.size_um - half_diag_um, 2)
-    return {"k": k, "depth": depth, "period_px": ppx, "fov_periods": side / ppx, "fov_step": fov, "few_bits": few_bits,
+    return {"seed": seed, "k": k, "depth": depth, "period_px": ppx, "fov_periods": side / ppx, "fov_step": fov, "few_bits": few_bits,
             "side": side, "cu": float(cu), "cv": float(cv), "theta": theta, "light": "high", "blur_px": MINVIEW_BLUR_PX,
             "dust_target": 0.0, "use_mask": False, "render_seed": int(rng.integers(2**31)), "dust_seed": 0}
 
@@ -905,10 +923,19 @@ def min_view(args, pool):
               for d in DEPTHS for k in range(n_few)]
     # a fixed shuffle: a run cut short has sampled every condition alike
     specs = [specs[i] for i in np.random.default_rng([args.seed, 9]).permutation(len(specs))]
+    res = []
+    if args.resume and args.save and os.path.exists(args.save + ".minview"):
+        # trials are pure functions of their keys: those of an earlier run of the same seed are kept
+        import json
+
+        with open(args.save + ".minview") as fh:
+            done = {minview_key(r): r for r in map(json.loads, filter(str.strip, fh))}
+        res = [done[minview_key(r)] for r in specs if minview_key(r) in done]
+        specs = [r for r in specs if minview_key(r) not in done]
+        say(f"{len(res)} trials taken from {args.save}.minview, {len(specs)} to run")
     t0 = time.perf_counter()
     it = pool.imap_unordered(run_trial, specs, chunksize=4) if pool else map(run_trial, specs)
-    res = []
-    sink = open(args.save + ".minview", "w") if args.save else None  # noqa: SIM115 - written as trials arrive
+    sink = open(args.save + ".minview", "a" if args.resume else "w") if args.save else None  # noqa: SIM115
     try:
         for r in progress(it, len(specs), "min view"):
             res.append(r)
@@ -920,6 +947,10 @@ def min_view(args, pool):
             sink.close()
     say(f"wall time {time.perf_counter() - t0:.0f} s ({args.workers} workers) for {len(res)} renders")
     return res, min_view_tables(res)
+
+
+def minview_key(r):
+    return (r["seed"], r["depth"], r["period_px"], r["fov_step"], r["k"], r["few_bits"])
 
 
 def min_view_tables(res):
@@ -1006,10 +1037,12 @@ def main(argv=None):
     ap.add_argument("--stress-conditions", default=",".join(STRESS),
                     help=f"stress table: comma-separated conditions (default all: {','.join(STRESS)})")
     ap.add_argument("--min-view", action="store_true", help="run only the minimum-view trials (section 7)")
-    ap.add_argument("--mv-trials", type=int, default=100,
-                    help="minimum view: renders per depth, px/period and view (default 100: 6000 renders)")
-    ap.add_argument("--mv-few", type=int, default=1335,
-                    help="minimum view: renders per depth with fewer bits than a code word (default 1335: 4005)")
+    ap.add_argument("--mv-trials", type=int, default=60,
+                    help="minimum view: renders per depth, px/period and view (default 60: 3600 renders)")
+    ap.add_argument("--mv-few", type=int, default=2135,
+                    help="minimum view: renders per depth with fewer bits than a code word (default 2135: 6405)")
+    ap.add_argument("--resume", action="store_true",
+                    help="minimum view: keep the trials already in the --save file (same seed) and run the others")
     ap.add_argument("--mv-tables", default="", metavar="FILE",
                     help="print the minimum-view tables of the trials saved in FILE (--save ... --min-view) and exit")
     ap.add_argument("--skip", default="", help="comma-separated sections to skip: robustness,precision,speed,real,"
