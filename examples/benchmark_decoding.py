@@ -247,6 +247,15 @@ def reproduction(r):
     )
 
 
+def wrong_trials(res, label):
+    """The wrong trials and those with an unexpected exception, printed with a reproduction."""
+    bad = [r for r in res if r["outcome"] in ("WRONG", "other_error")]
+    for r in bad:
+        say(f"\n!!! {r['outcome']} {label} {r['k']}: {r}")
+        say(reproduction(r))
+    return bad
+
+
 def robustness(args, pool):
     say(f"\n== 1. Robustness: {args.trials} renders, depths {DEPTHS}, views {args.fov_range[0]:g}n-{args.fov_range[1]:g}n periods, "
         f"{args.period_min:g}-{args.period_max:g} px/period (side <= {args.max_side} px)")
@@ -334,10 +343,7 @@ def robustness(args, pool):
             say(f"  {depth:>2}-bit: views below 2.5n periods: {sum(r['outcome'] == 'ok' for r in small)} of "
                 f"{len(small)} decoded (the rest refused)")
 
-    bad = [r for r in res if r["outcome"] in ("WRONG", "other_error")]
-    for r in bad:
-        say(f"\n!!! {r['outcome']} trial {r['k']}: {r}")
-        say(reproduction(r))
+    bad = wrong_trials(res, "trial")
     if not bad:
         say("\nZERO wrong absolute positions and no unexpected exceptions in "
             f"{len(res)} trials ({counts['ok']} decoded, {counts['decoding_error']} DecodingError, "
@@ -986,10 +992,7 @@ def min_view_tables(res):
         right, refused, wrong = count_line(few)
         say(f"fewer bits than a code word (extent along the lattice axes {2 * d}-{3 * (d - 1)} periods): "
             f"{len(few)} renders, right {right}, refused {refused}, wrong {wrong}")
-    bad = [r for r in res if r["outcome"] in ("WRONG", "other_error")]
-    for r in bad:
-        say(f"\n!!! {r['outcome']} min-view trial: {r}")
-        say(reproduction(r))
+    bad = wrong_trials(res, "min-view trial")
     say("\nminimum view (periods a side) per depth, all px/period pooled: "
         + ", ".join(f"{d}-bit {mins[(d, None)]} (3(n+2) = {3 * (d + 2)})" for d in DEPTHS)
         + f"; {len(bad)} wrong in {len(res)} renders")

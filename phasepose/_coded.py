@@ -214,8 +214,10 @@ def stages_from_carriers(prep: Prepared, pattern: MegarenaPattern, carriers, *, 
 
     Raises
     ------
-    PatternNotFoundError, DecodingError
-        As for :func:`measure_coded`.
+    PatternNotFoundError
+        A crop fit that does not converge or whose carriers are not significant.
+    DecodingError
+        The cells follow no code, or its position cannot be vouched for.
     """
     frac = pattern.dot_size_um / pattern.period_um
     crop = fit_crop(prep, carriers.kappa, carriers.theta, harmonics=harmonics, weighting=weighting)

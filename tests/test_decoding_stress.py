@@ -120,8 +120,8 @@ def eight_bit_view(seed, n=1024):
     """The 8-bit class: returns the uint8 image and its pose (``pose[2]`` random).
 
     The view is centred on the code's longest run of 0-bits along both axes (within two
-    periods): a third of the coding lines in view are empty, two thirds of those of a
-    central 256 px tile. Small Gaussian dots (sigma 0.12 P) at 15 % background, light
+    periods): 20 of the 36 coding lines per axis are empty, 7 of the 9 of the central
+    256 px tile. Small Gaussian dots (sigma 0.12 P) at 15 % background, light
     falling by 25 % across the field, 30 dark specks and 8 bright debris blobs, shot and
     read noise, 8 bits.
     """
@@ -168,11 +168,22 @@ def test_eight_bit_non_uniform_field_decodes(seed):
 TILE, STRIDE = 256, 384  # a 3 x 3 grid of tiles, corners to corners
 
 
-def tiles(img):
-    for a in range(3):
-        for b in range(3):
-            r0, c0 = a * STRIDE, b * STRIDE
-            yield (r0, c0), img[r0:r0 + TILE, c0:c0 + TILE]
+def check_tiles(img, pose):
+    """Every tile decodes to the cell under its centre or refuses with DecodingError;
+    returns the number decoded."""
+    n = img.shape[0]
+    decoded = 0
+    for r0 in range(0, 3 * STRIDE, STRIDE):
+        for c0 in range(0, 3 * STRIDE, STRIDE):
+            x, y = c0 + (TILE - 1) / 2 - (n - 1) / 2, r0 + (TILE - 1) / 2 - (n - 1) / 2
+            try:
+                m = phasepose.measure(img[r0:r0 + TILE, c0:c0 + TILE], CODED8)
+            except DecodingError:
+                continue
+            check_view(m, pose, x, y, P8, pixel_um=PX8, width=n, scale_change=SCALE_CHANGE, shear=SHEAR,
+                       tol_um=TOL8)
+            decoded += 1
+    return decoded
 
 
 @pytest.mark.parametrize("seed", [0])
@@ -181,33 +192,17 @@ def test_eight_bit_non_uniform_field_tiles_decode(seed):
     # decode in 99 % of views): each tile must decode to the cell under its centre or
     # refuse, never converge nowhere and never be wrong; most decode.
     img, pose = eight_bit_view(seed)
-    n = img.shape[0]
-    decoded = 0
-    for (r0, c0), tile in tiles(img):
-        x, y = c0 + (TILE - 1) / 2 - (n - 1) / 2, r0 + (TILE - 1) / 2 - (n - 1) / 2
-        try:
-            m = phasepose.measure(tile, CODED8)
-        except DecodingError:
-            continue
-        check_view(m, pose, x, y, P8, pixel_um=PX8, width=n, scale_change=SCALE_CHANGE, shear=SHEAR, tol_um=TOL8)
-        decoded += 1
-    assert decoded >= 7
+    assert check_tiles(img, pose) >= 7
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", range(1, 7))
 def test_eight_bit_non_uniform_field_more_views(seed):
     img, pose = eight_bit_view(seed)
-    n = img.shape[0]
     m = phasepose.measure(img, CODED8)
-    check_view(m, pose, 0.0, 0.0, P8, pixel_um=PX8, width=n, scale_change=SCALE_CHANGE, shear=SHEAR, tol_um=TOL8)
-    for (r0, c0), tile in tiles(img):
-        x, y = c0 + (TILE - 1) / 2 - (n - 1) / 2, r0 + (TILE - 1) / 2 - (n - 1) / 2
-        try:
-            m = phasepose.measure(tile, CODED8)
-        except DecodingError:
-            continue
-        check_view(m, pose, x, y, P8, pixel_um=PX8, width=n, scale_change=SCALE_CHANGE, shear=SHEAR, tol_um=TOL8)
+    check_view(m, pose, 0.0, 0.0, P8, pixel_um=PX8, width=img.shape[1], scale_change=SCALE_CHANGE, shear=SHEAR,
+               tol_um=TOL8)
+    assert check_tiles(img, pose) >= 7
 
 
 # ---- a 12-bit target at ~20 px per period, rotated, under uneven light and debris ------------
@@ -221,6 +216,7 @@ def twelve_bit_view(c_um, theta, seed, n=1024):
     bright debris blobs up to four periods wide, shot and read noise, an 8-bit JPEG file
     (quality 75), as the real image of this class is."""
     import cv2
+
     import synth
 
     rng = np.random.default_rng([seed, 12])
