@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 import phasepose
-from phasepose import DecodingError, MegarenaPattern
+from phasepose import MeasurementError, MegarenaPattern
 
 # ---- a non-uniform field of Gaussian dots ------------------------------------------------------
 
@@ -169,8 +169,8 @@ TILE, STRIDE = 256, 384  # a 3 x 3 grid of tiles, corners to corners
 
 
 def check_tiles(img, pose):
-    """Every tile decodes to the cell under its centre or refuses with DecodingError;
-    returns the number decoded."""
+    """Every tile decodes to the cell under its centre or is refused, never for a fit that
+    does not converge; returns the number decoded."""
     n = img.shape[0]
     decoded = 0
     for r0 in range(0, 3 * STRIDE, STRIDE):
@@ -178,7 +178,8 @@ def check_tiles(img, pose):
             x, y = c0 + (TILE - 1) / 2 - (n - 1) / 2, r0 + (TILE - 1) / 2 - (n - 1) / 2
             try:
                 m = phasepose.measure(img[r0:r0 + TILE, c0:c0 + TILE], CODED8)
-            except DecodingError:
+            except MeasurementError as err:
+                assert "did not converge" not in str(err)
                 continue
             check_view(m, pose, x, y, P8, pixel_um=PX8, width=n, scale_change=SCALE_CHANGE, shear=SHEAR,
                        tol_um=TOL8)
@@ -189,8 +190,9 @@ def check_tiles(img, pose):
 @pytest.mark.parametrize("seed", [0])
 def test_eight_bit_non_uniform_field_tiles_decode(seed):
     # 27.4 periods a side, 9 coding lines per axis (8 bits need 3(n + 2) = 30 periods to
-    # decode in 99 % of views): each tile must decode to the cell under its centre or
-    # refuse, never converge nowhere and never be wrong; most decode.
+    # decode in 99 % of views): each tile must decode to the cell under its centre or be
+    # refused, never for a fit that does not converge, and never be wrong; most decode
+    # (a bright debris blob can outweigh a tile's lattice in the spectrum).
     img, pose = eight_bit_view(seed)
     assert check_tiles(img, pose) >= 7
 
