@@ -8,8 +8,9 @@ Sections:
 
 1. Accuracy (docs/method.md, "Lens distortion"): barrel distortion (corners moved 2 px,
    distortion centre up to 100 px off the image centre), symmetric shear 0.5 %, anisotropic
-   scale 0.3 % and their combinations, coded target: decoded right, centre error (median and
-   max over the cases and seeds), local rotation error; the rigid measure beside it.
+   scale 0.3 % and their combinations, periodic and coded targets, measured with the default
+   ``measure`` (``field="auto"``): the models it chose, decoded right, centre error (median
+   and max over the cases and seeds), local rotation error; ``field="rigid"`` beside it.
 2. Resampling kernel: the centre error of the rigid fit of a noise-free render resampled
    through its true map, OpenCV's cubic against Lanczos-4.
 3. Honest sigmas: var / sigma^2 of the centre and the angle over noisy trials, with the
@@ -86,23 +87,25 @@ def case_field(case, shape, rng, coded):
 def section_accuracy(shape, seeds):
     print("== 1. Accuracy through a lens and an affine field "
           f"({shape[0]} x {shape[1]} px, 9 px/period, noise {NOISE:g} of 2400 grey levels, {seeds} seeds)")
-    print("| field | target | centre error median / max px | rotation error max urad | decoded | rigid measure max px |")
-    print("|---|---|---|---|---|---|")
+    print("| field | target | models chosen by default | centre error median / max px | rotation error max urad | "
+          "decoded | field='rigid' max px |")
+    print("|---|---|---|---|---|---|---|")
     allerr, allrot, ok = [], [], True
     for case in CASES:
         for coded in (False, True):
             pat = CODED if coded else PERIODIC
-            errs, rots, rig, dec = [], [], [], True
+            errs, rots, rig, dec, models = [], [], [], True, set()
             for s in range(seeds):
                 rng = np.random.default_rng(1000 * s + 7)
                 fld = case_field(case, shape, rng, coded)
                 img = lr.render(pat, fld, shape, noise=NOISE, rng=rng)
-                m = phasepose.measure(img, pat, field="lens")
+                m = phasepose.measure(img, pat)  # the default, field="auto"
+                models.add(m.field.model)
                 e, dth, _ = centre_error(m, fld, shape, not coded)
                 errs.append(e)
                 rots.append(abs(dth))
                 try:
-                    rig.append(centre_error(phasepose.measure(img, pat), fld, shape, not coded)[0])
+                    rig.append(centre_error(phasepose.measure(img, pat, field="rigid"), fld, shape, not coded)[0])
                 except phasepose.MeasurementError:
                     rig.append(math.nan)
                 if coded:
@@ -111,7 +114,8 @@ def section_accuracy(shape, seeds):
             allerr += errs
             allrot += rots
             ok &= dec
-            print(f"| {case[0]} | {'coded' if coded else 'periodic'} | {np.median(errs):.5f} / {np.max(errs):.5f} | "
+            print(f"| {case[0]} | {'coded' if coded else 'periodic'} | {', '.join(sorted(models))} | "
+                  f"{np.median(errs):.5f} / {np.max(errs):.5f} | "
                   f"{1e6 * np.max(rots):.2f} | {'yes' if dec else 'NO'} | {np.nanmax(rig):.4f} |")
     print(f"all cases: centre error median {np.median(allerr):.5f} px, max {np.max(allerr):.5f} px; rotation error "
           f"max {1e6 * np.max(allrot):.2f} urad; decoded right: {'all' if ok else 'NOT ALL'}")

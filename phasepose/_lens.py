@@ -22,6 +22,7 @@ the kernel's noise gain at the lattice's frequencies (:func:`noise_gain`).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from dataclasses import dataclass
 
@@ -46,6 +47,8 @@ from ._periodic import periodic_measurement, periodic_stages
 from ._threads import limited_blas
 from ._tiles import TilePhases, tile_phases
 from ._validate import as_grey_image, saturation_level
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "INTERPOLATION",
@@ -629,7 +632,36 @@ def measure_auto(image, pattern, options: dict) -> Measurement:
     # rigid images (all but the affine test's false alarms) pay nothing for the tiles.
     if st.measurement.field.model != "affine" or not lens_supported(arr, st, arr.shape[:2]):
         return st.measurement
-    return lens_field(image, pattern, None, options=options).measurement
+    try:
+        res = lens_field(image, pattern, None, options=options)
+    except ValueError as err:  # MeasurementError is one
+        # a field the radial model does not describe (its estimate folds the image over, or
+        # leaves too few tiles): the affine measurement stands, as without the test
+        log.warning("the field is not affine, but no lens describes it (%s): the affine model is the result", err)
+        return st.measurement
+    misfit = lens_misfit(res)
+    if misfit > LENS_MAX_MISFIT_PX:
+        log.warning("the field is not affine, but a lens leaves the tiles %.3f px rms off: the affine model is the "
+                    "result", misfit)
+        return st.measurement
+    return res.measurement
+
+
+# Largest rms misfit of the tiles to the lens and affine map for field="auto" to report the
+# lens: beyond it the field is not a radial distortion (a pixel size that varies over the
+# field, a warped target) and the map extrapolated to the image centre is not to be
+# trusted; the lens's own tiles on the renders of examples/benchmark_lens.py fit it to a
+# few 1e-4 px.
+LENS_MAX_MISFIT_PX = 0.01
+
+
+def lens_misfit(res: LensResult) -> float:
+    """RMS distance of the tiles from the lens and affine map fitted to them, px, less the
+    part their own noise explains (their covariance's trace)."""
+    q, wq, y, cov = res.tile_points
+    r = _model(res.params, q, wq, res.field_map.radius) - y
+    excess = float(np.mean((r**2).sum(axis=1))) - float(np.mean(np.trace(cov, axis1=1, axis2=2)))
+    return math.sqrt(max(excess, 0.0))
 
 
 @limited_blas

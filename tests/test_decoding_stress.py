@@ -263,7 +263,11 @@ def test_heavy_blur_at_six_px_per_period_decodes(theta, seed):
     c = (45_678.9, 23_456.7)
     cam = synth.Camera(shape=(270, 270), pixel_size_um=1.5, psf_sigma_um=3.0)  # 45 periods
     img = synth.render(CODED12, pose_looking_at(*c, theta), cam, rng=seed)
-    m = phasepose.measure(img, CODED12)
+    # So blurred, the two readings of the contrast are too close for polarity="auto" to
+    # choose (a refusal, tested below): the contrast is given, as a user who knows it would.
+    with pytest.raises(phasepose.DecodingError, match="cannot tell bright dots from dark ones|super-cell"):
+        phasepose.measure(img, CODED12)
+    m = phasepose.measure(img, phasepose.MegarenaPattern(9.0, 12, polarity="bright"))
     assert abs(m.period_px - 6.0) < 1e-3
     assert (m.decoding.row_index, m.decoding.col_index) == (round(c[1] / 9.0), round(c[0] / 9.0))
     assert np.hypot(*(np.array(m.center_um) - c)) < 0.05
