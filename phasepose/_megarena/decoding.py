@@ -145,16 +145,13 @@ def line_bits(cells: Cells, axis: int, r_a: int, d_a: int, r_b: int, d_b: int):
     coding = m_a[((m_a - r_a) * d_a) % 3 == 1]
     cross = ((m_b - r_b) * d_b) % 3 == 2  # always-present crossings
     lines = np.sort(coding * d_a) * d_a  # ascending pattern index
-    bits, valid, vals = [], [], []
-    for m in lines:
-        col = score[cross, np.searchsorted(m_a, m)]
-        col = col[np.isfinite(col)]
-        s = float(np.mean(col)) if col.size else math.nan
-        ok = col.size >= _MIN_LINE_CELLS and (s >= _BIT_HIGH or s <= _BIT_LOW)
-        bits.append(1 if s >= 0.5 else 0)
-        valid.append(ok)
-        vals.append(s)
-    return lines, np.array(bits, dtype=np.uint8), np.array(valid, dtype=bool), np.array(vals)
+    col = score[np.ix_(cross, np.searchsorted(m_a, lines))]  # (crossings, lines)
+    read = np.isfinite(col)
+    n = read.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vals = np.where(read, col, 0.0).sum(axis=0) / n  # NaN where no crossing is read
+    valid = (n >= _MIN_LINE_CELLS) & ((vals >= _BIT_HIGH) | (vals <= _BIT_LOW))
+    return lines, (vals >= 0.5).astype(np.uint8), valid, vals
 
 
 @dataclass
@@ -404,18 +401,24 @@ def line_loglik(X0: np.ndarray, X1: np.ndarray, read: np.ndarray) -> tuple[np.nd
     -------
     L0, L1 : numpy.ndarray, shape (lines,)
     """
-    n = X0.shape[0]
+    n, n_lines = X0.shape
     w = min(_BLOB_CROSSINGS, n)
-    zero = np.zeros((1, X0.shape[1]))
-    cr = np.vstack([zero, np.cumsum(read, axis=0)])
-    free = math.log(_OUTLIER_DENSITY) * (cr[w:] - cr[:-w])
+    cs = np.empty((n + 1, n_lines))  # running sums along the lines, from 0
+    cs[0] = 0.0
+    np.cumsum(read, axis=0, out=cs[1:])
+    free = math.log(_OUTLIER_DENSITY) * (cs[w:] - cs[:-w])
+    alt = np.empty_like(free)
     out = []
     for X in (X0, X1):
         A = X.sum(axis=0)
-        cs = np.vstack([zero, np.cumsum(X, axis=0)])
-        alt = A[None, :] - (cs[w:] - cs[:-w]) + free
+        np.cumsum(X, axis=0, out=cs[1:])
+        np.subtract(cs[w:], cs[:-w], out=alt)
+        np.subtract(A[None, :], alt, out=alt)
+        alt += free
         top = alt.max(axis=0)
-        lme = top + np.log(np.exp(alt - top).mean(axis=0))
+        alt -= top
+        np.exp(alt, out=alt)
+        lme = top + np.log(alt.mean(axis=0))
         out.append(np.logaddexp(math.log(1 - _BLOB_PRIOR) + A, math.log(_BLOB_PRIOR) + lme))
     return out[0], out[1]
 
@@ -449,6 +452,50 @@ def _axis_evidence(code_f: np.ndarray, lines: np.ndarray, llr: np.ndarray) -> Ax
 # Hypotheses whose log-likelihood bound falls this far below the best one's are left out:
 # their posterior mass, below exp(-750), is zero in double precision.
 _PRUNE_NATS = 750.0
+
+
+def _rough_bounds(cells: Cells, l0: np.ndarray, l1: np.ndarray, S: dict, classes: dict, outlier: float) -> dict:
+    """An upper bound of each hypothesis's bound in :func:`posterior`, without the line model.
+
+    A coding line's log-likelihoods ``L0, L1`` (:func:`line_loglik`) exceed the sums ``A0,
+    A1`` of its crossings' by at most ``log(0.7 + 0.3 e^(-3 log e))`` (a blob frees at most
+    three crossings, each worth at most ``-log e`` nats, ``e`` the outlier share), so the
+    line's term ``max(L0, L1) - A0`` of the bound is at most ``max(A1 - A0, 0)`` plus that.
+    ``A1 - A0`` comes from per-line sums of ``l1 - l0`` by the crossings' residue class. One
+    nat covers the rounding of the exact bound's sums.
+    """
+    gain = math.log(1 - _BLOB_PRIOR + _BLOB_PRIOR * math.exp(-_BLOB_CROSSINGS * math.log(outlier)))
+    delta = l1 - l0
+    res1, res2 = cells.m1 % 3, cells.m2 % 3
+    # per line of each axis, the sum of delta over the crossings of each residue class
+    D = (np.array([delta[res2 == c].sum(axis=0) for c in range(3)]),
+         np.array([delta[:, res1 == c].sum(axis=1) for c in range(3)]))
+    res = (res1, res2)
+    U = {}  # (axis, residue of its coding lines, residue of the other axis's coding lines)
+    for axis in (0, 1):
+        total = D[axis].sum(axis=0)
+        for c_o in range(3):
+            line = np.maximum(total - D[axis][c_o], 0.0) + gain
+            for a in range(3):
+                U[axis, a, c_o] = float(line[res[axis] == a].sum())
+    out = {}
+    for r1 in range(3):
+        for r2 in range(3):
+            for d1 in (1, -1):
+                for d2 in (1, -1):
+                    c1, c2 = classes[r1, d1], classes[r2, d2]
+                    F = 0.0
+                    for a in range(3):
+                        for b in range(3):
+                            if c1[a] == 1 and c2[b] == 1:
+                                F += S["q"][a, b]
+                            elif c1[a] == 1 or c2[b] == 1 or (c1[a] == 0 and c2[b] == 0):
+                                F += S["0"][a, b]
+                            else:
+                                F += S["1"][a, b]
+                    a1, a2 = (r1 + d1) % 3, (r2 + d2) % 3  # residues of the coding lines
+                    out[r1, r2, d1, d2] = F + U[0, a1, a2] + U[1, a2, a1] + 1.0
+    return out
 
 
 @dataclass
@@ -518,33 +565,44 @@ def posterior(cells: Cells, code: np.ndarray, model: CellModel) -> Posterior:
     res1, res2 = cells.m1 % 3, cells.m2 % 3
     # per residue class (res1 a, res2 b): sums of l0, l1, lq; per line: LLR sums by the other
     # axis's residue
-    S = {name: np.array([[v[np.ix_(res2 == b, res1 == a)].sum() for b in range(3)] for a in range(3)])
+    blocks = [[np.ix_(res2 == b, res1 == a) for b in range(3)] for a in range(3)]
+    S = {name: np.array([[v[blocks[a][b]].sum() for b in range(3)] for a in range(3)])
          for name, v in (("0", l0), ("1", l1), ("q", lq))}
     code_f = code.astype(float)
     lines_cache, evidence_cache, loglik_cache = {}, {}, {}
 
     def line_cache(which, coding_o):
         """Line likelihoods of every line of an axis, given the residue of the other
-        axis's coding lines (their crossings with those are left out)."""
+        axis's coding lines (their crossings with those are left out): ``(L0, L1)``, the
+        sum of the crossings' bit-0 log-likelihoods and the crossings read, per line."""
         key = (which, coding_o)
         if key not in loglik_cache:
             res_o = res2 if which == 0 else res1
             sel = res_o != coding_o  # crossings with the other axis's lines of class 0, 2
             X0, X1, R = ((v[sel] if which == 0 else v[:, sel].T) for v in (l0, l1, n_read))
-            loglik_cache[key] = (X0, R, *line_loglik(X0, X1, R))
+            loglik_cache[key] = (*line_loglik(X0, X1, R), X0.sum(axis=0), R.sum(axis=0))
         return loglik_cache[key]
 
     def lines_of(which, r, d, r_o, d_o):
         key = (which, r, d, (r_o + d_o) % 3)
         if key not in lines_cache:
-            m = cells.m1 if which == 0 else cells.m2
-            X0, R, L0, L1 = line_cache(which, (r_o + d_o) % 3)
-            coding = _classes(m, r, d) == 1
-            got = _axis_lines(m, L1 - L0, R.sum(axis=0), r, d)
-            # F(h) counts the crossings of the coding lines as missing dots (S["0"]); the
-            # line model's bit-0 likelihood replaces that
-            corr = float((L0 - X0.sum(axis=0))[coding].sum())
-            lines_cache[key] = (None if got is None or got[0].size > code.size else got), corr
+            # the coding lines are those of residue r + d; the index direction d only
+            # orders them, so the other direction's lines are these reversed
+            twin = (which, (r + 2 * d) % 3, -d, key[3])
+            if twin in lines_cache:
+                got, corr = lines_cache[twin]
+                if got is not None:
+                    got = (got[0][::-1].copy(), got[1][::-1].copy())
+            else:
+                m = cells.m1 if which == 0 else cells.m2
+                L0, L1, A0, count = line_cache(which, key[3])
+                coding = _classes(m, r, d) == 1
+                got = _axis_lines(m, L1 - L0, count, r, d)
+                # F(h) counts the crossings of the coding lines as missing dots (S["0"]); the
+                # line model's bit-0 likelihood replaces that
+                corr = float((L0 - A0)[coding].sum())
+                got = None if got is None or got[0].size > code.size else got
+            lines_cache[key] = got, corr
         return key, lines_cache[key]
 
     def evidence(key, got):
@@ -552,29 +610,45 @@ def posterior(cells: Cells, code: np.ndarray, model: CellModel) -> Posterior:
             evidence_cache[key] = _axis_evidence(code_f, *got)
         return evidence_cache[key]
 
-    # every hypothesis with its bound: F(h) plus the best any offset could give each axis
-    cands = []
-    for r1 in range(3):
-        for r2 in range(3):
-            for d1 in (1, -1):
-                for d2 in (1, -1):
-                    k1, (g1, corr1) = lines_of(0, r1, d1, r2, d2)
-                    k2, (g2, corr2) = lines_of(1, r2, d2, r1, d1)
-                    if g1 is None or g2 is None:
-                        continue
-                    c1 = _classes(np.arange(3), r1, d1)
-                    c2 = _classes(np.arange(3), r2, d2)
-                    F = corr1 + corr2
-                    for a in range(3):
-                        for b in range(3):
-                            if c1[a] == 1 and c2[b] == 1:
-                                F += S["q"][a, b]
-                            elif c1[a] == 1 or c2[b] == 1 or (c1[a] == 0 and c2[b] == 0):
-                                F += S["0"][a, b]
-                            else:
-                                F += S["1"][a, b]
-                    bound = F + np.maximum(g1[1], 0).sum() + np.maximum(g2[1], 0).sum()
-                    cands.append((bound, F, (r1, r2, d1, d2), k1, g1, k2, g2))
+    classes = {(r, d): _classes(np.arange(3), r, d) for r in range(3) for d in (1, -1)}
+
+    def candidate(h):
+        """``(bound, F, h, ...)`` of a hypothesis: F(h), and F(h) plus the best any offset
+        could give each axis; None when an axis has no coding line read."""
+        r1, r2, d1, d2 = h
+        k1, (g1, corr1) = lines_of(0, r1, d1, r2, d2)
+        k2, (g2, corr2) = lines_of(1, r2, d2, r1, d1)
+        if g1 is None or g2 is None:
+            return None
+        c1, c2 = classes[r1, d1], classes[r2, d2]
+        F = corr1 + corr2
+        for a in range(3):
+            for b in range(3):
+                if c1[a] == 1 and c2[b] == 1:
+                    F += S["q"][a, b]
+                elif c1[a] == 1 or c2[b] == 1 or (c1[a] == 0 and c2[b] == 0):
+                    F += S["0"][a, b]
+                else:
+                    F += S["1"][a, b]
+        bound = F + np.maximum(g1[1], 0).sum() + np.maximum(g2[1], 0).sum()
+        return bound, F, h, k1, g1, k2, g2
+
+    # The hypotheses kept are those whose bound is within _PRUNE_NATS of the best
+    # log-likelihood. A bound of each bound, from cell sums alone, spares the line
+    # likelihoods of the hypotheses it rules out: they are evaluated in its order, until it
+    # falls that far below the best one found.
+    order = [(r1, r2, d1, d2) for r1 in range(3) for r2 in range(3) for d1 in (1, -1) for d2 in (1, -1)]
+    rough = _rough_bounds(cells, l0, l1, S, classes, model.outlier)
+    found, top_seen = {}, -math.inf
+    for h in sorted(order, key=lambda h: -rough[h]):
+        if rough[h] < top_seen - _PRUNE_NATS:
+            break
+        cand = found[h] = candidate(h)
+        if cand is not None:
+            a1, a2 = evidence(cand[3], cand[4]), evidence(cand[5], cand[6])
+            top_seen = max(top_seen, cand[1] + a1.scores[a1.best] + a2.scores[a2.best])
+    # in the order of the bounds (ties: of the hypotheses), down to the first pruned one
+    cands = [found[h] for h in order if found.get(h) is not None]
     cands.sort(key=lambda c: -c[0])
     hyps = []
     for bound, F, h, k1, g1, k2, g2 in cands:
