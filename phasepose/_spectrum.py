@@ -5,11 +5,13 @@ strongest peak in the allowed band of periods, its 90-degree partner, and a chec
 lower-order lattice explains them give the carriers to a fraction of a bin, the starting
 point of the least-squares fit (:func:`phasepose._pipeline.fit_crop`).
 
-Significance: the power of a white-noise spectrum bin is exponentially distributed, so the
-largest of ``N`` bins exceeds ``ln(N / p)`` times the mean with probability about ``p``.
-The mean is estimated locally, as the median over the ring of frequencies around the peak
-divided by ``ln 2``, so that a broadband, non-periodic image (whose low frequencies are
-strong in every direction) is not taken for a lattice.
+Significance: the power of a white-noise spectrum bin is exponentially distributed, and the
+search takes the largest of the ``N`` bins of the band. The mean is estimated locally, as
+the median over the ring of frequencies around the peak divided by ``ln 2``, so that a
+broadband, non-periodic image (whose low frequencies are strong in every direction) is not
+taken for a lattice. The threshold (:func:`peak_threshold`) is the power ratio that the
+largest of the ``N`` bins exceeds with probability ``p``, the estimated mean's own scatter
+included.
 """
 
 from __future__ import annotations
@@ -20,11 +22,13 @@ from functools import lru_cache
 
 import numpy as np
 import scipy.fft as sfft
+from scipy.optimize import brentq
+from scipy.special import gammaln
 
 from ._errors import PatternNotFoundError
 from ._geometry import reduce_quarter_turn
 
-__all__ = ["CarrierEstimate", "find_carriers", "hann_window", "DEFAULT_FALSE_ALARM", "DEFAULT_PERIOD_RANGE",
+__all__ = ["CarrierEstimate", "find_carriers", "hann_window", "peak_threshold", "DEFAULT_FALSE_ALARM", "DEFAULT_PERIOD_RANGE",
            "FIRST_CROP_PERIOD_PX", "WIDE_SEARCH_PERIODS", "FEW_PERIODS",
            "WIDE_SEARCH_SHARE", "FFT_WORKERS", "set_fft_workers"]
 
@@ -150,6 +154,71 @@ def _refine_peak(power: np.ndarray, r: int, c: int) -> tuple[float, float]:
     else:
         dc = 0.0
     return r + float(np.clip(dr, -0.5, 0.5)), c + float(np.clip(dc, -0.5, 0.5))
+
+
+# The Hann window correlates neighbouring bins, so the median of the ``n`` bins of a ring
+# scatters like that of ``n / _HANN_BINS`` independent ones: over 600 white-noise crops of
+# 128 and 256 px, var(median / ln 2) / mean^2 is 5.1-5.4 / n for rings of 960 and 8557 bins,
+# where independent bins give 1 / (n ln^2 2) = 2.08 / n.
+_HANN_BINS = 2.6
+
+
+@lru_cache(maxsize=256)
+def peak_threshold(n_search: int, n_noise: int, false_alarm: float) -> float:
+    """The power ratio that the strongest of ``n_search`` white-noise bins exceeds with
+    probability ``false_alarm``.
+
+    The ratio is a bin's power over the noise level estimated as the median of the
+    ``n_noise`` bins of a ring divided by ``ln 2``. For one bin ``X ~ Exp(mu)`` and the
+    median ``M`` of ``m`` independent bins (their ``k = m / 2``-th smallest: by Renyi's
+    representation, a sum of independent exponentials of means ``mu / m ... mu / (m - k + 1)``),
+
+        P(X > t M / ln 2) = E exp(-s M / mu) = prod_{j<k} (m - j) / (m - j + s),  s = t / ln 2,
+
+    a ratio of gamma functions; ``m`` is ``n_noise / 2.6``, the Hann window's correlation
+    of neighbouring bins counted (:data:`_HANN_BINS`). As ``m`` grows it tends to ``exp(-t)``,
+    the rate for a known noise level. The threshold sets ``n_search`` times that (the union
+    bound over the bins searched) to ``false_alarm``: the rate is at most ``false_alarm``,
+    and close to it, since so high a threshold is rarely exceeded by two neighbours at once.
+
+    Parameters
+    ----------
+    n_search : int
+        Bins over which the strongest is taken.
+    n_noise : int
+        Bins whose median gives the noise level.
+    false_alarm : float
+        Probability in (0, 1).
+
+    Returns
+    -------
+    float
+        The threshold on the power ratio (dimensionless).
+
+    Examples
+    --------
+    >>> round(peak_threshold(10000, 10**7, 0.05), 2)  # a known noise level: ln(10000 / 0.05)
+    12.21
+    >>> peak_threshold(10000, 200, 0.05) > peak_threshold(10000, 2000, 0.05)  # fewer noise bins
+    True
+    """
+    if not 0.0 < false_alarm < 1.0:
+        raise ValueError(f"false_alarm must be in (0, 1) (got {false_alarm})")
+    n = max(int(n_search), 1)
+    m = max(float(n_noise), 1.0) / _HANN_BINS
+    k = 0.5 * m
+    base = gammaln(m + 1.0) - gammaln(m - k + 1.0)
+
+    def excess(t: float) -> float:  # log of (n_search P(X > t M / ln 2) / false_alarm)
+        s = t / math.log(2.0)
+        return math.log(n) + base - gammaln(m + 1.0 + s) + gammaln(m - k + 1.0 + s) - math.log(false_alarm)
+
+    if excess(0.0) <= 0.0:
+        return 0.0
+    hi = 2.0 * math.log(n / false_alarm)
+    while excess(hi) > 0.0:
+        hi *= 2.0
+    return float(brentq(excess, 0.0, hi, xtol=1e-12, rtol=1e-12))
 
 
 def find_carriers(
@@ -295,16 +364,16 @@ def _search(image, weights, need: int, period_range_px, min_periods: float, fals
         hi = np.searchsorted(fr_sorted, min(1.25 * f0, f_hi), side="right")
         return int(lo), int(hi)
 
-    noise_at = {}  # the rings' noise levels, by frequency: the partner's ring is often the peak's
+    noise_at = {}  # the rings' noise levels and bin counts, by frequency: the partner's ring is often the peak's
 
-    def local_noise(f0: float) -> float:
+    def local_noise(f0: float) -> tuple[float, int]:
         # median of an exponential distribution is ln 2 times its mean
         if f0 in noise_at:
             return noise_at[f0]
         lo, hi = ring_range(f0)
         if hi - lo < 16:
             lo, hi = ring_range(1.0 / pmax)[0], ring_range(1.0 / pmin)[1]
-        noise_at[f0] = float(np.median(power_flat[order[lo:hi]])) / math.log(2.0)
+        noise_at[f0] = float(np.median(power_flat[order[lo:hi]])) / math.log(2.0), hi - lo
         return noise_at[f0]
 
     def lattice_from(rr: float, cc: float):
@@ -315,14 +384,14 @@ def _search(image, weights, need: int, period_range_px, min_periods: float, fals
     rr, cc = first = _refine_peak(power, r, c)  # usually found again below, as a fundamental
     f1x, f1y = lattice_from(rr, cc)
     f0 = math.hypot(f1x, f1y)
-    noise = local_noise(f0)
-    n_ring = max(-np.subtract(*ring_range(f0)), 1)
-    thr1 = math.log(max(n_ring, 2) / false_alarm)
+    noise, n_ring = local_noise(f0)
+    # the strongest of the band's bins must stand out of the noise of its ring
+    thr1 = peak_threshold(int(np.count_nonzero(band)), n_ring, false_alarm)
     snr1 = power[r, c] / noise
     if coarse is not None and coarse.any():
         pc = np.where(coarse, power, 0.0)
         rc, cc2 = np.unravel_index(int(np.argmax(pc)), pc.shape)
-        if pc[rc, cc2] / local_noise(fr[rc, cc2]) > thr1 and pc[rc, cc2] > power[r, c]:
+        if pc[rc, cc2] / local_noise(fr[rc, cc2])[0] > thr1 and pc[rc, cc2] > power[r, c]:
             period = 1.0 / fr[rc, cc2]
             raise PatternNotFoundError(
                 f"a lattice of period ~{period:.1f} px has fewer than {min_periods} periods across "
@@ -388,7 +457,7 @@ def _search(image, weights, need: int, period_range_px, min_periods: float, fals
                 break
     pw1, r1, c1 = power_at(fx1, fy1)
     pw2, r2, c2 = power_at(-fy1, fx1)
-    noise = local_noise(math.hypot(fx1, fy1))
+    noise = local_noise(math.hypot(fx1, fy1))[0]
     snr2 = pw2 / noise
     if snr2 < thr2 or pw2 < _RELATIVE_POWER * pw1:
         raise _NoLattice(
