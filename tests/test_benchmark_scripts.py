@@ -42,3 +42,14 @@ def test_benchmark_stack_quick():
     for marker in ("tracking: measure_stack over", "periodic    856x1024", "coded       512x512",
                    "stack runner's own time", "processes (workers=2)", "dask LocalCluster", "peak(long) / peak(short)"):
         assert marker in out, marker
+
+
+@pytest.mark.slow
+def test_benchmark_robot_setup_runs():
+    # the named case and one random view of the robot paper's camera, without worker
+    # processes (~10 s on an idle machine); the script exits non-zero on any wrong position
+    proc = subprocess.run([sys.executable, str(EXAMPLES / "benchmark_robot_setup.py"), "--trials", "1", "--workers", "1"],
+                          capture_output=True, text=True, timeout=300, check=False)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    for marker in ("named case (middle, theta = 0): right", "random views:", "time per measure"):
+        assert marker in proc.stdout, marker
