@@ -103,6 +103,86 @@ def test_posterior_matches_brute_force_enumeration(seed, sigma):
     assert post.p_wrong == pytest.approx(want, rel=1e-9, abs=1e-15)
 
 
+def _same_posterior(a, b):
+    return (a.p_wrong == b.p_wrong and a.orientation == b.orientation and a.p_orientation == b.p_orientation
+            and a.p_axis == b.p_axis
+            and all(np.array_equal(x.lines, y.lines) and np.array_equal(x.llr, y.llr)
+                    and np.array_equal(x.scores, y.scores) and (x.best, x.lse, x.rest) == (y.best, y.lse, y.rest)
+                    for x, y in zip(a.axes, b.axes)))
+
+
+def exact_bounds(cells, model):
+    """Per orientation, the largest log-likelihood any offsets could give: every cell whose
+    state the orientation fixes, the coding x coding crossings at probability 1/4, and each
+    coding line at the likelier of its two bits (the line model of blob_line)."""
+    l0, l1 = model.loglik(cells.score)
+    lq = np.logaddexp(math.log(0.25) + l1, math.log(0.75) + l0)
+    read = np.isfinite(cells.score).astype(float)
+    out = {}
+    for r1 in range(3):
+        for r2 in range(3):
+            for d1 in (1, -1):
+                for d2 in (1, -1):
+                    c1 = ((cells.m1 - r1) * d1) % 3
+                    c2 = ((cells.m2 - r2) * d2) % 3
+                    C1, C2 = np.meshgrid(c1, c2)
+                    tot = lq[(C1 == 1) & (C2 == 1)].sum() + l0[(C1 == 0) & (C2 == 0)].sum()
+                    tot += l1[(C1 != 1) & (C2 != 1) & ~((C1 == 0) & (C2 == 0))].sum()
+                    for x in np.flatnonzero(c1 == 1):
+                        ys = np.flatnonzero(c2 != 1)
+                        tot += max(blob_line(list(lv[ys, x]), list(read[ys, x])) for lv in (l0, l1))
+                    for y in np.flatnonzero(c2 == 1):
+                        xs = np.flatnonzero(c1 != 1)
+                        tot += max(blob_line(list(lv[y, xs]), list(read[y, xs])) for lv in (l0, l1))
+                    out[r1, r2, d1, d2] = tot
+    return out
+
+
+def _same_posterior(a, b):
+    return (a.p_wrong == b.p_wrong and a.orientation == b.orientation and a.p_orientation == b.p_orientation
+            and a.p_axis == b.p_axis
+            and all(np.array_equal(x.lines, y.lines) and np.array_equal(x.llr, y.llr)
+                    and np.array_equal(x.scores, y.scores) and (x.best, x.lse, x.rest) == (y.best, y.lse, y.rest)
+                    for x, y in zip(a.axes, b.axes)))
+
+
+@pytest.mark.parametrize("depth, n_cells, sigma, outlier, seed", [
+    (4, (9, 9), 0.6, 0.05, 0),  # several orientations plausible
+    (4, (13, 14), 0.5, 0.3, 1),
+    (8, (22, 25), 0.35, 0.01, 2),
+    (12, (40, 38), 0.25, 0.2, 3),
+])
+def test_the_rough_bounds_prune_nothing_that_counts(monkeypatch, depth, n_cells, sigma, outlier, seed):
+    # The posterior evaluates the line model only for the orientations that a bound from
+    # cell sums cannot rule out. That bound must be above each orientation's exact bound
+    # (by enumeration, up to the rounding of sums of ~1e4 nats), and the result must be the
+    # one of evaluating all 36, to the bit, on cells with unread ones and dirty spots.
+    from phasepose._megarena import decoding
+
+    pat = MegarenaPattern(period_um=9.0, code_depth=depth)
+    rng = np.random.default_rng(seed)
+    cells, _ = cell_table(pat, (3 * 5 + 1, 3 * 9 + 2), (-1, 1), n_cells, rng, sigma)
+    score = cells.score
+    score[rng.random(score.shape) < 0.05] = np.nan  # unread cells
+    dirty = rng.random(score.shape) < 0.05
+    score[dirty] = rng.uniform(-1.0, 2.0, int(dirty.sum()))
+    model = CellModel(mu0=0.0, sigma0=sigma, mu1=1.0, sigma1=sigma, outlier=outlier)
+    rough = decoding._rough_bounds
+    seen = []
+
+    def spy(*args):
+        seen.append(rough(*args))
+        return seen[-1]
+
+    monkeypatch.setattr(decoding, "_rough_bounds", spy)
+    pruned = posterior(cells, pat.bits, model)
+    exact = exact_bounds(cells, model)
+    assert all(seen[0][h] >= exact[h] - 1e-6 for h in exact)
+    monkeypatch.setattr(decoding, "_rough_bounds", lambda *args: dict.fromkeys(seen[0], math.inf))
+    full = posterior(cells, pat.bits, model)
+    assert _same_posterior(pruned, full)
+
+
 @pytest.mark.parametrize("dirs", [(1, 1), (-1, 1), (-1, -1), (1, -1)])
 def test_clean_cells_decode_to_their_position_with_a_tiny_p_wrong(dirs):
     pat = MegarenaPattern(period_um=9.0, code_depth=12)
