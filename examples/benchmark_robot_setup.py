@@ -109,14 +109,21 @@ def run_trial(spec: dict) -> dict:
     return out
 
 
-def progress(results, total: int) -> list:
-    """The results as they come, with a line every 50 (right and refused so far)."""
+def progress(results, total: int, save: str) -> list:
+    """The results as they come, with a line every 50 (right and refused so far), each
+    written to ``save`` (a JSON line) when given."""
     out = []
+    f = open(save, "w") if save else None  # noqa: SIM115 - written as the results come
     for r in results:
         out.append(r)
+        if f:
+            f.write(json.dumps(r) + "\n")
+            f.flush()
         if len(out) % 50 == 0 or len(out) == total:
             n_right = sum(x["outcome"] == "right" for x in out)
             say(f"  {len(out)}/{total} done: {n_right} right, {len(out) - n_right} not")
+    if f:
+        f.close()
     return out
 
 
@@ -151,14 +158,11 @@ def main(argv=None) -> int:
         for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(v, "1")
         with get_context("spawn").Pool(args.workers) as pool:
-            res = progress(pool.imap_unordered(run_trial, specs), len(specs))
+            res = progress(pool.imap_unordered(run_trial, specs), len(specs), args.save)
     else:
-        res = progress(map(run_trial, specs), len(specs))
+        res = progress(map(run_trial, specs), len(specs), args.save)
     res.sort(key=lambda r: r["k"])
     wall = time.perf_counter() - t0
-    if args.save:
-        with open(args.save, "w") as f:
-            f.writelines(json.dumps(r) + "\n" for r in res)
 
     named, rand = res[0], res[1:]
     say(f"\nnamed case ({named['name']}): {named['outcome']}"
