@@ -286,9 +286,14 @@ class CellModel:
         e = self.outlier
         out = math.log(e * _OUTLIER_DENSITY)
 
-        def one(mu, sg):
-            g = math.log(1 - e) - 0.5 * ((s - mu) / sg) ** 2 - math.log(sg * math.sqrt(2 * math.pi))
-            return np.logaddexp(g, out)
+        def one(mu, sg):  # log(1 - e) - 0.5 ((s - mu) / sg)^2 - log(sg sqrt(2 pi)), then the outliers
+            g = s - mu
+            g /= sg
+            np.square(g, out=g)
+            g *= 0.5
+            np.subtract(math.log(1 - e), g, out=g)
+            g -= math.log(sg * math.sqrt(2 * math.pi))
+            return np.logaddexp(g, out, out=g)
 
         l0, l1 = one(self.mu0, self.sigma0), one(self.mu1, self.sigma1)
         bad = ~np.isfinite(score)
@@ -405,8 +410,10 @@ def line_loglik(X0: np.ndarray, X1: np.ndarray, read: np.ndarray) -> tuple[np.nd
     w = min(_BLOB_CROSSINGS, n)
     cs = np.empty((n + 1, n_lines))  # running sums along the lines, from 0
     cs[0] = 0.0
-    np.cumsum(read, axis=0, out=cs[1:])
-    free = math.log(_OUTLIER_DENSITY) * (cs[w:] - cs[:-w])
+    count = read[:n - w + 1].copy()  # crossings read in each run of w (small integers: exact)
+    for j in range(1, w):
+        count += read[j:n - w + 1 + j]
+    free = math.log(_OUTLIER_DENSITY) * count
     alt = np.empty_like(free)
     out = []
     for X in (X0, X1):
@@ -454,7 +461,37 @@ def _axis_evidence(code_f: np.ndarray, lines: np.ndarray, llr: np.ndarray) -> Ax
 _PRUNE_NATS = 750.0
 
 
-def _rough_bounds(cells: Cells, l0: np.ndarray, l1: np.ndarray, S: dict, classes: dict, outlier: float) -> dict:
+def _block(v: np.ndarray, m_rows: np.ndarray, b: int, m_cols: np.ndarray, a: int) -> np.ndarray:
+    """``v[rows of m_rows % 3 == b, columns of m_cols % 3 == a]``, contiguous: a strided copy
+    where the indices are consecutive (as the cells read are), the same as the fancy index."""
+    if m_rows.size and m_cols.size and np.all(np.diff(m_rows) == 1) and np.all(np.diff(m_cols) == 1):
+        return np.ascontiguousarray(v[(b - m_rows[0]) % 3::3, (a - m_cols[0]) % 3::3])
+    return v[np.ix_(m_rows % 3 == b, m_cols % 3 == a)]
+
+
+# The F(h) of each hypothesis (r1, r2, d1, d2) in the order of posterior's loops, as the
+# weights of the residue-class sums S["q"], S["0"], S["1"] (entry [a, b]: residues a of m1,
+# b of m2; class c1 of a, c2 of b): 1 where the sum counts.
+def _class_weights():
+    hyps = [(r1, r2, d1, d2) for r1 in range(3) for r2 in range(3) for d1 in (1, -1) for d2 in (1, -1)]
+    W = np.zeros((3, len(hyps), 3, 3))
+    for i, (r1, r2, d1, d2) in enumerate(hyps):
+        c1, c2 = _classes(np.arange(3), r1, d1), _classes(np.arange(3), r2, d2)
+        for a in range(3):
+            for b in range(3):
+                if c1[a] == 1 and c2[b] == 1:
+                    W[0, i, a, b] = 1.0
+                elif c1[a] == 1 or c2[b] == 1 or (c1[a] == 0 and c2[b] == 0):
+                    W[1, i, a, b] = 1.0
+                else:
+                    W[2, i, a, b] = 1.0
+    return hyps, W
+
+
+_CLASS_WEIGHTS = _class_weights()
+
+
+def _rough_bounds(cells: Cells, l0: np.ndarray, l1: np.ndarray, S: dict, outlier: float) -> dict:
     """An upper bound of each hypothesis's bound in :func:`posterior`, without the line model.
 
     A coding line's log-likelihoods ``L0, L1`` (:func:`line_loglik`) exceed the sums ``A0,
@@ -468,33 +505,20 @@ def _rough_bounds(cells: Cells, l0: np.ndarray, l1: np.ndarray, S: dict, classes
     delta = l1 - l0
     res1, res2 = cells.m1 % 3, cells.m2 % 3
     # per line of each axis, the sum of delta over the crossings of each residue class
-    D = (np.array([delta[res2 == c].sum(axis=0) for c in range(3)]),
-         np.array([delta[:, res1 == c].sum(axis=1) for c in range(3)]))
-    res = (res1, res2)
-    U = {}  # (axis, residue of its coding lines, residue of the other axis's coding lines)
-    for axis in (0, 1):
+    one1 = (res1[None, :] == np.arange(3)[:, None]).astype(float)  # (3, columns)
+    one2 = (res2[None, :] == np.arange(3)[:, None]).astype(float)  # (3, rows)
+    D = (one2 @ delta, one1 @ delta.T)  # (3, lines of the axis)
+    U = np.empty((2, 3, 3))  # [axis, residue of its coding lines, residue of the other axis's]
+    for axis, one in ((0, one1), (1, one2)):
         total = D[axis].sum(axis=0)
         for c_o in range(3):
-            line = np.maximum(total - D[axis][c_o], 0.0) + gain
-            for a in range(3):
-                U[axis, a, c_o] = float(line[res[axis] == a].sum())
+            U[axis, :, c_o] = one @ (np.maximum(total - D[axis][c_o], 0.0) + gain)
+    hyps, W = _CLASS_WEIGHTS
+    F = np.einsum("khab,kab->h", W, np.array([S["q"], S["0"], S["1"]]))
     out = {}
-    for r1 in range(3):
-        for r2 in range(3):
-            for d1 in (1, -1):
-                for d2 in (1, -1):
-                    c1, c2 = classes[r1, d1], classes[r2, d2]
-                    F = 0.0
-                    for a in range(3):
-                        for b in range(3):
-                            if c1[a] == 1 and c2[b] == 1:
-                                F += S["q"][a, b]
-                            elif c1[a] == 1 or c2[b] == 1 or (c1[a] == 0 and c2[b] == 0):
-                                F += S["0"][a, b]
-                            else:
-                                F += S["1"][a, b]
-                    a1, a2 = (r1 + d1) % 3, (r2 + d2) % 3  # residues of the coding lines
-                    out[r1, r2, d1, d2] = F + U[0, a1, a2] + U[1, a2, a1] + 1.0
+    for i, (r1, r2, d1, d2) in enumerate(hyps):
+        a1, a2 = (r1 + d1) % 3, (r2 + d2) % 3  # residues of the coding lines
+        out[r1, r2, d1, d2] = float(F[i] + U[0, a1, a2] + U[1, a2, a1]) + 1.0
     return out
 
 
@@ -565,8 +589,7 @@ def posterior(cells: Cells, code: np.ndarray, model: CellModel) -> Posterior:
     res1, res2 = cells.m1 % 3, cells.m2 % 3
     # per residue class (res1 a, res2 b): sums of l0, l1, lq; per line: LLR sums by the other
     # axis's residue
-    blocks = [[np.ix_(res2 == b, res1 == a) for b in range(3)] for a in range(3)]
-    S = {name: np.array([[v[blocks[a][b]].sum() for b in range(3)] for a in range(3)])
+    S = {name: np.array([[_block(v, cells.m2, b, cells.m1, a).sum() for b in range(3)] for a in range(3)])
          for name, v in (("0", l0), ("1", l1), ("q", lq))}
     code_f = code.astype(float)
     lines_cache, evidence_cache, loglik_cache = {}, {}, {}
@@ -638,7 +661,7 @@ def posterior(cells: Cells, code: np.ndarray, model: CellModel) -> Posterior:
     # likelihoods of the hypotheses it rules out: they are evaluated in its order, until it
     # falls that far below the best one found.
     order = [(r1, r2, d1, d2) for r1 in range(3) for r2 in range(3) for d1 in (1, -1) for d2 in (1, -1)]
-    rough = _rough_bounds(cells, l0, l1, S, classes, model.outlier)
+    rough = _rough_bounds(cells, l0, l1, S, model.outlier)
     found, top_seen = {}, -math.inf
     for h in sorted(order, key=lambda h: -rough[h]):
         if rough[h] < top_seen - _PRUNE_NATS:
