@@ -103,14 +103,6 @@ def test_posterior_matches_brute_force_enumeration(seed, sigma):
     assert post.p_wrong == pytest.approx(want, rel=1e-9, abs=1e-15)
 
 
-def _same_posterior(a, b):
-    return (a.p_wrong == b.p_wrong and a.orientation == b.orientation and a.p_orientation == b.p_orientation
-            and a.p_axis == b.p_axis
-            and all(np.array_equal(x.lines, y.lines) and np.array_equal(x.llr, y.llr)
-                    and np.array_equal(x.scores, y.scores) and (x.best, x.lse, x.rest) == (y.best, y.lse, y.rest)
-                    for x, y in zip(a.axes, b.axes)))
-
-
 def exact_bounds(cells, model):
     """Per orientation, the largest log-likelihood any offsets could give: every cell whose
     state the orientation fixes, the coding x coding crossings at probability 1/4, and each

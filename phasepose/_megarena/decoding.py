@@ -489,6 +489,8 @@ def _class_weights():
 
 
 _CLASS_WEIGHTS = _class_weights()
+# per hypothesis, the sum (0: S["q"], 1: S["0"], 2: S["1"]) that each entry [a, b] counts in
+_CLASS_KINDS = {h: np.argmax(_CLASS_WEIGHTS[1][:, i], axis=0).tolist() for i, h in enumerate(_CLASS_WEIGHTS[0])}
 
 
 def _rough_bounds(cells: Cells, l0: np.ndarray, l1: np.ndarray, S: dict, outlier: float) -> dict:
@@ -633,7 +635,7 @@ def posterior(cells: Cells, code: np.ndarray, model: CellModel) -> Posterior:
             evidence_cache[key] = _axis_evidence(code_f, *got)
         return evidence_cache[key]
 
-    classes = {(r, d): _classes(np.arange(3), r, d) for r in range(3) for d in (1, -1)}
+    sums = (S["q"], S["0"], S["1"])
 
     def candidate(h):
         """``(bound, F, h, ...)`` of a hypothesis: F(h), and F(h) plus the best any offset
@@ -643,16 +645,11 @@ def posterior(cells: Cells, code: np.ndarray, model: CellModel) -> Posterior:
         k2, (g2, corr2) = lines_of(1, r2, d2, r1, d1)
         if g1 is None or g2 is None:
             return None
-        c1, c2 = classes[r1, d1], classes[r2, d2]
+        kind = _CLASS_KINDS[h]
         F = corr1 + corr2
         for a in range(3):
             for b in range(3):
-                if c1[a] == 1 and c2[b] == 1:
-                    F += S["q"][a, b]
-                elif c1[a] == 1 or c2[b] == 1 or (c1[a] == 0 and c2[b] == 0):
-                    F += S["0"][a, b]
-                else:
-                    F += S["1"][a, b]
+                F += sums[kind[a][b]][a, b]
         bound = F + np.maximum(g1[1], 0).sum() + np.maximum(g2[1], 0).sum()
         return bound, F, h, k1, g1, k2, g2
 
