@@ -166,16 +166,13 @@ def line_bits(cells: Cells, axis: int, r_a: int, d_a: int, r_b: int, d_b: int):
     coding = m_a[((m_a - r_a) * d_a) % 3 == 1]
     cross = ((m_b - r_b) * d_b) % 3 == 2  # always-present crossings
     lines = np.sort(coding * d_a) * d_a  # ascending pattern index
-    bits, valid, vals = [], [], []
-    for m in lines:
-        col = score[cross, np.searchsorted(m_a, m)]
-        col = col[np.isfinite(col)]
-        s = float(np.mean(col)) if col.size else math.nan
-        ok = col.size >= _MIN_LINE_CELLS and (s >= _BIT_HIGH or s <= _BIT_LOW)
-        bits.append(1 if s >= 0.5 else 0)
-        valid.append(ok)
-        vals.append(s)
-    return lines, np.array(bits, dtype=np.uint8), np.array(valid, dtype=bool), np.array(vals)
+    col = score[np.ix_(cross, np.searchsorted(m_a, lines))]  # (crossings, lines)
+    read = np.isfinite(col)
+    n = read.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vals = np.where(read, col, 0.0).sum(axis=0) / n  # NaN where no crossing is read
+    valid = (n >= _MIN_LINE_CELLS) & ((vals >= _BIT_HIGH) | (vals <= _BIT_LOW))
+    return lines, (vals >= 0.5).astype(np.uint8), valid, vals
 
 
 @dataclass
@@ -310,9 +307,14 @@ class CellModel:
         e = self.outlier
         out = math.log(e * _OUTLIER_DENSITY)
 
-        def one(mu, sg):
-            g = math.log(1 - e) - 0.5 * ((s - mu) / sg) ** 2 - math.log(sg * math.sqrt(2 * math.pi))
-            return np.logaddexp(g, out)
+        def one(mu, sg):  # log(1 - e) - 0.5 ((s - mu) / sg)^2 - log(sg sqrt(2 pi)), then the outliers
+            g = s - mu
+            g /= sg
+            np.square(g, out=g)
+            g *= 0.5
+            np.subtract(math.log(1 - e), g, out=g)
+            g -= math.log(sg * math.sqrt(2 * math.pi))
+            return np.logaddexp(g, out, out=g)
 
         l0, l1 = one(self.mu0, self.sigma0), one(self.mu1, self.sigma1)
         bad = ~np.isfinite(score)
@@ -425,18 +427,26 @@ def line_loglik(X0: np.ndarray, X1: np.ndarray, read: np.ndarray) -> tuple[np.nd
     -------
     L0, L1 : numpy.ndarray, shape (lines,)
     """
-    n = X0.shape[0]
+    n, n_lines = X0.shape
     w = min(_BLOB_CROSSINGS, n)
-    zero = np.zeros((1, X0.shape[1]))
-    cr = np.vstack([zero, np.cumsum(read, axis=0)])
-    free = math.log(_OUTLIER_DENSITY) * (cr[w:] - cr[:-w])
+    cs = np.empty((n + 1, n_lines))  # running sums along the lines, from 0
+    cs[0] = 0.0
+    count = read[:n - w + 1].copy()  # crossings read in each run of w (small integers: exact)
+    for j in range(1, w):
+        count += read[j:n - w + 1 + j]
+    free = math.log(_OUTLIER_DENSITY) * count
+    alt = np.empty_like(free)
     out = []
     for X in (X0, X1):
         A = X.sum(axis=0)
-        cs = np.vstack([zero, np.cumsum(X, axis=0)])
-        alt = A[None, :] - (cs[w:] - cs[:-w]) + free
+        np.cumsum(X, axis=0, out=cs[1:])
+        np.subtract(cs[w:], cs[:-w], out=alt)
+        np.subtract(A[None, :], alt, out=alt)
+        alt += free
         top = alt.max(axis=0)
-        lme = top + np.log(np.exp(alt - top).mean(axis=0))
+        alt -= top
+        np.exp(alt, out=alt)
+        lme = top + np.log(alt.mean(axis=0))
         out.append(np.logaddexp(math.log(1 - _BLOB_PRIOR) + A, math.log(_BLOB_PRIOR) + lme))
     return out[0], out[1]
 
@@ -470,6 +480,69 @@ def _axis_evidence(code_f: np.ndarray, lines: np.ndarray, llr: np.ndarray) -> Ax
 # Hypotheses whose log-likelihood bound falls this far below the best one's are left out:
 # their posterior mass, below exp(-750), is zero in double precision.
 _PRUNE_NATS = 750.0
+
+
+def _block(v: np.ndarray, m_rows: np.ndarray, b: int, m_cols: np.ndarray, a: int) -> np.ndarray:
+    """``v[rows of m_rows % 3 == b, columns of m_cols % 3 == a]``, contiguous: a strided copy
+    where the indices are consecutive (as the cells read are), the same as the fancy index."""
+    if m_rows.size and m_cols.size and np.all(np.diff(m_rows) == 1) and np.all(np.diff(m_cols) == 1):
+        return np.ascontiguousarray(v[(b - m_rows[0]) % 3::3, (a - m_cols[0]) % 3::3])
+    return v[np.ix_(m_rows % 3 == b, m_cols % 3 == a)]
+
+
+# The F(h) of each hypothesis (r1, r2, d1, d2) in the order of posterior's loops, as the
+# weights of the residue-class sums S["q"], S["0"], S["1"] (entry [a, b]: residues a of m1,
+# b of m2; class c1 of a, c2 of b): 1 where the sum counts.
+def _class_weights():
+    hyps = [(r1, r2, d1, d2) for r1 in range(3) for r2 in range(3) for d1 in (1, -1) for d2 in (1, -1)]
+    W = np.zeros((3, len(hyps), 3, 3))
+    for i, (r1, r2, d1, d2) in enumerate(hyps):
+        c1, c2 = _classes(np.arange(3), r1, d1), _classes(np.arange(3), r2, d2)
+        for a in range(3):
+            for b in range(3):
+                if c1[a] == 1 and c2[b] == 1:
+                    W[0, i, a, b] = 1.0
+                elif c1[a] == 1 or c2[b] == 1 or (c1[a] == 0 and c2[b] == 0):
+                    W[1, i, a, b] = 1.0
+                else:
+                    W[2, i, a, b] = 1.0
+    return hyps, W
+
+
+_CLASS_WEIGHTS = _class_weights()
+# per hypothesis, the sum (0: S["q"], 1: S["0"], 2: S["1"]) that each entry [a, b] counts in
+_CLASS_KINDS = {h: np.argmax(_CLASS_WEIGHTS[1][:, i], axis=0).tolist() for i, h in enumerate(_CLASS_WEIGHTS[0])}
+
+
+def _rough_bounds(cells: Cells, l0: np.ndarray, l1: np.ndarray, S: dict, outlier: float) -> dict:
+    """An upper bound of each hypothesis's bound in :func:`posterior`, without the line model.
+
+    A coding line's log-likelihoods ``L0, L1`` (:func:`line_loglik`) exceed the sums ``A0,
+    A1`` of its crossings' by at most ``log(0.7 + 0.3 e^(-3 log e))`` (a blob frees at most
+    three crossings, each worth at most ``-log e`` nats, ``e`` the outlier share), so the
+    line's term ``max(L0, L1) - A0`` of the bound is at most ``max(A1 - A0, 0)`` plus that.
+    ``A1 - A0`` comes from per-line sums of ``l1 - l0`` by the crossings' residue class. One
+    nat covers the rounding of the exact bound's sums.
+    """
+    gain = math.log(1 - _BLOB_PRIOR + _BLOB_PRIOR * math.exp(-_BLOB_CROSSINGS * math.log(outlier)))
+    delta = l1 - l0
+    res1, res2 = cells.m1 % 3, cells.m2 % 3
+    # per line of each axis, the sum of delta over the crossings of each residue class
+    one1 = (res1[None, :] == np.arange(3)[:, None]).astype(float)  # (3, columns)
+    one2 = (res2[None, :] == np.arange(3)[:, None]).astype(float)  # (3, rows)
+    D = (one2 @ delta, one1 @ delta.T)  # (3, lines of the axis)
+    U = np.empty((2, 3, 3))  # [axis, residue of its coding lines, residue of the other axis's]
+    for axis, one in ((0, one1), (1, one2)):
+        total = D[axis].sum(axis=0)
+        for c_o in range(3):
+            U[axis, :, c_o] = one @ (np.maximum(total - D[axis][c_o], 0.0) + gain)
+    hyps, W = _CLASS_WEIGHTS
+    F = np.einsum("khab,kab->h", W, np.array([S["q"], S["0"], S["1"]]))
+    out = {}
+    for i, (r1, r2, d1, d2) in enumerate(hyps):
+        a1, a2 = (r1 + d1) % 3, (r2 + d2) % 3  # residues of the coding lines
+        out[r1, r2, d1, d2] = float(F[i] + U[0, a1, a2] + U[1, a2, a1]) + 1.0
+    return out
 
 
 @dataclass
@@ -539,33 +612,43 @@ def posterior(cells: Cells, code: np.ndarray, model: CellModel) -> Posterior:
     res1, res2 = cells.m1 % 3, cells.m2 % 3
     # per residue class (res1 a, res2 b): sums of l0, l1, lq; per line: LLR sums by the other
     # axis's residue
-    S = {name: np.array([[v[np.ix_(res2 == b, res1 == a)].sum() for b in range(3)] for a in range(3)])
+    S = {name: np.array([[_block(v, cells.m2, b, cells.m1, a).sum() for b in range(3)] for a in range(3)])
          for name, v in (("0", l0), ("1", l1), ("q", lq))}
     code_f = code.astype(float)
     lines_cache, evidence_cache, loglik_cache = {}, {}, {}
 
     def line_cache(which, coding_o):
         """Line likelihoods of every line of an axis, given the residue of the other
-        axis's coding lines (their crossings with those are left out)."""
+        axis's coding lines (their crossings with those are left out): ``(L0, L1)``, the
+        sum of the crossings' bit-0 log-likelihoods and the crossings read, per line."""
         key = (which, coding_o)
         if key not in loglik_cache:
             res_o = res2 if which == 0 else res1
             sel = res_o != coding_o  # crossings with the other axis's lines of class 0, 2
             X0, X1, R = ((v[sel] if which == 0 else v[:, sel].T) for v in (l0, l1, n_read))
-            loglik_cache[key] = (X0, R, *line_loglik(X0, X1, R))
+            loglik_cache[key] = (*line_loglik(X0, X1, R), X0.sum(axis=0), R.sum(axis=0))
         return loglik_cache[key]
 
     def lines_of(which, r, d, r_o, d_o):
         key = (which, r, d, (r_o + d_o) % 3)
         if key not in lines_cache:
-            m = cells.m1 if which == 0 else cells.m2
-            X0, R, L0, L1 = line_cache(which, (r_o + d_o) % 3)
-            coding = _classes(m, r, d) == 1
-            got = _axis_lines(m, L1 - L0, R.sum(axis=0), r, d)
-            # F(h) counts the crossings of the coding lines as missing dots (S["0"]); the
-            # line model's bit-0 likelihood replaces that
-            corr = float((L0 - X0.sum(axis=0))[coding].sum())
-            lines_cache[key] = (None if got is None or got[0].size > code.size else got), corr
+            # the coding lines are those of residue r + d; the index direction d only
+            # orders them, so the other direction's lines are these reversed
+            twin = (which, (r + 2 * d) % 3, -d, key[3])
+            if twin in lines_cache:
+                got, corr = lines_cache[twin]
+                if got is not None:
+                    got = (got[0][::-1].copy(), got[1][::-1].copy())
+            else:
+                m = cells.m1 if which == 0 else cells.m2
+                L0, L1, A0, count = line_cache(which, key[3])
+                coding = _classes(m, r, d) == 1
+                got = _axis_lines(m, L1 - L0, count, r, d)
+                # F(h) counts the crossings of the coding lines as missing dots (S["0"]); the
+                # line model's bit-0 likelihood replaces that
+                corr = float((L0 - A0)[coding].sum())
+                got = None if got is None or got[0].size > code.size else got
+            lines_cache[key] = got, corr
         return key, lines_cache[key]
 
     def evidence(key, got):
@@ -573,29 +656,40 @@ def posterior(cells: Cells, code: np.ndarray, model: CellModel) -> Posterior:
             evidence_cache[key] = _axis_evidence(code_f, *got)
         return evidence_cache[key]
 
-    # every hypothesis with its bound: F(h) plus the best any offset could give each axis
-    cands = []
-    for r1 in range(3):
-        for r2 in range(3):
-            for d1 in (1, -1):
-                for d2 in (1, -1):
-                    k1, (g1, corr1) = lines_of(0, r1, d1, r2, d2)
-                    k2, (g2, corr2) = lines_of(1, r2, d2, r1, d1)
-                    if g1 is None or g2 is None:
-                        continue
-                    c1 = _classes(np.arange(3), r1, d1)
-                    c2 = _classes(np.arange(3), r2, d2)
-                    F = corr1 + corr2
-                    for a in range(3):
-                        for b in range(3):
-                            if c1[a] == 1 and c2[b] == 1:
-                                F += S["q"][a, b]
-                            elif c1[a] == 1 or c2[b] == 1 or (c1[a] == 0 and c2[b] == 0):
-                                F += S["0"][a, b]
-                            else:
-                                F += S["1"][a, b]
-                    bound = F + np.maximum(g1[1], 0).sum() + np.maximum(g2[1], 0).sum()
-                    cands.append((bound, F, (r1, r2, d1, d2), k1, g1, k2, g2))
+    sums = (S["q"], S["0"], S["1"])
+
+    def candidate(h):
+        """``(bound, F, h, ...)`` of a hypothesis: F(h), and F(h) plus the best any offset
+        could give each axis; None when an axis has no coding line read."""
+        r1, r2, d1, d2 = h
+        k1, (g1, corr1) = lines_of(0, r1, d1, r2, d2)
+        k2, (g2, corr2) = lines_of(1, r2, d2, r1, d1)
+        if g1 is None or g2 is None:
+            return None
+        kind = _CLASS_KINDS[h]
+        F = corr1 + corr2
+        for a in range(3):
+            for b in range(3):
+                F += sums[kind[a][b]][a, b]
+        bound = F + np.maximum(g1[1], 0).sum() + np.maximum(g2[1], 0).sum()
+        return bound, F, h, k1, g1, k2, g2
+
+    # The hypotheses kept are those whose bound is within _PRUNE_NATS of the best
+    # log-likelihood. A bound of each bound, from cell sums alone, spares the line
+    # likelihoods of the hypotheses it rules out: they are evaluated in its order, until it
+    # falls that far below the best one found.
+    order = [(r1, r2, d1, d2) for r1 in range(3) for r2 in range(3) for d1 in (1, -1) for d2 in (1, -1)]
+    rough = _rough_bounds(cells, l0, l1, S, model.outlier)
+    found, top_seen = {}, -math.inf
+    for h in sorted(order, key=lambda h: -rough[h]):
+        if rough[h] < top_seen - _PRUNE_NATS:
+            break
+        cand = found[h] = candidate(h)
+        if cand is not None:
+            a1, a2 = evidence(cand[3], cand[4]), evidence(cand[5], cand[6])
+            top_seen = max(top_seen, cand[1] + a1.scores[a1.best] + a2.scores[a2.best])
+    # in the order of the bounds (ties: of the hypotheses), down to the first pruned one
+    cands = [found[h] for h in order if found.get(h) is not None]
     cands.sort(key=lambda c: -c[0])
     hyps = []
     for bound, F, h, k1, g1, k2, g2 in cands:
