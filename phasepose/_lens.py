@@ -54,9 +54,14 @@ __all__ = [
     "INTERPOLATION",
     "FieldMap",
     "LensResult",
+    "Stage",
     "fit_field_map",
     "kernel_weights",
     "lens_field",
+    "lens_supported",
+    "lens_test",
+    "lens_misfit",
+    "measure_auto",
     "map_of_params",
     "noise_gain",
     "pooled_lens_fit",
@@ -351,7 +356,11 @@ def _resample(arr32, maps, valid, user_mask, sat_mask, roi):
 
 
 @dataclass
-class _Stage:
+class Stage:
+    """One measurement of an image and what the tiles need of it: its lattice fit, the
+    missing-dot (and mask) weights over the region fitted, the region and its pixel
+    coordinates (px from the image centre)."""
+
     measurement: Measurement
     fit: LatticeFit
     weights: np.ndarray | None  # over the region, in the resampled image
@@ -359,7 +368,7 @@ class _Stage:
     xi: tuple
 
 
-def _measure_stage(img, pattern, mask, opts, roi, field: str = "rigid") -> _Stage:
+def _measure_stage(img, pattern, mask, opts, roi, field: str = "rigid") -> Stage:
     # rigid by default: the map T takes up the affine part, what is left of the resampled
     # image is rigid
     common = {"roi": roi, "mask": mask, "period_range_px": opts["period_range_px"], "harmonics": opts["harmonics"],
@@ -370,9 +379,9 @@ def _measure_stage(img, pattern, mask, opts, roi, field: str = "rigid") -> _Stag
                           max_bit_errors=opts["max_bit_errors"], **common)
         fine = fine_fit(s, weighting=opts["weighting"], min_snr=opts["min_snr"], field=field)
         m = absolute_measurement(fine, pattern, s.decoded)
-        return _Stage(m, fine, s.weights, (s.prep.rows, s.prep.cols), s.prep.xi)
+        return Stage(m, fine, s.weights, (s.prep.rows, s.prep.cols), s.prep.xi)
     prep, _, _, fit = periodic_stages(img, **common)
-    return _Stage(periodic_measurement(fit, pattern.period_um, pattern.polarity), fit, prep.weights, (prep.rows, prep.cols), prep.xi)
+    return Stage(periodic_measurement(fit, pattern.period_um, pattern.polarity), fit, prep.weights, (prep.rows, prep.cols), prep.xi)
 
 
 def _information(fit: LatticeFit):
@@ -475,7 +484,7 @@ def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts
     return st, noise_gain(weights, omega, info)
 
 
-def _raw_weights(st: _Stage, T: FieldMap, shape, Y, user_mask, sat_mask):
+def _raw_weights(st: Stage, T: FieldMap, shape, Y, user_mask, sat_mask):
     """0/1 weights over the region of the raw image: the resampled image's (its missing
     dots, masked pixels) carried back through ``T`` (``Y``: ``T`` at every pixel), and the raw
     masks."""
@@ -507,7 +516,7 @@ _GL_NODES = 0.5 * np.array([-math.sqrt(0.6), 0.0, math.sqrt(0.6)])
 _GL_WEIGHTS = np.outer(*2 * [np.array([5.0, 8.0, 5.0]) / 18.0]).ravel()
 
 
-def _tile_points(st: _Stage, T: FieldMap, arr32, user_mask, sat_mask):
+def _tile_points(st: Stage, T: FieldMap, arr32, user_mask, sat_mask):
     """The tiles of the raw image against the rigid fit through ``T``, and their fit points."""
     rows, cols = st.region
     Y = None if T.identity else _smooth_field(T.forward, *_pixel_coords(arr32.shape))  # T at every pixel
@@ -549,14 +558,14 @@ _LENS_TEST_MIN_TILES = 7
 _LENS_TEST_MIN_VALID = 0.25
 
 
-def lens_test(image, st: _Stage, shape) -> tuple[float, float] | None:
+def lens_test(image, st: Stage, shape) -> tuple[float, float] | None:
     """The test statistic of ``field="auto"`` for a lens (comment above).
 
     Parameters
     ----------
     image : numpy.ndarray (H, W)
         The raw image (already validated).
-    st : _Stage
+    st : Stage
         Its measurement with the lattice fit's field model (rigid or affine).
     shape : (int, int)
         ``(H, W)`` of the frame, px.
@@ -604,7 +613,7 @@ def lens_test(image, st: _Stage, shape) -> tuple[float, float] | None:
     return z, abs(k1) * radius
 
 
-def lens_supported(image, st: _Stage, shape) -> bool:
+def lens_supported(image, st: Stage, shape) -> bool:
     """Whether ``field="auto"`` measures through a lens (:func:`lens_test`)."""
     t = lens_test(image, st, shape)
     return t is not None and t[0] > LENS_TEST_Z and t[1] > LENS_TEST_MIN_CORNER_PX
@@ -736,7 +745,7 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
     return LensResult(m, T, p, cov_p, tiles, pts, it, gain)
 
 
-def _raw_centre_measurement(st: _Stage, T: FieldMap, gain: float, p, cov_p, pattern, shape) -> Measurement:
+def _raw_centre_measurement(st: Stage, T: FieldMap, gain: float, p, cov_p, pattern, shape) -> Measurement:
     """The pose at the raw image centre from the rigid measurement of the resampled image."""
     m = st.measurement
     s, th = m.pixel_size_um, m.theta_rad

@@ -52,6 +52,7 @@ import numpy as np
 from ._coded import absolute_measurement, decode_stages, fine_fit
 from ._errors import MeasurementError
 from ._lattice import Grid, LatticeFit, component_bases, component_sums
+from ._lens import Stage, lens_supported
 from ._measure import check_options, measure, measure_options
 from ._measurement import Measurement
 from ._megarena import Decoded, cell_indices, missing_dot_weights, node_fit, read_cells, read_window
@@ -328,11 +329,29 @@ def _full_path(image, pattern, o: dict) -> tuple[Measurement, TrackState]:
         s = decode_stages(image, pattern, max_p_wrong=o["max_p_wrong"], guard_bits=o["guard_bits"],
                           max_bit_errors=o["max_bit_errors"], **stage_opts)
         fit = fine_fit(s, weighting=o["weighting"], min_snr=o["min_snr"], field=o["field"])
+        m = absolute_measurement(fit, pattern, s.decoded)
+        if o["field"] == "auto" and _through_lens(image, m, fit, s.weights, s.prep):
+            raise _ThroughLens
         sel = _selection(s.crop, s.model, fit, o["harmonics"])
-        return absolute_measurement(fit, pattern, s.decoded), _next_state(fit, s.prep, s.decoded, s.crop.fit, None, sel)
+        return m, _next_state(fit, s.prep, s.decoded, s.crop.fit, None, sel)
     prep, crop, model, fit = periodic_stages(image, **stage_opts)
+    m = periodic_measurement(fit, pattern.period_um, pattern.polarity)
+    if o["field"] == "auto" and _through_lens(image, m, fit, prep.weights, prep):
+        raise _ThroughLens
     sel = _selection(crop, model, fit, o["harmonics"])
-    return periodic_measurement(fit, pattern.period_um, pattern.polarity), _next_state(fit, prep, None, crop.fit, None, sel)
+    return m, _next_state(fit, prep, None, crop.fit, None, sel)
+
+
+class _ThroughLens(Exception):
+    """The frame is measured through a lens (``field="auto"`` found one): frame by frame."""
+
+
+def _through_lens(image, m: Measurement, fit: LatticeFit, weights, prep: Prepared) -> bool:
+    """Whether single-frame ``measure`` would take the lens path for this frame (its test)."""
+    if m.field is None or m.field.model != "affine":
+        return False
+    arr = np.asarray(image)
+    return lens_supported(arr, Stage(m, fit, weights, (prep.rows, prep.cols), prep.xi), arr.shape[:2])
 
 
 @limited_blas
@@ -398,7 +417,10 @@ def measure_tracked(image, pattern, state: TrackState | None = None, **options
             return m, new, True
         except _Fallback:
             pass
-    m, new = _full_path(image, pattern, o)
+    try:
+        m, new = _full_path(image, pattern, o)
+    except _ThroughLens:
+        return measure(image, pattern, estimator=estimator, **o), None, False
     return m, new, False
 
 

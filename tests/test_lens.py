@@ -243,3 +243,26 @@ def test_lanczos_resampling_is_the_accurate_choice():
     # 2e-5 px, docs/benchmarks.md, "Lens"); the bound is half the 1e-3 px aimed at
     assert errors[cv2.INTER_LANCZOS4] < 5e-4, errors
     assert errors[cv2.INTER_LANCZOS4] < errors[cv2.INTER_CUBIC] / 4
+
+
+def test_default_finds_the_lens_of_synth_renders_and_stacks_follow_it():
+    # synth's renderer (an independent model of the same lens, FIELD definitions of
+    # docs/conventions.md): the default measure takes the lens path by itself, recovers the
+    # lens, and a stack measured by default gives each frame's single-frame result.
+    import synth
+
+    shape = (448, 512)
+    lens = synth.Distortion.barrel(2.0, shape, center_px=(-60.0, -65.0))
+    cam = synth.Camera(shape=shape, pixel_size_um=1.0, distortion=lens)
+    poses = [(0.3 * i, 0.1 * i, 0.2) for i in range(3)]
+    frames = np.array([synth.render(PERIODIC, p, cam, rng=i) for i, p in enumerate(poses)])
+    res = phasepose.measure_stack(frames, PERIODIC)
+    for i, pose in enumerate(poses):
+        m = phasepose.measure(frames[i], PERIODIC)
+        assert m.field.model == "lens"
+        truth = synth.local_pose(pose, cam)
+        d = (np.subtract(m.center_um, truth.center_um) + 4.5) % 9.0 - 4.5
+        # the centre's sigma is ~2.4e-4 um here; the bound of docs/method.md is 0.003 px
+        assert np.hypot(*d) < 0.003 and abs(m.theta_rad - truth.theta_rad) < 20e-6
+        assert abs(m.field.lens_k1 - lens.k1) < 5 * math.sqrt(m.field.lens.covariance[0, 0])
+        assert res.table["field_model"][i] == "lens" and res.table["x_um"][i] == m.x_um
