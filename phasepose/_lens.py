@@ -516,6 +516,14 @@ _GL_NODES = 0.5 * np.array([-math.sqrt(0.6), 0.0, math.sqrt(0.6)])
 _GL_WEIGHTS = np.outer(*2 * [np.array([5.0, 8.0, 5.0]) / 18.0]).ravel()
 
 
+def _tile_quadrature(tiles: TilePhases) -> np.ndarray:
+    """The 3 x 3 Gauss-Legendre points over each tile's pixels, (n, 9, 2) px."""
+    x0, x1, y0, y1 = (tiles.bounds + np.array([-0.5, 0.5, -0.5, 0.5])).T
+    qx = 0.5 * (x0 + x1)[:, None] + (x1 - x0)[:, None] * _GL_NODES[None, :]
+    qy = 0.5 * (y0 + y1)[:, None] + (y1 - y0)[:, None] * _GL_NODES[None, :]
+    return np.stack(np.broadcast_arrays(qx[:, None, :], qy[:, :, None]), axis=-1).reshape(len(x0), 9, 2)
+
+
 def _tile_points(st: Stage, T: FieldMap, arr32, user_mask, sat_mask):
     """The tiles of the raw image against the rigid fit through ``T``, and their fit points."""
     rows, cols = st.region
@@ -529,10 +537,7 @@ def _tile_points(st: Stage, T: FieldMap, arr32, user_mask, sat_mask):
     if len(tiles.centers) < 6:
         raise PatternNotFoundError(f"only {len(tiles.centers)} tiles of the field could be measured: too few to "
                                    "estimate a lens (the field is too small or mostly masked)")
-    x0, x1, y0, y1 = (tiles.bounds + np.array([-0.5, 0.5, -0.5, 0.5])).T
-    qx = 0.5 * (x0 + x1)[:, None] + (x1 - x0)[:, None] * _GL_NODES[None, :]
-    qy = 0.5 * (y0 + y1)[:, None] + (y1 - y0)[:, None] * _GL_NODES[None, :]
-    q = np.stack(np.broadcast_arrays(qx[:, None, :], qy[:, :, None]), axis=-1).reshape(len(x0), 9, 2)
+    q = _tile_quadrature(tiles)
     # A tile measures T(x_c) plus about the mean of the misfit F - T over it: as data for
     # the mean of F (the model of fit_field_map), shift it by the mean of T less T(x_c).
     y = tiles.positions
@@ -551,6 +556,13 @@ def _tile_points(st: Stage, T: FieldMap, arr32, user_mask, sat_mask):
 # the corners by 0.005 px moves the centre point by ~0.0004 px at a centre 100 px off.
 LENS_TEST_Z = 5.0
 LENS_TEST_MIN_CORNER_PX = 0.005
+# ... and the nine tiles must lie on a lens and affine map: measured against the rigid or
+# affine fit (a plane wave over each tile), a lens moving the corners by 2 px biases a
+# corner tile of 8 periods by ~0.006 px through its curvature, so the bound is looser than
+# that of the lens path's own, converged tiles (LENS_MAX_MISFIT_PX); a field that no lens
+# describes (a pixel size varying across the field, the shared real image's) leaves them
+# 0.2 px or more off, and is not sent down the lens path at all.
+LENS_TEST_MAX_MISFIT_PX = 0.03
 _LENS_TEST_PERIODS = 8.0
 # Tiles of the 3 x 3 that must be measured, and the least share of valid pixels in each (a
 # coded target's missing dots mask up to about half of a small tile)
@@ -572,9 +584,11 @@ def lens_test(image, st: Stage, shape) -> tuple[float, float] | None:
 
     Returns
     -------
-    (z, corner_px) or None
-        The z-score of the centred radial term and its displacement at the frame's corners
-        (``|k1| r_n``, px); None where the field is too small for the 3 x 3 tiles.
+    (z, corner_px, misfit_px) or None
+        The z-score of the centred radial term, its displacement at the frame's corners
+        (``|k1| r_n``, px), and the rms misfit of the tiles to the whole lens and affine map
+        (its centre free) beyond their noise, px; None where the field is too small for
+        the 3 x 3 tiles.
     """
     rows, cols = st.region
     H, W = rows.stop - rows.start, cols.stop - cols.start
@@ -610,13 +624,23 @@ def lens_test(image, st: Stage, shape) -> tuple[float, float] | None:
     k1 = float((cov @ (A.T @ Winv @ d.ravel()))[6])
     sigma = math.sqrt(max(float(cov[6, 6]), 0.0))
     z = abs(k1) / sigma if sigma > 0 else math.inf
-    return z, abs(k1) * radius
+    # the same tiles fitted with the whole lens and affine map (centre free): a field that is
+    # not a radial distortion leaves them far off it
+    q = _tile_quadrature(tp)
+    try:
+        p, _ = fit_field_map(q, _GL_WEIGHTS, tp.positions, tp.cov, radius, lens=True)
+    except (np.linalg.LinAlgError, ValueError):
+        return z, abs(k1) * radius, math.inf
+    r = _model(p, q, _GL_WEIGHTS, radius) - tp.positions
+    excess = float(np.mean((r**2).sum(axis=1))) - float(np.mean(np.trace(tp.cov, axis1=1, axis2=2)))
+    return z, abs(k1) * radius, math.sqrt(max(excess, 0.0))
 
 
 def lens_supported(image, st: Stage, shape) -> bool:
     """Whether ``field="auto"`` measures through a lens (:func:`lens_test`)."""
     t = lens_test(image, st, shape)
-    return t is not None and t[0] > LENS_TEST_Z and t[1] > LENS_TEST_MIN_CORNER_PX
+    return (t is not None and t[0] > LENS_TEST_Z and t[1] > LENS_TEST_MIN_CORNER_PX
+            and t[2] <= LENS_TEST_MAX_MISFIT_PX)
 
 
 def measure_auto(image, pattern, options: dict) -> Measurement:
