@@ -58,10 +58,10 @@ __all__ = [
     "fit_field_map",
     "kernel_weights",
     "lens_field",
-    "lens_supported",
+    "lens_called_for",
     "lens_test",
     "lens_misfit",
-    "measure_auto",
+    "measure_fitted",
     "map_of_params",
     "noise_gain",
     "pooled_lens_fit",
@@ -631,39 +631,39 @@ def lens_test(image, st: Stage, shape) -> tuple[float, float] | None:
         p, _ = fit_field_map(q, _GL_WEIGHTS, tp.positions, tp.cov, radius, lens=True)
     except (np.linalg.LinAlgError, ValueError):
         return z, abs(k1) * radius, math.inf
-    r = _model(p, q, _GL_WEIGHTS, radius) - tp.positions
-    excess = float(np.mean((r**2).sum(axis=1))) - float(np.mean(np.trace(tp.cov, axis1=1, axis2=2)))
-    return z, abs(k1) * radius, math.sqrt(max(excess, 0.0))
+    return z, abs(k1) * radius, _excess_rms(_model(p, q, _GL_WEIGHTS, radius) - tp.positions, tp.cov)
 
 
-def lens_supported(image, st: Stage, shape) -> bool:
-    """Whether ``field="auto"`` measures through a lens (:func:`lens_test`)."""
-    t = lens_test(image, st, shape)
+def lens_called_for(image, st: Stage) -> bool:
+    """Whether ``field="auto"`` measures ``image`` through a lens: only where the lattice fit
+    chose the affine model (a lens strains the field too: its radial term projects onto the
+    affine strains over any field but a centred square one, and rigid images, all but the
+    affine test's false alarms, pay nothing for the tiles), and :func:`lens_test` finds one."""
+    if st.measurement.field is None or st.measurement.field.model != "affine":
+        return False
+    arr = np.asarray(image)
+    t = lens_test(arr, st, arr.shape[:2])
     return (t is not None and t[0] > LENS_TEST_Z and t[1] > LENS_TEST_MIN_CORNER_PX
             and t[2] <= LENS_TEST_MAX_MISFIT_PX)
 
 
-def measure_auto(image, pattern, options: dict) -> Measurement:
-    """``measure(..., field="auto")``: the lattice fit's own choice (rigid or affine), or, where
-    it chose the affine model, the lens path if :func:`lens_supported` finds a lens.
+def measure_fitted(image, pattern, options: dict) -> Measurement:
+    """:func:`phasepose.measure` without a calibration: the lattice fit with ``field``'s model,
+    and for ``field="auto"`` the lens path where :func:`lens_called_for` says so.
 
     Parameters
     ----------
     image, pattern
         As for :func:`phasepose.measure`.
     options : dict
-        Every option of :func:`phasepose.measure`, checked.
+        Every option of :func:`phasepose.measure`, checked (``field`` not ``"lens"``).
 
     Returns
     -------
     Measurement
     """
-    arr = np.asarray(image)
-    st = _measure_stage(image, pattern, options["mask"], options, options["roi"], field="auto")
-    # Only where the affine model was called for: a lens strains the field too (its radial
-    # term projects onto the affine strains over any field but a centred square one), and
-    # rigid images (all but the affine test's false alarms) pay nothing for the tiles.
-    if st.measurement.field.model != "affine" or not lens_supported(arr, st, arr.shape[:2]):
+    st = _measure_stage(image, pattern, options["mask"], options, options["roi"], field=options["field"])
+    if options["field"] != "auto" or not lens_called_for(image, st):
         return st.measurement
     try:
         res = lens_field(image, pattern, None, options=options)
@@ -692,7 +692,11 @@ def lens_misfit(res: LensResult) -> float:
     """RMS distance of the tiles from the lens and affine map fitted to them, px, less the
     part their own noise explains (their covariance's trace)."""
     q, wq, y, cov = res.tile_points
-    r = _model(res.params, q, wq, res.field_map.radius) - y
+    return _excess_rms(_model(res.params, q, wq, res.field_map.radius) - y, cov)
+
+
+def _excess_rms(r: np.ndarray, cov: np.ndarray) -> float:
+    """RMS of the tiles' misfits ``r`` (n, 2) beyond what their covariances (n, 2, 2) explain, px."""
     excess = float(np.mean((r**2).sum(axis=1))) - float(np.mean(np.trace(cov, axis1=1, axis2=2)))
     return math.sqrt(max(excess, 0.0))
 

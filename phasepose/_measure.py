@@ -11,11 +11,10 @@ import inspect
 import warnings
 
 from ._coded import measure_coded
-from ._lens import lens_field, measure_auto
+from ._lens import lens_field, measure_fitted
 from ._measurement import Measurement
 from ._megarena import DEFAULT_MAX_P_WRONG
 from ._patterns import MegarenaPattern, PeriodicPattern
-from ._periodic import measure_periodic
 from ._pipeline import DEFAULT_MIN_SNR, check_field, check_weighting
 from ._spectrum import DEFAULT_FALSE_ALARM, DEFAULT_PERIOD_RANGE
 from ._threads import limited_blas
@@ -194,12 +193,10 @@ def measure(
                              "pass field='auto' with the calibration (or drop the calibration)")
         return lens_field(image, pattern, calibration, options=opts, affine=field == "affine",
                           stage_field="rigid" if field == "rigid" else "auto").measurement
-    if field == "auto" and estimator == "phasepose":
-        return measure_auto(image, pattern, opts)
-    if isinstance(pattern, MegarenaPattern):
-        return measure_coded(image, pattern, max_p_wrong=float(max_p_wrong), guard_bits=guard_bits,
-                             max_bit_errors=max_bit_errors, estimator=estimator, **options)
-    return measure_periodic(image, pattern, **options)
+    if estimator == "phasepose":
+        return measure_fitted(image, pattern, opts)
+    return measure_coded(image, pattern, max_p_wrong=float(max_p_wrong), guard_bits=guard_bits,
+                         max_bit_errors=max_bit_errors, estimator=estimator, **options)
 
 
 def check_options(pattern, *, weighting: str, max_p_wrong: float = DEFAULT_MAX_P_WRONG, guard_bits=None,

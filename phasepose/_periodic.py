@@ -34,7 +34,7 @@ from ._pipeline import (
 from ._spectrum import DEFAULT_FALSE_ALARM, DEFAULT_PERIOD_RANGE
 from ._threads import limited_blas
 
-__all__ = ["fit_periodic", "periodic_stages", "measure_periodic", "periodic_measurement"]
+__all__ = ["fit_periodic", "periodic_stages", "periodic_measurement"]
 
 
 @limited_blas
@@ -142,28 +142,3 @@ def periodic_measurement(fit: LatticeFit, period_um: float, polarity: str) -> Me
     return pose_measurement(c, theta, pixel, cov, A @ fit.cov[:2, :2] @ A.T, fit,
                             period_px=2 * math.pi / fit.kappa, n_pixels=fit.n_pixels, polarity=polarity,
                             dc_dphi=A)
-
-
-def measure_periodic(image, pattern, *, roi, mask, period_range_px, harmonics: bool, false_alarm: float,
-                     min_snr: float, weighting: str, field: str = "auto") -> Measurement:
-    """The pose of a :class:`~phasepose.PeriodicPattern` in one image.
-
-    Parameters
-    ----------
-    image, roi, mask, period_range_px, harmonics, false_alarm, min_snr, weighting, field
-        As for :func:`phasepose.measure`, which checks them and calls this function.
-    pattern : PeriodicPattern
-
-    Returns
-    -------
-    Measurement
-        :func:`periodic_measurement` of the fit.
-
-    Raises
-    ------
-    PatternNotFoundError
-        As for :func:`phasepose.measure`.
-    """
-    fit, _, _ = fit_periodic(image, roi=roi, mask=mask, period_range_px=period_range_px, harmonics=harmonics,
-                             false_alarm=false_alarm, min_snr=min_snr, weighting=weighting, field=field)
-    return periodic_measurement(fit, pattern.period_um, pattern.polarity)

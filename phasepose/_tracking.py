@@ -52,7 +52,7 @@ import numpy as np
 from ._coded import absolute_measurement, decode_stages, fine_fit
 from ._errors import MeasurementError
 from ._lattice import Grid, LatticeFit, component_bases, component_sums
-from ._lens import Stage, lens_supported
+from ._lens import Stage, lens_called_for
 from ._measure import check_options, measure, measure_options
 from ._measurement import Measurement
 from ._megarena import Decoded, cell_indices, missing_dot_weights, node_fit, read_cells, read_window
@@ -348,10 +348,7 @@ class _ThroughLens(Exception):
 
 def _through_lens(image, m: Measurement, fit: LatticeFit, weights, prep: Prepared) -> bool:
     """Whether single-frame ``measure`` would take the lens path for this frame (its test)."""
-    if m.field is None or m.field.model != "affine":
-        return False
-    arr = np.asarray(image)
-    return lens_supported(arr, Stage(m, fit, weights, (prep.rows, prep.cols), prep.xi), arr.shape[:2])
+    return lens_called_for(image, Stage(m, fit, weights, (prep.rows, prep.cols), prep.xi))
 
 
 @limited_blas
