@@ -17,7 +17,6 @@ from ._calibration import CameraCalibration, half_diagonal
 from ._errors import MeasurementError
 from ._lens import lens_field, pooled_lens_fit
 from ._measure import check_options, measure_options
-from ._measurement import Measurement
 from ._readers import FrameReadError, open_frames
 
 __all__ = ["calibrate", "lens_options"]
@@ -159,4 +158,5 @@ def calibrate(frames, pattern, *, progress=False, **measure_options) -> CameraCa
     logger.info("calibrated from %d of %d frames in %.1f s: k1 = %.3g +- %.2g", len(points), n,
                 time.monotonic() - t0, lens[0], math.sqrt(cov[0, 0]))
     return CameraCalibration(k1=float(lens[0]), k2=float(lens[1]), center_px=(float(lens[2]), float(lens[3])),
-                             radius_px=radius, shape_px=shape, covariance=cov, frames=len(points))
+                             radius_px=radius, shape_px=shape, covariance=cov, frames=len(points),
+                             s1=float(lens[4]), s2=float(lens[5]))

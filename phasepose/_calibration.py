@@ -1,12 +1,17 @@
-"""The camera's lens: radial distortion about a centre, and its JSON file.
+"""The camera's lens: radial distortion about a centre, a thin prism, and its JSON file.
 
 The map from an observed (distorted) pixel position ``x_d`` to the ideal one ``x_u``,
 both px from the image centre (``docs/conventions.md``)::
 
-    x_u = c + (x_d - c) (1 + k1 rho^2 + k2 rho^4),    rho = |x_d - c| / r_n
+    x_u = c + (x_d - c) (1 + k1 rho^2 + k2 rho^4) + r_n rho^2 (s1, s2),    rho = |x_d - c| / r_n
 
-(``docs/method.md``, "Lens distortion"). The functions here are the map, its inverse and
-its Jacobian; :class:`CameraCalibration` holds the four numbers with their covariance.
+(``docs/method.md``, "Lens distortion"; ``docs/lens.md``). The radial part keeps the
+direction from the centre; the thin-prism part ``(s1, s2)`` (a lens element or the sensor
+tilted against the optical axis; Weng, Cohen and Herniou, IEEE PAMI 14(10), 1992) moves
+every point along one direction by an amount growing with ``rho^2``, the one quadratic field
+of a lens that a shift of the centre (which is what a decentring term is, to first order)
+does not make. The functions here are the map, its inverse and its Jacobian;
+:class:`CameraCalibration` holds the six numbers with their covariance.
 """
 
 from __future__ import annotations
@@ -31,9 +36,10 @@ __all__ = [
 #: The ``format`` key of a calibration file.
 CALIBRATION_FORMAT = "phasepose.CameraCalibration"
 #: The version of the calibration file format written.
-CALIBRATION_VERSION = 1
-# Names of the lens parameters, in the order of the covariance matrix.
-_PARAMS = ("k1", "k2", "center_x_px", "center_y_px")
+CALIBRATION_VERSION = 2
+# Names of the lens parameters, in the order of the covariance matrix (version 1 files have
+# the first four: no prism).
+_PARAMS = ("k1", "k2", "center_x_px", "center_y_px", "s1", "s2")
 
 
 def half_diagonal(shape) -> float:
@@ -42,21 +48,27 @@ def half_diagonal(shape) -> float:
     return 0.5 * math.hypot(W, H)
 
 
-def radial_undistort(x_d, k1: float, k2: float, center, radius: float) -> np.ndarray:
-    """``x_u`` of observed positions ``x_d`` (..., 2), px (module docstring)."""
+def radial_undistort(x_d, k1: float, k2: float, center, radius: float, prism=(0.0, 0.0)) -> np.ndarray:
+    """``x_u`` of observed positions ``x_d`` (..., 2), px (module docstring); ``prism`` ``(s1, s2)``."""
     x_d = np.asarray(x_d, dtype=float)
     c = np.asarray(center, dtype=float)
     d = x_d - c
     r2 = np.sum(d * d, axis=-1, keepdims=True) / radius**2
-    return c + d * (1.0 + k1 * r2 + k2 * r2 * r2)
+    out = c + d * (1.0 + k1 * r2 + k2 * r2 * r2)
+    if prism[0] or prism[1]:
+        out = out + radius * r2 * np.asarray(prism, dtype=float)
+    return out
 
 
-def radial_distort(x_u, k1: float, k2: float, center, radius: float, *, tol: float = 1e-12,
+def radial_distort(x_u, k1: float, k2: float, center, radius: float, prism=(0.0, 0.0), *, tol: float = 1e-12,
                    max_iter: int = 50) -> np.ndarray:
     """``x_d`` of ideal positions ``x_u`` (..., 2), px: the inverse of :func:`radial_undistort`.
 
-    The radius ``r_d`` solves ``r_d (1 + k1 rho^2 + k2 rho^4) = r_u`` (Newton's method on
-    the radius alone: the map keeps the direction from the centre).
+    Without a prism the radius ``r_d`` solves ``r_d (1 + k1 rho^2 + k2 rho^4) = r_u``
+    (Newton's method on the radius alone: the radial map keeps the direction from the
+    centre). With one, ``x_d`` is the fixed point of ``x_d = R^-1(x_u - P(x_d))`` (``R`` the
+    radial map, ``P`` the prism term): ``P``'s derivative is ``2 |s| rho``, a few 1e-3 for any
+    real lens, so each pass gains that factor.
 
     Raises
     ------
@@ -65,6 +77,21 @@ def radial_distort(x_u, k1: float, k2: float, center, radius: float, *, tol: flo
         of a point: a distortion too strong for the field).
     """
     x_u = np.asarray(x_u, dtype=float)
+    if prism[0] or prism[1]:
+        s = np.asarray(prism, dtype=float)
+        if 2.0 * math.hypot(*s) * 4.0 >= 0.5:  # the contraction over rho <= 4
+            raise ValueError(f"the thin-prism distortion {tuple(prism)} is too large to invert (|s| < 0.06)")
+        c = np.asarray(center, dtype=float)
+        x = radial_distort(x_u, k1, k2, center, radius, tol=tol, max_iter=max_iter)
+        for _ in range(max_iter):
+            d = x - c
+            shift = s * (np.sum(d * d, axis=-1, keepdims=True) / radius)
+            x_new = radial_distort(x_u - shift, k1, k2, center, radius, tol=tol, max_iter=max_iter)
+            done = np.max(np.abs(x_new - x), initial=0.0) < 1e-10
+            x = x_new
+            if done:
+                break
+        return x
     c = np.asarray(center, dtype=float)
     d = x_u - c
     ru = np.sqrt(np.sum(d * d, axis=-1)) / radius
@@ -85,14 +112,16 @@ def radial_distort(x_u, k1: float, k2: float, center, radius: float, *, tol: flo
     return c + d * scale[..., None]
 
 
-def radial_jacobian(x_d, k1: float, k2: float, center, radius: float) -> np.ndarray:
-    """``d x_u / d x_d`` at observed positions ``x_d`` (..., 2): (..., 2, 2), symmetric."""
+def radial_jacobian(x_d, k1: float, k2: float, center, radius: float, prism=(0.0, 0.0)) -> np.ndarray:
+    """``d x_u / d x_d`` at observed positions ``x_d`` (..., 2): (..., 2, 2), symmetric without a prism."""
     x_d = np.asarray(x_d, dtype=float)
     d = x_d - np.asarray(center, dtype=float)
     r2 = np.sum(d * d, axis=-1) / radius**2
     f = 1.0 + k1 * r2 + k2 * r2 * r2
     df = (k1 + 2.0 * k2 * r2) * 2.0 / radius**2  # d f / d |d|^2 times 2
     J = f[..., None, None] * np.eye(2) + df[..., None, None] * d[..., :, None] * d[..., None, :]
+    if prism[0] or prism[1]:
+        J = J + (2.0 / radius) * np.asarray(prism, dtype=float)[:, None] * d[..., None, :]
     return J
 
 
@@ -108,15 +137,17 @@ def _finite(name: str, value) -> float:
 
 @dataclass(frozen=True)
 class CameraCalibration:
-    """The lens of a camera: radial distortion about a centre (``docs/method.md``, "Lens distortion").
+    """The lens of a camera: radial distortion about a centre and a thin prism (``docs/lens.md``).
 
     The map from an observed pixel position ``x_d`` to the ideal one ``x_u`` (both px from
     the image centre, ``docs/conventions.md``)::
 
-        x_u = c + (x_d - c) (1 + k1 rho^2 + k2 rho^4),    rho = |x_d - c| / radius_px
+        x_u = c + (x_d - c) (1 + k1 rho^2 + k2 rho^4) + radius_px rho^2 (s1, s2),
+        rho = |x_d - c| / radius_px
 
     ``k1 > 0`` is barrel distortion: a centred lens moves an ideal point near the corner
-    of the frame by about ``k1 * radius_px`` px towards the centre.
+    of the frame by about ``k1 * radius_px`` px towards the centre. The thin prism moves a
+    point at ``rho = 1`` by ``radius_px (s1, s2)`` px, along the same direction everywhere.
 
     Parameters
     ----------
@@ -130,16 +161,19 @@ class CameraCalibration:
     shape_px : (int, int), optional
         ``(H, W)`` of the frames the calibration is for, px; when given, images of another
         shape are refused (the image centre, and so the distortion centre, would move).
-    covariance : array_like (4, 4), optional
-        Covariance of ``(k1, k2, cx, cy)`` (dimensionless^2, px^2).
+    covariance : array_like (6, 6) or (4, 4), optional
+        Covariance of ``(k1, k2, cx, cy, s1, s2)`` (dimensionless^2, px^2); a 4 x 4 one is
+        that of ``(k1, k2, cx, cy)``, the prism taken as exact.
     frames : int
         Number of frames the calibration was estimated from (0: given by hand).
+    s1, s2 : float
+        Thin-prism coefficients, dimensionless (``|s| < 0.06``).
 
     Raises
     ------
     ValueError
         A value that is not a finite number, a non-positive radius, neither ``radius_px``
-        nor ``shape_px``, a covariance of the wrong shape.
+        nor ``shape_px``, a covariance of the wrong shape, a prism of ``|s| >= 0.06``.
 
     See Also
     --------
@@ -162,11 +196,18 @@ class CameraCalibration:
     shape_px: tuple[int, int] | None = None
     covariance: np.ndarray | None = field(default=None, compare=False)
     frames: int = 0
+    s1: float = 0.0
+    s2: float = 0.0
 
     def __post_init__(self):
         set_ = object.__setattr__
         set_(self, "k1", _finite("k1", self.k1))
         set_(self, "k2", _finite("k2", self.k2))
+        set_(self, "s1", _finite("s1", self.s1))
+        set_(self, "s2", _finite("s2", self.s2))
+        if math.hypot(self.s1, self.s2) >= 0.06:
+            raise ValueError(f"the thin prism (s1, s2) = ({self.s1}, {self.s2}) is too large (|s| < 0.06: a real "
+                             "lens has a few 1e-3)")
         c = tuple(self.center_px) if np.ndim(self.center_px) == 1 else ()
         if len(c) != 2:
             raise ValueError(f"center_px must be a pair (cx, cy) of px (got {self.center_px!r})")
@@ -187,8 +228,11 @@ class CameraCalibration:
         set_(self, "radius_px", r)
         if self.covariance is not None:
             cov = np.array(self.covariance, dtype=float)
-            if cov.shape != (4, 4) or not np.all(np.isfinite(cov)):
-                raise ValueError("covariance must be a finite 4 x 4 matrix of (k1, k2, cx, cy)")
+            if cov.shape not in ((4, 4), (6, 6)) or not np.all(np.isfinite(cov)):
+                raise ValueError("covariance must be a finite 6 x 6 matrix of (k1, k2, cx, cy, s1, s2) or 4 x 4 of "
+                                 "(k1, k2, cx, cy)")
+            if cov.shape == (4, 4):
+                cov = np.pad(cov, ((0, 2), (0, 2)))
             cov.setflags(write=False)
             set_(self, "covariance", cov)
         set_(self, "frames", int(self.frames))
@@ -211,6 +255,16 @@ class CameraCalibration:
         """Standard uncertainties of ``(cx, cy)`` (NaN without a covariance), px."""
         return (self._sigma(2), self._sigma(3))
 
+    @property
+    def prism(self) -> tuple[float, float]:
+        """The thin-prism coefficients ``(s1, s2)``, dimensionless."""
+        return (self.s1, self.s2)
+
+    @property
+    def sigma_prism(self) -> tuple[float, float]:
+        """Standard uncertainties of ``(s1, s2)`` (NaN without a covariance), dimensionless."""
+        return (self._sigma(4), self._sigma(5))
+
     def undistort(self, x_d) -> np.ndarray:
         """Ideal positions of observed ones.
 
@@ -224,7 +278,7 @@ class CameraCalibration:
         numpy.ndarray (..., 2)
             Ideal positions ``x_u``, px from the image centre.
         """
-        return radial_undistort(x_d, self.k1, self.k2, self.center_px, self.radius_px)
+        return radial_undistort(x_d, self.k1, self.k2, self.center_px, self.radius_px, self.prism)
 
     def distort(self, x_u) -> np.ndarray:
         """Observed positions of ideal ones (the inverse of :meth:`undistort`).
@@ -244,7 +298,7 @@ class CameraCalibration:
         ValueError
             The distortion is not invertible there.
         """
-        return radial_distort(x_u, self.k1, self.k2, self.center_px, self.radius_px)
+        return radial_distort(x_u, self.k1, self.k2, self.center_px, self.radius_px, self.prism)
 
     def jacobian(self, x_d) -> np.ndarray:
         """``d x_u / d x_d`` at observed positions.
@@ -257,9 +311,9 @@ class CameraCalibration:
         Returns
         -------
         numpy.ndarray (..., 2, 2)
-            The Jacobian (symmetric: a radial map), dimensionless.
+            The Jacobian (symmetric without a prism), dimensionless.
         """
-        return radial_jacobian(x_d, self.k1, self.k2, self.center_px, self.radius_px)
+        return radial_jacobian(x_d, self.k1, self.k2, self.center_px, self.radius_px, self.prism)
 
     def check_shape(self, shape) -> None:
         """Check that an image of ``shape`` can use this calibration.
@@ -291,10 +345,12 @@ class CameraCalibration:
         return {
             "format": CALIBRATION_FORMAT,
             "version": CALIBRATION_VERSION,
-            "model": "radial: x_u = c + (x_d - c) * (1 + k1 rho^2 + k2 rho^4), rho = |x_d - c| / radius_px; "
-                     "px from the image centre",
+            "model": "radial and thin prism: x_u = c + (x_d - c) * (1 + k1 rho^2 + k2 rho^4) + radius_px rho^2 "
+                     "(s1, s2), rho = |x_d - c| / radius_px; px from the image centre",
             "k1": self.k1,
             "k2": self.k2,
+            "s1": self.s1,
+            "s2": self.s2,
             "center_px": list(self.center_px),
             "radius_px": self.radius_px,
             "shape_px": None if self.shape_px is None else list(self.shape_px),
@@ -336,9 +392,10 @@ class CameraCalibration:
         if missing:
             raise ValueError(f"{source}: missing {', '.join(missing)}")
         try:
+            # version 1: no prism, a 4 x 4 covariance
             return cls(k1=data["k1"], k2=data["k2"], center_px=data["center_px"], radius_px=data["radius_px"],
                        shape_px=data.get("shape_px"), covariance=data.get("covariance"),
-                       frames=data.get("frames", 0))
+                       frames=data.get("frames", 0), s1=data.get("s1", 0.0), s2=data.get("s2", 0.0))
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{source}: {exc}") from None
 

@@ -39,8 +39,8 @@ from ._calibration import (
 )
 from ._coded import absolute_measurement, decode_stages, fine_fit
 from ._errors import PatternNotFoundError
-from ._lattice import LatticeFit, component_frequencies
 from ._geometry import local_pose
+from ._lattice import LatticeFit, component_frequencies
 from ._measurement import FieldModel, Measurement
 from ._patterns import MegarenaPattern
 from ._periodic import periodic_measurement, periodic_stages
@@ -57,12 +57,12 @@ __all__ = [
     "Stage",
     "fit_field_map",
     "kernel_weights",
-    "lens_field",
     "lens_called_for",
-    "lens_test",
+    "lens_field",
     "lens_misfit",
-    "measure_fitted",
+    "lens_test",
     "map_of_params",
+    "measure_fitted",
     "noise_gain",
     "pooled_lens_fit",
     "remap_maps",
@@ -85,43 +85,47 @@ _MAP_STEP = 8
 
 @dataclass(frozen=True)
 class FieldMap:
-    """``T(x_d) = S L(x_d)``: the radial lens ``L`` then a symmetric unimodular ``S`` (px -> px)."""
+    """``T(x_d) = S L(x_d)``: the lens ``L`` (radial and thin prism) then a symmetric unimodular ``S`` (px -> px)."""
 
     k1: float = 0.0
     k2: float = 0.0
     center: tuple[float, float] = (0.0, 0.0)
     radius: float = 1.0
     S: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(2))
+    prism: tuple[float, float] = (0.0, 0.0)
 
     @classmethod
     def of_calibration(cls, cal: CameraCalibration) -> FieldMap:
-        return cls(cal.k1, cal.k2, tuple(cal.center_px), cal.radius_px)
+        return cls(cal.k1, cal.k2, tuple(cal.center_px), cal.radius_px, prism=cal.prism)
 
     def forward(self, x_d) -> np.ndarray:
-        return radial_undistort(x_d, self.k1, self.k2, self.center, self.radius) @ self.S.T
+        return radial_undistort(x_d, self.k1, self.k2, self.center, self.radius, self.prism) @ self.S.T
 
     def inverse(self, x_r) -> np.ndarray:
         z = np.asarray(x_r, float) @ np.linalg.inv(self.S).T
-        return radial_distort(z, self.k1, self.k2, self.center, self.radius)
+        return radial_distort(z, self.k1, self.k2, self.center, self.radius, self.prism)
 
     def jacobian(self, x_d) -> np.ndarray:
-        return self.S @ radial_jacobian(x_d, self.k1, self.k2, self.center, self.radius)
+        return self.S @ radial_jacobian(x_d, self.k1, self.k2, self.center, self.radius, self.prism)
 
     @property
     def identity(self) -> bool:
-        return self.k1 == 0 and self.k2 == 0 and np.array_equal(self.S, np.eye(2))
+        return (self.k1 == 0 and self.k2 == 0 and self.prism[0] == 0 and self.prism[1] == 0
+                and np.array_equal(self.S, np.eye(2)))
 
 
-# The field model's parameters: p = [bx, by, M00, M01, M10, M11, cx, cy, k1, k2].
-_N_PARAMS = 10
-# Where (k1, k2, cx, cy), the order of CameraCalibration.covariance, are in p.
-_LENS_INDEX = [8, 9, 6, 7]
+# The field model's parameters: p = [bx, by, M00, M01, M10, M11, cx, cy, k1, k2, s1, s2].
+_N_PARAMS = 12
+# Where (k1, k2, cx, cy, s1, s2), the order of CameraCalibration.covariance, are in p.
+_LENS_INDEX = [8, 9, 6, 7, 10, 11]
+# The parameters of the radial lens alone (the prism held at its value).
+_RADIAL = np.arange(10)
 
 
 def _model(p, x_dq, wq, radius):
     """The field model's mean over each tile: at ``x_dq`` (n, Q, 2) with quadrature weights ``wq`` (Q,)."""
     M = p[2:6].reshape(2, 2)
-    return p[:2] + np.einsum("q,nqi->ni", wq, radial_undistort(x_dq, p[8], p[9], p[6:8], radius)) @ M.T
+    return p[:2] + np.einsum("q,nqi->ni", wq, radial_undistort(x_dq, p[8], p[9], p[6:8], radius, p[10:12])) @ M.T
 
 
 def _model_jacobian(p, x_dq, wq, radius):
@@ -132,11 +136,11 @@ def _model_jacobian(p, x_dq, wq, radius):
 
 
 def _point_jacobian(p, x_d, radius):
-    """d (b + M L(x_d)) / d p at points ``x_d`` (n, 2): (n, 2, 10)."""
+    """d (b + M L(x_d)) / d p at points ``x_d`` (n, 2): (n, 2, 12)."""
     n = len(x_d)
     M = p[2:6].reshape(2, 2)
     c = p[6:8]
-    L = radial_undistort(x_d, p[8], p[9], c, radius)
+    L = radial_undistort(x_d, p[8], p[9], c, radius, p[10:12])
     d = x_d - c
     r2 = np.sum(d * d, axis=1) / radius**2
     Jm = np.zeros((n, 2, _N_PARAMS))
@@ -144,10 +148,12 @@ def _point_jacobian(p, x_d, radius):
     Jm[:, 0, 2], Jm[:, 0, 3] = L[:, 0], L[:, 1]
     Jm[:, 1, 4], Jm[:, 1, 5] = L[:, 0], L[:, 1]
     # dL/dc = I - dL/dx_d
-    dLdc = np.eye(2) - radial_jacobian(x_d, p[8], p[9], c, radius)
+    dLdc = np.eye(2) - radial_jacobian(x_d, p[8], p[9], c, radius, p[10:12])
     Jm[:, :, 6:8] = M @ dLdc
     Jm[:, :, 8] = (d * r2[:, None]) @ M.T
     Jm[:, :, 9] = (d * (r2 * r2)[:, None]) @ M.T
+    Jm[:, :, 10] = radius * r2[:, None] * M[:, 0]
+    Jm[:, :, 11] = radius * r2[:, None] * M[:, 1]
     return Jm
 
 
@@ -157,7 +163,8 @@ def _whitened(cov):
     return np.linalg.inv(Lc)
 
 
-def fit_field_map(x_d, wq, y, cov, radius: float, *, lens: bool = True, p0=None, iterations: int = 20):
+def fit_field_map(x_d, wq, y, cov, radius: float, *, lens: bool = True, prism: bool = True, p0=None,
+                  iterations: int = 20):
     """Weighted least-squares fit of ``y = b + M L(x_d)`` (module docstring).
 
     Parameters
@@ -175,20 +182,22 @@ def fit_field_map(x_d, wq, y, cov, radius: float, *, lens: bool = True, p0=None,
         The normalising radius, px.
     lens : bool
         Fit ``k1, k2`` and the centre; False: the affine part alone.
-    p0 : numpy.ndarray (10,), optional
+    prism : bool
+        With ``lens``: fit the thin prism ``s1, s2`` too (else held at ``p0``'s).
+    p0 : numpy.ndarray (12,), optional
         Start.
 
     Returns
     -------
-    p : numpy.ndarray (10,)
-        ``[bx, by, M00, M01, M10, M11, cx, cy, k1, k2]``.
-    cov_p : numpy.ndarray (10, 10)
+    p : numpy.ndarray (12,)
+        ``[bx, by, M00, M01, M10, M11, cx, cy, k1, k2, s1, s2]``.
+    cov_p : numpy.ndarray (12, 12)
         Its covariance, scaled by the reduced chi-square when that exceeds 1 (a misfit the
         tiles' noise does not explain widens the uncertainty).
     """
     Wt = _whitened(cov)
-    p = np.array([0, 0, 1, 0, 0, 1, 0, 0, 0, 0], float) if p0 is None else np.array(p0, float)
-    free = np.arange(_N_PARAMS) if lens else np.arange(6)
+    p = np.array([0, 0, 1, 0, 0, 1, 0, 0, 0, 0, 0, 0], float) if p0 is None else np.array(p0, float)
+    free = (np.arange(_N_PARAMS) if prism else _RADIAL) if lens else np.arange(6)
     prior_w = 1.0 / (_CENTER_PRIOR * radius)
     for _ in range(iterations):
         r = np.einsum("nij,nj->ni", Wt, y - _model(p, x_d, wq, radius)).ravel()
@@ -222,7 +231,7 @@ def _polar(M):
 def map_of_params(p, radius: float) -> FieldMap:
     """The :class:`FieldMap` of the fitted parameters (the symmetric unimodular part of ``M``)."""
     _, _, S = _polar(p[2:6].reshape(2, 2))
-    return FieldMap(float(p[8]), float(p[9]), (float(p[6]), float(p[7])), radius, S)
+    return FieldMap(float(p[8]), float(p[9]), (float(p[6]), float(p[7])), radius, S, (float(p[10]), float(p[11])))
 
 
 def _nonrigid(T: FieldMap, T0: FieldMap, pts) -> np.ndarray:
@@ -430,8 +439,8 @@ class LensResult:
     def calibration(self) -> CameraCalibration:
         """The lens part as a :class:`~phasepose.CameraCalibration` (with its covariance)."""
         T = self.field_map
-        return CameraCalibration(T.k1, T.k2, T.center, T.radius,
-                                 covariance=self.cov_params[np.ix_(_LENS_INDEX, _LENS_INDEX)], frames=1)
+        return CameraCalibration(T.k1, T.k2, T.center, T.radius, covariance=self.cov_params[np.ix_(_LENS_INDEX, _LENS_INDEX)],
+                                 frames=1, s1=T.prism[0], s2=T.prism[1])
 
 
 def _prepare(image, pattern, calibration, opts):
@@ -460,7 +469,7 @@ _MAP_CACHE_SIZE = 4
 
 def _cached_maps(T: FieldMap, shape):
     """``(maps for cv2.remap in fixed point, kernel weights at a sample of them, valid)`` of ``T``."""
-    key = (T.k1, T.k2, T.center, T.radius, T.S.tobytes(), tuple(shape))
+    key = (T.k1, T.k2, T.center, T.radius, T.prism, T.S.tobytes(), tuple(shape))
     hit = _MAP_CACHE.get(key)
     if hit is None:
         mx32, my32, mx, my, valid = remap_maps(T, shape)
@@ -592,7 +601,7 @@ def lens_test(image, st: Stage, shape) -> tuple[float, float] | None:
     """
     rows, cols = st.region
     H, W = rows.stop - rows.start, cols.stop - cols.start
-    side = int(round(_LENS_TEST_PERIODS * 2 * math.pi / st.fit.kappa))
+    side = round(_LENS_TEST_PERIODS * 2 * math.pi / st.fit.kappa)
     if 3 * side > min(H, W):
         return None
     r0s = np.linspace(0, H - side, 3).round().astype(int)
@@ -750,7 +759,7 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
         cov_lens = np.zeros((_N_PARAMS, _N_PARAMS))
         if calibration.covariance is not None:
             cov_lens[np.ix_(_LENS_INDEX, _LENS_INDEX)] = calibration.covariance
-        p = np.array([0, 0, 1, 0, 0, 1, *T.center, T.k1, T.k2], float)
+        p = np.array([0, 0, 1, 0, 0, 1, *T.center, T.k1, T.k2, *T.prism], float)
         if not affine:
             # the resampled image measured with the lattice fit's own field model: a tilted
             # target is affine once the lens is taken out
@@ -819,7 +828,7 @@ def lens_field_model(J: np.ndarray, T: FieldMap, cov_p: np.ndarray) -> FieldMode
     at the raw centre (um/px), its stretch, and the lens (k1, k2, centre) with its covariance."""
     lp = local_pose(J)
     lens = CameraCalibration(T.k1, T.k2, T.center, T.radius, covariance=cov_p[np.ix_(_LENS_INDEX, _LENS_INDEX)],
-                             frames=1)
+                             frames=1, s1=T.prism[0], s2=T.prism[1])
     nan2 = ((math.nan, math.nan), (math.nan, math.nan))
     return FieldModel(model="lens", jacobian_um_per_px=tuple(map(tuple, np.asarray(J, float).tolist())),
                       sigma_jacobian_um_per_px=nan2, anisotropy=lp.anisotropy, shear=lp.shear,
@@ -827,7 +836,7 @@ def lens_field_model(J: np.ndarray, T: FieldMap, cov_p: np.ndarray) -> FieldMode
 
 
 def _field_error_jacobian(p, radius, shape) -> np.ndarray:
-    """How an error of the field's parameters moves the reported pose (4 x 10).
+    """How an error of the field's parameters moves the reported pose (4 x 12).
 
     A change ``dT`` of the map moves the reported centre by its value at the raw centre
     less the similarity that the rigid fit of the resampled image takes up (fitted over
@@ -842,7 +851,7 @@ def _field_error_jacobian(p, radius, shape) -> np.ndarray:
     T0 = map_of_params(p, radius)
     E = np.zeros((4, _N_PARAMS))
     h = 1e-3
-    steps = np.array([h, h, h * 1e-3, h * 1e-3, h * 1e-3, h * 1e-3, 1e-2, 1e-2, 1e-6, 1e-6])
+    steps = np.array([h, h, h * 1e-3, h * 1e-3, h * 1e-3, h * 1e-3, 1e-2, 1e-2, 1e-6, 1e-6, 1e-6, 1e-6])
     for k in range(_N_PARAMS):
         cols = []
         for sgn in (1, -1):
@@ -862,7 +871,7 @@ def _field_error_jacobian(p, radius, shape) -> np.ndarray:
 
 @limited_blas
 def pooled_lens_fit(points, radius: float, iterations: int = 30):
-    """One lens (k1, k2, centre) over several frames, each with its own affine part.
+    """One lens (k1, k2, centre, thin prism) over several frames, each with its own affine part.
 
     Parameters
     ----------
@@ -873,29 +882,32 @@ def pooled_lens_fit(points, radius: float, iterations: int = 30):
 
     Returns
     -------
-    lens : numpy.ndarray (4,)
-        ``(k1, k2, cx, cy)``.
-    cov : numpy.ndarray (4, 4)
+    lens : numpy.ndarray (6,)
+        ``(k1, k2, cx, cy, s1, s2)``.
+    cov : numpy.ndarray (6, 6)
         Its covariance (scaled by the reduced chi-square when above 1).
     """
     F = len(points)
-    n = 4 + 6 * F
+    nl = len(_LENS_INDEX)
+    n = nl + 6 * F
     p = np.zeros(n)
     for f in range(F):
-        p[4 + 6 * f: 10 + 6 * f] = [0, 0, 1, 0, 0, 1]
+        p[nl + 6 * f: nl + 6 + 6 * f] = [0, 0, 1, 0, 0, 1]
     whit = [_whitened(pt[3]) for pt in points]
     prior_w = 1.0 / (_CENTER_PRIOR * radius)
+    lens_at = np.array(_LENS_INDEX)  # where each lens parameter sits in one frame's p
 
     def system(p):
         rows, rs = [], []
         for f, (x_d, wq, y, _) in enumerate(points):
-            q = np.concatenate([p[4 + 6 * f: 10 + 6 * f], p[2:4], p[0:2]])
+            q = np.zeros(_N_PARAMS)
+            q[:6] = p[nl + 6 * f: nl + 6 + 6 * f]
+            q[lens_at] = p[:nl]
             r = np.einsum("nij,nj->ni", whit[f], y - _model(q, x_d, wq, radius)).ravel()
             Jq = np.einsum("nij,njk->nik", whit[f], _model_jacobian(q, x_d, wq, radius)).reshape(-1, _N_PARAMS)
             A = np.zeros((len(r), n))
-            A[:, 4 + 6 * f: 10 + 6 * f] = Jq[:, :6]
-            A[:, 2:4] = Jq[:, 6:8]
-            A[:, 0:2] = Jq[:, 8:10]
+            A[:, nl + 6 * f: nl + 6 + 6 * f] = Jq[:, :6]
+            A[:, :nl] = Jq[:, lens_at]
             rows.append(A)
             rs.append(r)
         prior = np.zeros((2, n))
@@ -908,10 +920,10 @@ def pooled_lens_fit(points, radius: float, iterations: int = 30):
         A, r = system(p)
         step, *_ = np.linalg.lstsq(A, r, rcond=None)
         p += step
-        if np.max(np.abs(step[2:4])) < 1e-9 and np.max(np.abs(step[:2])) < 1e-12:
+        if np.max(np.abs(step[2:4])) < 1e-9 and np.max(np.abs(step[[0, 1, 4, 5]])) < 1e-12:
             break
     A, r = system(p)
     dof = max(len(r) - 2 - n, 1)
     chi2 = float(r[:-2] @ r[:-2]) / dof
     cov = np.linalg.inv(A.T @ A) * max(chi2, 1.0)
-    return p[[0, 1, 2, 3]], cov[:4, :4]
+    return p[:nl], cov[:nl, :nl]

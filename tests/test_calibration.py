@@ -64,7 +64,7 @@ def test_calibration_validation():
         phasepose.CameraCalibration(center_px=(1.0,), radius_px=100.0)
     with pytest.raises(ValueError, match="radius_px must be positive"):
         phasepose.CameraCalibration(radius_px=-1.0)
-    with pytest.raises(ValueError, match="covariance must be a finite 4 x 4"):
+    with pytest.raises(ValueError, match="covariance must be a finite 6 x 6"):
         phasepose.CameraCalibration(radius_px=100.0, covariance=np.eye(3))
     with pytest.raises(ValueError, match="shape_px must be a pair"):
         phasepose.CameraCalibration(shape_px=(10.5, 20))
@@ -78,13 +78,13 @@ def test_save_load_round_trip_and_errors(tmp_path, calibration):
     np.testing.assert_array_equal(back.covariance, calibration.covariance)
     assert back.frames == 3 and back.shape_px == SHAPE
     d = json.loads(p.read_text())
-    assert d["format"] == "phasepose.CameraCalibration" and d["version"] == 1
+    assert d["format"] == "phasepose.CameraCalibration" and d["version"] == 2
     # malformed files name the problem
     for data, match in (({"k1": 0.1}, "not a phasepose camera calibration"),
                         ({**d, "version": 99}, "newer than this phasepose reads"),
                         ({k: v for k, v in d.items() if k != "k2"}, "missing k2"),
                         ({**d, "k1": "big"}, "k1 must be a number"),
-                        ({**d, "covariance": [[1, 2]]}, "covariance must be a finite 4 x 4")):
+                        ({**d, "covariance": [[1, 2]]}, "covariance must be a finite 6 x 6")):
         bad = tmp_path / "bad.json"
         bad.write_text(json.dumps(data))
         with pytest.raises(ValueError, match=match):
