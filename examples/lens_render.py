@@ -1,7 +1,8 @@
 """Renders of a dot lattice through a lens and an affine map, with the exact truth (a test oracle).
 
 Every pixel centre ``x_d`` (px from the image centre) is mapped to the ideal position
-``x_u = c + (x_d - c)(1 + k1 rho^2 + k2 rho^4)`` (docs/method.md, "Lens distortion"), then to
+``x_u = c + (x_d - c)(1 + k1 rho^2 + k2 rho^4) + r_n rho^2 (s1, s2)`` (docs/lens.md: the
+radial terms and a thin prism), then to
 the pattern point ``p = p0 + s R(theta)^T (I + E) x_u`` (``E`` a symmetric strain: shear
 and anisotropic scale), where the pattern is evaluated analytically: square dots of side
 ``a`` blurred by a Gaussian of ``blur_um``, each present or not as the pattern says
@@ -33,6 +34,7 @@ class Field:
     k2: float = 0.0
     lens_center_px: tuple[float, float] = (0.0, 0.0)
     radius_px: float | None = None
+    prism: tuple[float, float] = (0.0, 0.0)  # (s1, s2)
 
     def radius(self, shape) -> float:
         return self.radius_px if self.radius_px is not None else 0.5 * math.hypot(shape[0], shape[1])
@@ -41,7 +43,7 @@ class Field:
         c = np.asarray(self.lens_center_px, float)
         d = np.asarray(x_d, float) - c
         r2 = np.sum(d * d, axis=-1, keepdims=True) / self.radius(shape) ** 2
-        return c + d * (1 + self.k1 * r2 + self.k2 * r2 * r2)
+        return c + d * (1 + self.k1 * r2 + self.k2 * r2 * r2) + self.radius(shape) * r2 * np.asarray(self.prism, float)
 
     def affine(self) -> np.ndarray:
         """``dp / dx_u``, um/px."""

@@ -59,7 +59,9 @@ __all__ = [
     "kernel_weights",
     "lens_called_for",
     "lens_field",
+    "lens_fits",
     "lens_misfit",
+    "lens_misfits",
     "lens_test",
     "map_of_params",
     "measure_fitted",
@@ -565,13 +567,18 @@ def _tile_points(st: Stage, T: FieldMap, arr32, user_mask, sat_mask):
 # the corners by 0.005 px moves the centre point by ~0.0004 px at a centre 100 px off.
 LENS_TEST_Z = 5.0
 LENS_TEST_MIN_CORNER_PX = 0.005
-# ... and the nine tiles must lie on a lens and affine map: measured against the rigid or
+# ... and the nine tiles must lie on a lens and affine map, within an absolute bound or a
+# share of their misfit to the best affine map. Absolute: measured against the rigid or
 # affine fit (a plane wave over each tile), a lens moving the corners by 2 px biases a
 # corner tile of 8 periods by ~0.006 px through its curvature, so the bound is looser than
-# that of the lens path's own, converged tiles (LENS_MAX_MISFIT_PX); a field that no lens
-# describes (a pixel size varying across the field, the shared real image's) leaves them
-# 0.2 px or more off, and is not sent down the lens path at all.
+# that of the lens path's own, converged tiles (LENS_MAX_MISFIT_PX). Relative: a real
+# target's own errors, dust and JPEG leave small tiles a few 0.01 px off any smooth map
+# (the shared real image's nine: 0.08 px from the lens map, 2.2 px from the affine one, a
+# share of 0.04; with its missing dots, decoded: 0.4 of 2.9, 0.14); with 18 numbers for 12
+# parameters the share is loose, the lens path's own tiles decide (LENS_MAX_MISFIT_SHARE).
+# This only spares the lens path's cost where the field is plainly no lens.
 LENS_TEST_MAX_MISFIT_PX = 0.03
+LENS_TEST_MAX_MISFIT_SHARE = 0.25
 _LENS_TEST_PERIODS = 8.0
 # Tiles of the 3 x 3 that must be measured, and the least share of valid pixels in each (a
 # coded target's missing dots mask up to about half of a small tile)
@@ -579,7 +586,7 @@ _LENS_TEST_MIN_TILES = 7
 _LENS_TEST_MIN_VALID = 0.25
 
 
-def lens_test(image, st: Stage, shape) -> tuple[float, float] | None:
+def lens_test(image, st: Stage, shape) -> tuple[float, float, float, float] | None:
     """The test statistic of ``field="auto"`` for a lens (comment above).
 
     Parameters
@@ -593,11 +600,11 @@ def lens_test(image, st: Stage, shape) -> tuple[float, float] | None:
 
     Returns
     -------
-    (z, corner_px, misfit_px) or None
+    (z, corner_px, misfit_px, affine_misfit_px) or None
         The z-score of the centred radial term, its displacement at the frame's corners
-        (``|k1| r_n``, px), and the rms misfit of the tiles to the whole lens and affine map
-        (its centre free) beyond their noise, px; None where the field is too small for
-        the 3 x 3 tiles.
+        (``|k1| r_n``, px), the rms misfit of the tiles to the whole lens and affine map
+        (its centre and prism free) beyond their noise, px, and that to the best affine map
+        alone, px; None where the field is too small for the 3 x 3 tiles.
     """
     rows, cols = st.region
     H, W = rows.stop - rows.start, cols.stop - cols.start
@@ -636,11 +643,31 @@ def lens_test(image, st: Stage, shape) -> tuple[float, float] | None:
     # the same tiles fitted with the whole lens and affine map (centre free): a field that is
     # not a radial distortion leaves them far off it
     q = _tile_quadrature(tp)
-    try:
-        p, _ = fit_field_map(q, _GL_WEIGHTS, tp.positions, tp.cov, radius, lens=True)
-    except (np.linalg.LinAlgError, ValueError):
-        return z, abs(k1) * radius, math.inf
-    return z, abs(k1) * radius, _excess_rms(_model(p, q, _GL_WEIGHTS, radius) - tp.positions, tp.cov)
+    return (z, abs(k1) * radius, *_misfits(q, _GL_WEIGHTS, tp.positions, tp.cov, radius))
+
+
+def _misfits(q, wq, y, cov, radius, p=None) -> tuple[float, float]:
+    """Excess rms misfits (px) of tile points to the lens and affine map (``p``, or fitted)
+    and to the best affine map alone (inf where a fit fails)."""
+    out = []
+    for lens in (True, False):
+        try:
+            if not lens or p is None:
+                p_fit, _ = fit_field_map(q, wq, y, cov, radius, lens=lens)
+            else:
+                p_fit = p
+            out.append(_excess_rms(_model(p_fit, q, wq, radius) - y, cov))
+        except (np.linalg.LinAlgError, ValueError):
+            out.append(math.inf)
+    return out[0], out[1]
+
+
+def lens_fits(misfit: float, affine_misfit: float, bound_px: float, share: float) -> bool:
+    """Whether tiles that lie ``misfit`` px off a lens and affine map, ``affine_misfit`` px off
+    the best affine map, are described by the lens: within ``bound_px``, or within ``share``
+    of the affine misfit (the lens takes up all but ``share**2`` of the variance of the
+    field's departure from an affine map)."""
+    return math.isfinite(misfit) and (misfit <= bound_px or misfit <= share * affine_misfit)
 
 
 def lens_called_for(image, st: Stage) -> bool:
@@ -653,7 +680,7 @@ def lens_called_for(image, st: Stage) -> bool:
     arr = np.asarray(image)
     t = lens_test(arr, st, arr.shape[:2])
     return (t is not None and t[0] > LENS_TEST_Z and t[1] > LENS_TEST_MIN_CORNER_PX
-            and t[2] <= LENS_TEST_MAX_MISFIT_PX)
+            and lens_fits(t[2], t[3], LENS_TEST_MAX_MISFIT_PX, LENS_TEST_MAX_MISFIT_SHARE))
 
 
 def measure_fitted(image, pattern, options: dict) -> Measurement:
@@ -681,27 +708,38 @@ def measure_fitted(image, pattern, options: dict) -> Measurement:
         # leaves too few tiles): the affine measurement stands, as without the test
         log.warning("the field is not affine, but no lens describes it (%s): the affine model is the result", err)
         return st.measurement
-    misfit = lens_misfit(res)
-    if misfit > LENS_MAX_MISFIT_PX:
-        log.warning("the field is not affine, but a lens leaves the tiles %.3f px rms off: the affine model is the "
-                    "result", misfit)
+    misfit, affine_misfit = lens_misfits(res)
+    if not lens_fits(misfit, affine_misfit, LENS_MAX_MISFIT_PX, LENS_MAX_MISFIT_SHARE):
+        log.warning("the field is not affine, but a lens leaves the tiles %.3f px rms off (%.3f px off an affine "
+                    "map): the affine model is the result", misfit, affine_misfit)
         return st.measurement
     return res.measurement
 
 
-# Largest rms misfit of the tiles to the lens and affine map for field="auto" to report the
-# lens: beyond it the field is not a radial distortion (a pixel size that varies over the
-# field, a warped target) and the map extrapolated to the image centre is not to be
-# trusted; the lens's own tiles on the renders of examples/benchmark_lens.py fit it to a
-# few 1e-4 px.
+# Largest rms misfit of the lens path's tiles to the lens and affine map for field="auto"
+# to report the lens, absolute or as a share of their misfit to the best affine map:
+# beyond both the field is not a lens (a pixel size that varies over the field, a warped
+# target) and the map extrapolated to the image centre is not to be trusted. The lens's
+# own tiles on the renders of examples/benchmark_lens.py fit it to a few 1e-4 px; a real
+# target's own errors, dust and JPEG leave tiles of 12 periods a few 0.01 px off any
+# smooth map (the shared real image's: 0.05 px, against 1.5-1.65 px off the best affine
+# map, a share of 0.03-0.04). A share of 0.1 asks the lens to take up 99 % of the variance
+# of the field's departure from an affine map; a field of the two quadratic terms no lens
+# makes (x^2 - y^2, -2 x y), moving the corners by 2 px, leaves a share of 0.5.
 LENS_MAX_MISFIT_PX = 0.01
+LENS_MAX_MISFIT_SHARE = 0.1
 
 
 def lens_misfit(res: LensResult) -> float:
     """RMS distance of the tiles from the lens and affine map fitted to them, px, less the
     part their own noise explains (their covariance's trace)."""
+    return lens_misfits(res)[0]
+
+
+def lens_misfits(res: LensResult) -> tuple[float, float]:
+    """:func:`lens_misfit`, and the same for the best affine map fitted to the tiles, px."""
     q, wq, y, cov = res.tile_points
-    return _excess_rms(_model(res.params, q, wq, res.field_map.radius) - y, cov)
+    return _misfits(q, wq, y, cov, res.field_map.radius, res.params)
 
 
 def _excess_rms(r: np.ndarray, cov: np.ndarray) -> float:

@@ -4,7 +4,8 @@ The map from an observed pixel to the pattern (docs/conventions.md, "The field m
 pixel coordinates ``x`` in px relative to the image centre:
 
 1. lens (a :class:`Distortion` of the camera): observed ``x_d`` to ideal ``x_u``,
-   ``x_u = c + (x_d - c) (1 + k1 rho^2 + k2 rho^4)``, ``rho = |x_d - c| / r_n``;
+   ``x_u = c + (x_d - c) (1 + k1 rho^2 + k2 rho^4) + r_n rho^2 (s1, s2)``,
+   ``rho = |x_d - c| / r_n`` (radial terms and a thin prism);
 2. pixel pitch: camera point ``X = s diag(1/sqrt(a), sqrt(a)) x_u`` (um), ``s`` the
    camera's ``pixel_size_um`` (the geometric mean of the two pitches) and ``a`` its
    ``pixel_aspect`` (row pitch over column pitch);
@@ -56,13 +57,17 @@ def _pair(name, value, unit):
 
 @dataclass(frozen=True)
 class Distortion:
-    """Radial lens distortion about a centre: the map from observed to ideal pixels.
+    """Lens distortion about a centre: the map from observed to ideal pixels.
 
-    ``x_u = c + (x_d - c) (1 + k1 rho^2 + k2 rho^4)``, ``rho = |x_d - c| / radius_px``, with
-    ``x_d`` the observed and ``x_u`` the ideal (undistorted) pixel position, both in px
-    relative to the image centre (docs/conventions.md, "The field model"). ``k1 > 0`` is
-    barrel distortion: observed points lie closer to the centre than ideal ones; a centred
-    lens moves an ideal point at the frame's corner by about ``k1 * radius_px`` px.
+    ``x_u = c + (x_d - c) (1 + k1 rho^2 + k2 rho^4) + radius_px rho^2 (s1, s2)``,
+    ``rho = |x_d - c| / radius_px``, with ``x_d`` the observed and ``x_u`` the ideal
+    (undistorted) pixel position, both in px relative to the image centre
+    (docs/conventions.md, "The field model"; the same map as ``phasepose.CameraCalibration``).
+    ``k1 > 0`` is barrel distortion: observed points lie closer to the centre than ideal
+    ones; a centred lens moves an ideal point at the frame's corner by about
+    ``k1 * radius_px`` px. ``(s1, s2)`` is a thin prism (a tilted lens element or sensor):
+    a point at ``rho = 1`` moves by ``radius_px (s1, s2)`` px, along one direction
+    everywhere.
 
     Parameters
     ----------
@@ -76,6 +81,8 @@ class Distortion:
         Normalising radius ``r_n``, px (``> 0``). ``None``: the frame's half-diagonal
         ``0.5 * hypot(W, H)``, resolved (and stored) when a :class:`synth.Camera` of a known
         shape is built with this distortion, so that it never changes silently.
+    s1, s2 : float
+        Thin-prism coefficients, dimensionless, ``|s| < 0.06``.
 
     Raises
     ------
@@ -94,11 +101,17 @@ class Distortion:
     k2: float = 0.0
     center_px: tuple = (0.0, 0.0)
     radius_px: float | None = None
+    s1: float = 0.0
+    s2: float = 0.0
 
     def __post_init__(self):
         set_ = lambda name, v: object.__setattr__(self, name, v)
         set_("k1", _finite("distortion k1", self.k1, -K_MAX, K_MAX))
         set_("k2", _finite("distortion k2", self.k2, -K_MAX, K_MAX))
+        set_("s1", _finite("distortion s1", self.s1, -0.06, 0.06))
+        set_("s2", _finite("distortion s2", self.s2, -0.06, 0.06))
+        if math.hypot(self.s1, self.s2) >= 0.06:
+            raise ValueError(f"distortion prism (s1, s2) = ({self.s1}, {self.s2}) must have |s| < 0.06")
         set_("center_px", _pair("distortion center_px", self.center_px, "px"))
         if self.radius_px is not None:
             r = _finite("distortion radius_px", self.radius_px, unit="px")
@@ -151,8 +164,8 @@ class Distortion:
         Parameters
         ----------
         d : dict
-            ``k1``, ``k2`` (dimensionless), ``center_px`` (px, two numbers) and
-            ``radius_px`` (px or ``None``); missing keys take the defaults.
+            ``k1``, ``k2``, ``s1``, ``s2`` (dimensionless), ``center_px`` (px, two numbers)
+            and ``radius_px`` (px or ``None``); missing keys take the defaults.
 
         Returns
         -------
@@ -165,20 +178,24 @@ class Distortion:
         """
         if not isinstance(d, dict):
             raise ValueError(f"a distortion must be a dict with k1, k2, center_px, radius_px (got {d!r})")  # noqa: TRY004
-        unknown = sorted(set(d) - {"k1", "k2", "center_px", "radius_px"})
+        unknown = sorted(set(d) - {"k1", "k2", "center_px", "radius_px", "s1", "s2"})
         if unknown:
-            raise ValueError(f"unknown distortion key(s) {unknown}; known: k1, k2, center_px, radius_px")
+            raise ValueError(f"unknown distortion key(s) {unknown}; known: k1, k2, center_px, radius_px, s1, s2")
         return cls(**d)
 
     def to_dict(self) -> dict:
-        """The four parameters as plain Python values (JSON-ready).
+        """The parameters as plain Python values (JSON-ready).
 
         Returns
         -------
         dict
-            ``k1``, ``k2``, ``center_px`` (a list, px) and ``radius_px`` (px or ``None``).
+            ``k1``, ``k2``, ``center_px`` (a list, px), ``radius_px`` (px or ``None``), and
+            ``s1``, ``s2`` where the prism is not nil.
         """
-        return {"k1": self.k1, "k2": self.k2, "center_px": list(self.center_px), "radius_px": self.radius_px}
+        d = {"k1": self.k1, "k2": self.k2, "center_px": list(self.center_px), "radius_px": self.radius_px}
+        if self.s1 or self.s2:
+            d.update(s1=self.s1, s2=self.s2)
+        return d
 
     # ------------------------------------------------------------------ the map
     def resolved(self, shape) -> Distortion:
@@ -196,7 +213,7 @@ class Distortion:
         if self.radius_px is not None:
             return self
         h, w = shape
-        return Distortion(self.k1, self.k2, self.center_px, 0.5 * math.hypot(w, h))
+        return Distortion(self.k1, self.k2, self.center_px, 0.5 * math.hypot(w, h), self.s1, self.s2)
 
     def _radius(self):
         if self.radius_px is None:
@@ -228,7 +245,10 @@ class Distortion:
         d = x - np.asarray(self.center_px)
         r2 = (d[..., 0] ** 2 + d[..., 1] ** 2) / self._radius() ** 2
         f = 1.0 + r2 * (self.k1 + self.k2 * r2)
-        return np.asarray(self.center_px) + d * f[..., None]
+        out = np.asarray(self.center_px) + d * f[..., None]
+        if self.s1 or self.s2:
+            out = out + self._radius() * r2[..., None] * np.array([self.s1, self.s2])
+        return out
 
     def jacobian(self, x_d) -> np.ndarray:
         """``d x_u / d x_d`` at observed positions (closed form).
@@ -252,6 +272,8 @@ class Distortion:
         out = df[..., None, None] * d[..., :, None] * d[..., None, :]
         out[..., 0, 0] += f
         out[..., 1, 1] += f
+        if self.s1 or self.s2:  # d (r_n rho^2 s) / d x_d = 2 s d^T / r_n
+            out += (2.0 / self._radius()) * np.array([self.s1, self.s2])[:, None] * d[..., None, :]
         return out
 
     def check_frame(self, shape) -> None:
@@ -274,7 +296,8 @@ class Distortion:
         cx, cy = self.center_px
         r_far = max(math.hypot(sx * (w / 2.0) - cx, sy * (h / 2.0) - cy) for sx in (-1, 1) for sy in (-1, 1))
         rho2 = np.linspace(0.0, (r_far / self._radius()) ** 2, 2001)
-        slope = 1.0 + 3.0 * self.k1 * rho2 + 5.0 * self.k2 * rho2**2
+        # the prism's derivative, 2 |s| rho, can only take from the radial slope
+        slope = 1.0 + 3.0 * self.k1 * rho2 + 5.0 * self.k2 * rho2**2 - 2.0 * math.hypot(self.s1, self.s2) * np.sqrt(rho2)
         if slope.min() <= 0.05:
             raise ValueError(f"distortion k1={self.k1}, k2={self.k2} (radius_px={self.radius_px}) folds the image "
                              f"over within the frame {tuple(shape)} (1 + 3 k1 rho^2 + 5 k2 rho^4 reaches "
@@ -359,7 +382,8 @@ class FieldMap:
         self.offset = -(rt @ np.array([x_um, y_um]))
         lens = camera.distortion
         # A lens with no coefficients is the identity, whatever its centre.
-        self.lens = None if lens is None or (lens.k1 == 0.0 and lens.k2 == 0.0) else lens
+        self.lens = None if lens is None or (lens.k1 == 0.0 and lens.k2 == 0.0 and lens.s1 == 0.0 and lens.s2 == 0.0) \
+            else lens
         self.rigid = self.lens is None and tilt == (0.0, 0.0) and a == 1.0
 
     def ideal(self, xd, yd):

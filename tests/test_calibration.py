@@ -27,14 +27,14 @@ LENS_CENTER = (-30.0, 25.0)
 K1 = lr.lens_for_corner_shift(2.0, SHAPE, LENS_CENTER)
 
 
-def _frames(n, seed, noise=20.0):
+def _frames(n, seed, noise=20.0, prism=(0.0, 0.0)):
     """Frames through one lens at different poses, each with its own shear and anisotropy."""
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n):
         fld = lr.Field(center_um=tuple(rng.uniform(0, 9, 2)), theta=rng.uniform(-0.7, 0.7), pixel_um=1.0,
                        strain=lr.strain(rng.uniform(-0.004, 0.004), rng.uniform(-0.003, 0.003), rng.uniform(0, 3)),
-                       k1=K1, lens_center_px=LENS_CENTER)
+                       k1=K1, lens_center_px=LENS_CENTER, prism=prism)
         out.append((lr.render(PERIODIC, fld, SHAPE, noise=noise, rng=rng), fld))
     return out
 
@@ -109,6 +109,34 @@ def test_calibrate_recovers_the_lens_within_its_sigma(calibration):
     for k in range(2):
         assert abs(cal.center_px[k] - LENS_CENTER[k]) < 4 * cal.sigma_center_px[k]
     assert 0 < cal.sigma_k1 < 0.02 * K1 and max(cal.sigma_center_px) < 2.0
+    assert np.all(np.abs(cal.prism) < 4 * np.array(cal.sigma_prism))  # none in the renders
+
+
+def test_calibrate_recovers_a_thin_prism_and_the_file_keeps_it(tmp_path):
+    # a prism that moves a point at r_n by (-0.5, 1.0) px (the shared real image's is about
+    # (-0.7, 1.4) px, docs/lens.md)
+    prism = (-0.5 / 250.0, 1.0 / 250.0)
+    frames = _frames(2, seed=12, prism=prism)
+    cal = phasepose.calibrate(np.array([f for f, _ in frames]), PERIODIC)
+    for k in range(2):
+        assert abs(cal.prism[k] - prism[k]) < 4 * cal.sigma_prism[k], (cal.prism, cal.sigma_prism)
+    assert abs(cal.k1 - K1) < 4 * cal.sigma_k1
+    cal.save(tmp_path / "cal.json")
+    back = phasepose.CameraCalibration.load(tmp_path / "cal.json")
+    assert back.prism == cal.prism and back.covariance.shape == (6, 6)
+    img, fld = frames[0]
+    d = np.subtract(phasepose.measure(img, PERIODIC, calibration=back).center_um, fld.truth(SHAPE)[0])
+    assert np.hypot(*(d - 9.0 * np.round(d / 9.0))) < 0.003
+
+
+def test_version_1_files_are_read_as_a_lens_without_prism(tmp_path):
+    v1 = {"format": "phasepose.CameraCalibration", "version": 1, "k1": 0.003, "k2": 0.0, "center_px": [1.0, 2.0],
+          "radius_px": 500.0, "shape_px": [400, 600], "covariance_params": ["k1", "k2", "center_x_px", "center_y_px"],
+          "covariance": np.diag([1e-8, 1e-8, 0.25, 0.25]).tolist(), "frames": 2}
+    (tmp_path / "v1.json").write_text(json.dumps(v1))
+    cal = phasepose.CameraCalibration.load(tmp_path / "v1.json")
+    assert cal.prism == (0.0, 0.0) and cal.sigma_prism == (0.0, 0.0)
+    assert cal.sigma_center_px == (0.5, 0.5) and cal.covariance.shape == (6, 6)
 
 
 def test_measure_through_the_calibration(frames, calibration):

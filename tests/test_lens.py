@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import sample_data_dir
 
 import phasepose
 from phasepose._calibrate import lens_options
@@ -62,6 +63,29 @@ def test_radial_map_inverse_jacobian_and_corner_shift():
     corner = np.array([[r / math.sqrt(2), r / math.sqrt(2)]])
     shift = np.hypot(*(radial_undistort(corner, 0.003, 0.0, (0, 0), r) - corner)[0])
     assert shift == pytest.approx(0.003 * r, rel=1e-12)
+
+
+def test_prism_map_inverse_and_jacobian():
+    # the thin prism: x_u gains r_n rho^2 (s1, s2), the same direction everywhere
+    rng = np.random.default_rng(4)
+    x = rng.uniform(-500, 500, (200, 2))
+    k1, k2, c, r, s = -0.02, 0.001, (-55.0, -81.0), 667.0, (-0.001, 0.002)
+    xu = radial_undistort(x, k1, k2, c, r, s)
+    d = x - c
+    rho2 = (d**2).sum(axis=1, keepdims=True) / r**2
+    np.testing.assert_allclose(xu - radial_undistort(x, k1, k2, c, r), r * rho2 * np.array(s), rtol=0, atol=1e-10)
+    assert np.max(np.abs(radial_distort(xu, k1, k2, c, r, s) - x)) < 1e-9
+    h = 1e-5
+    J = radial_jacobian(x, k1, k2, c, r, s)
+    for k in range(2):
+        e = np.zeros(2)
+        e[k] = h
+        fd = (radial_undistort(x + e, k1, k2, c, r, s) - radial_undistort(x - e, k1, k2, c, r, s)) / (2 * h)
+        assert np.max(np.abs(J[:, :, k] - fd)) < 1e-8
+    cal = phasepose.CameraCalibration(k1=k1, k2=k2, center_px=c, radius_px=r, s1=s[0], s2=s[1])
+    assert np.allclose(cal.distort(cal.undistort(x)), x, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="thin prism"):
+        phasepose.CameraCalibration(radius_px=r, s1=0.07)
 
 
 def test_resampling_maps_follow_the_exact_inverse():
@@ -185,6 +209,60 @@ def test_coded_through_lens_decodes_and_measures():
     cal = res.calibration
     assert abs(cal.k1 - k1) < 4 * cal.sigma_k1 + 1e-5
     assert np.all(np.abs(np.array(cal.center_px) - lc) < 4 * np.array(cal.sigma_center_px) + 0.5)
+
+
+def test_lens_path_recovers_a_thin_prism():
+    # a lens with a thin prism of about the size measured on the shared real image
+    # (docs/lens.md): field="lens" finds k1, the centre and the prism within a few sigmas,
+    # the pose within the bounds of the radial case; the default takes the lens path.
+    shape = (448, 512)
+    lc, prism = (-60.0, -65.0), (-0.0015, 0.003)
+    k1 = lr.lens_for_corner_shift(2.0, shape, lc)
+    fld = lr.Field(center_um=(3.3, 1.1), theta=0.25, pixel_um=1.0, strain=lr.strain(0.003, 0.0, 0.4), k1=k1,
+                   lens_center_px=lc, prism=prism)
+    img = lr.render(PERIODIC, fld, shape, noise=20.0, rng=6)
+    res = lens_field(img, PERIODIC, options=lens_options(PERIODIC, {}))
+    m = res.measurement
+    err, dth = _centre_error_px(m, fld, shape, 9.0)
+    # as for the radial lens: sigma ~2e-4 px, the Done-when bound 0.003 px, 20 urad
+    assert err < 0.002 and abs(dth) < 20e-6, (err, dth)
+    cal = res.calibration
+    assert np.all(np.abs(np.subtract(cal.prism, prism)) < 4 * np.array(cal.sigma_prism)), (cal.prism, cal.sigma_prism)
+    assert abs(cal.k1 - k1) < 4 * cal.sigma_k1
+    auto = phasepose.measure(img, PERIODIC)
+    assert auto.field.model == "lens" and auto.center_um == pytest.approx(m.center_um, abs=1e-9)
+    assert auto.field.lens.prism == pytest.approx(cal.prism, abs=1e-12)
+
+
+def test_lens_fits_rule():
+    from phasepose._lens import LENS_MAX_MISFIT_PX, LENS_MAX_MISFIT_SHARE, lens_fits
+
+    assert lens_fits(0.009, 0.01, LENS_MAX_MISFIT_PX, LENS_MAX_MISFIT_SHARE)  # within the absolute bound
+    assert lens_fits(0.05, 1.5, LENS_MAX_MISFIT_PX, LENS_MAX_MISFIT_SHARE)  # the lens takes up 99.9 %
+    assert not lens_fits(0.05, 0.3, LENS_MAX_MISFIT_PX, LENS_MAX_MISFIT_SHARE)  # 97 %: not enough
+    assert not lens_fits(math.inf, math.inf, LENS_MAX_MISFIT_PX, LENS_MAX_MISFIT_SHARE)
+
+
+REAL = sample_data_dir() / "megarena-12bit-9um.jpg"
+
+
+@pytest.mark.skipif(not REAL.exists(), reason="the real sample image is absent (set PHASEPOSE_SAMPLE_DATA: see the README)")
+def test_real_image_default_goes_through_its_lens_and_agrees_with_its_crop():
+    # docs/benchmarks.md, "Lens", "Real image": the default takes the lens path (a lens and
+    # prism leave its tiles 0.05 px off, against 1.5 px off the best affine map) and the
+    # pose at the centre agrees with the central 256^2 crop's own to 0.006 period, 0.03
+    # mrad; the bounds are those of docs/benchmarks.md (0.011 period, 0.2 mrad).
+    img = cv2.imread(str(REAL), cv2.IMREAD_UNCHANGED)
+    H, W = img.shape
+    m = phasepose.measure(img, PERIODIC)
+    crop = phasepose.measure(img[H // 2 - 128: H // 2 + 128, W // 2 - 128: W // 2 + 128], PERIODIC)
+    assert m.field.model == "lens"
+    d = np.subtract(m.center_um, crop.center_um)
+    d -= 9.0 * np.round(d / 9.0)
+    assert np.hypot(*d) / 9.0 < 0.011
+    assert abs(m.theta_rad - crop.theta_rad) < 0.2e-3
+    # the prism is many sigmas from nil: the data call for it
+    assert np.all(np.abs(m.field.lens.prism) > 5 * np.array(m.field.lens.sigma_prism))
 
 
 def test_ideal_image_gives_the_rigid_measurement():

@@ -15,6 +15,7 @@ out here from docs/conventions.md ("The field model"), not taken from synth:
 On rigid views the oracle reproduces synth's exact renderer to 4e-9 (checked below).
 """
 
+import dataclasses
 import itertools
 import json
 import math
@@ -65,7 +66,8 @@ def field_map(pose, camera, tilt=(0.0, 0.0)):
             dx, dy = xd - cx, yd - cy
             r2 = (dx * dx + dy * dy) / lens.radius_px**2
             f = 1 + lens.k1 * r2 + lens.k2 * r2 * r2
-            xd, yd = cx + dx * f, cy + dy * f
+            # the thin prism: r_n rho^2 (s1, s2)
+            xd, yd = cx + dx * f + lens.radius_px * r2 * lens.s1, cy + dy * f + lens.radius_px * r2 * lens.s2
         return mm[0, 0] * xd + mm[0, 1] * yd + off[0], mm[1, 0] * xd + mm[1, 1] * yd + off[1]
 
     def p_inv(u, v):
@@ -74,6 +76,28 @@ def field_map(pose, camera, tilt=(0.0, 0.0)):
         xu, yu = mi[0, 0] * u + mi[0, 1] * v, mi[1, 0] * u + mi[1, 1] * v
         if lens is None:
             return xu, yu
+        if lens.s1 == 0 and lens.s2 == 0:
+            return radial_inverse(xu, yu)
+        # with a prism: 2-D Newton on the whole map, from the radial inverse
+        cx, cy = lens.center_px
+        rn = lens.radius_px
+        xd, yd = radial_inverse(xu, yu)
+        for _ in range(8):
+            dx, dy = xd - cx, yd - cy
+            r2 = (dx * dx + dy * dy) / rn**2
+            f = 1 + lens.k1 * r2 + lens.k2 * r2 * r2
+            gx = cx + dx * f + rn * r2 * lens.s1 - xu
+            gy = cy + dy * f + rn * r2 * lens.s2 - yu
+            df = 2 * (lens.k1 + 2 * lens.k2 * r2) / rn**2
+            a = f + df * dx * dx + 2 * lens.s1 * dx / rn
+            b = df * dx * dy + 2 * lens.s1 * dy / rn
+            c = df * dx * dy + 2 * lens.s2 * dx / rn
+            d = f + df * dy * dy + 2 * lens.s2 * dy / rn
+            det = a * d - b * c
+            xd, yd = xd - (d * gx - b * gy) / det, yd - (a * gy - c * gx) / det
+        return xd, yd
+
+    def radial_inverse(xu, yu):
         cx, cy = lens.center_px
         dx, dy = xu - cx, yu - cy
         ru = np.hypot(dx, dy)
@@ -254,11 +278,13 @@ def test_oracle_reproduces_the_exact_rigid_renderer():
 # 128 px apart: (L^2/8)|J''| ~ 8e-5 relative at 128 px, J'' = 6 k1 / r_n^2); the rest
 # is the kernel's curvature term |H| (1/12 + sigma^2) / 2 ~ 2e-5 px at the corners.
 @pytest.mark.parametrize("pattern, tol", [(COSINE, 2e-5), (LAT, 2e-5), (CODED, 2e-4)], ids=["cosine", "square", "coded"])
-@pytest.mark.parametrize("case", ["lens", "lens+tilt+aspect"])
+@pytest.mark.parametrize("case", ["lens", "lens+tilt+aspect", "lens+prism"])
 def test_render_through_a_lens_matches_the_bruteforce_oracle(pattern, tol, case):
-    extra = {} if case == "lens" else {"pixel_aspect": 1.003}
-    tilt = None if case == "lens" else (0.05, -0.03)
-    cam = synth.Camera(shape=SHAPE, pixel_size_um=1.0, psf_sigma_um=1.0, distortion=LENS, **extra)
+    extra = {"pixel_aspect": 1.003} if case == "lens+tilt+aspect" else {}
+    tilt = (0.05, -0.03) if case == "lens+tilt+aspect" else None
+    # the prism of about the size measured on the shared real image (docs/lens.md)
+    lens = dataclasses.replace(LENS, s1=-0.001, s2=0.002) if case == "lens+prism" else LENS
+    cam = synth.Camera(shape=SHAPE, pixel_size_um=1.0, psf_sigma_um=1.0, distortion=lens, **extra)
     pose = (-500.3, -700.7, 0.3)
     worst = 0.0
     for r0, r1, c0, c1 in _regions(cam):
@@ -455,6 +481,27 @@ def test_distortion_map_and_jacobian():
     assert centred.undistort([r_n, 0.0])[0] - r_n == pytest.approx(2.0, rel=1e-12)
 
 
+def test_prism_map_and_jacobian():
+    lens = synth.Distortion(k1=-0.02, center_px=(-55.0, -81.0), radius_px=667.0, s1=-0.001, s2=0.002)
+    x = np.array([[400.0, -300.0], [-55.0, -81.0], [0.0, 0.0], [-500.0, 420.0]])
+    d = x - [-55.0, -81.0]
+    rho2 = (d**2).sum(axis=1) / 667.0**2
+    expected = [-55.0, -81.0] + d * (1 - 0.02 * rho2)[:, None] + 667.0 * rho2[:, None] * [-0.001, 0.002]
+    np.testing.assert_allclose(lens.undistort(x), expected, rtol=0, atol=1e-12)
+    # a point at rho = 1 moves by r_n (s1, s2), the same way everywhere
+    at_rn = synth.Distortion(radius_px=667.0, s1=-0.001, s2=0.002)
+    for direction in ([1.0, 0.0], [0.0, -1.0], [0.6, 0.8]):
+        x0 = 667.0 * np.array(direction)
+        np.testing.assert_allclose(at_rn.undistort(x0) - x0, [-0.667, 1.334], rtol=0, atol=1e-12)
+    h = 1e-4
+    for pt in x:
+        num = np.column_stack([(lens.undistort(pt + [h, 0]) - lens.undistort(pt - [h, 0])) / (2 * h),
+                               (lens.undistort(pt + [0, h]) - lens.undistort(pt - [0, h])) / (2 * h)])
+        np.testing.assert_allclose(lens.jacobian(pt), num, rtol=0, atol=1e-9)
+    assert synth.Distortion.from_dict(lens.to_dict()) == lens
+    assert "s1" not in synth.Distortion(k1=0.003).to_dict()  # no prism: the file is as without one
+
+
 def test_camera_resolves_and_records_the_distortion():
     cam = synth.Camera(shape=(856, 1024), distortion=synth.Distortion(k1=0.003))
     assert cam.distortion.radius_px == 0.5 * math.hypot(1024, 856)
@@ -472,6 +519,8 @@ def test_camera_resolves_and_records_the_distortion():
     ({"k2": 50.0}, "k2 must be a finite number in"),
     ({"radius_px": -3.0}, "radius_px must be > 0"),
     ({"center_px": (1.0,)}, "center_px must be two numbers"),
+    ({"s1": 0.05, "s2": 0.05}, r"prism \(s1, s2\) .* must have \|s\| < 0.06"),
+    ({"s2": 0.1}, "s2 must be a finite number in"),
 ])
 def test_bad_distortion(kwargs, match):
     with pytest.raises(ValueError, match=match):
