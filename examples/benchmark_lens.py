@@ -21,9 +21,14 @@ Sections:
 5. Speed: measure through a calibration against measure on an ideal image of the same size,
    and the lens estimate from one image, interleaved medians.
 6. Real image (the shared sample, when present): the pattern point at the image centre and
-   the angle from the whole field, rigid and through its lens estimate, against the
-   measurement of its own central 256 x 256 px crop (all as periodic lattices: the crop is
-   too small to decode).
+   the angle from the whole field (the default, each field model, a calibration made from
+   the image) against the measurement of its own central 256 x 256 px crop (as periodic
+   lattices: the crop is too small to decode); the crop's own bias from the fitted field;
+   the pattern point and angle predicted at the centres of 3 x 3 crops against each crop's
+   own measurement.
+7. Real image: the tiles' residual beyond the fitted lens and prism, against renders of
+   the same view through that lens (8 bit, and JPEG), and its structure (smooth terms,
+   rows, columns).
 
 Run: python examples/benchmark_lens.py [--quick] [--seeds N] [--trials N] [--only 1,3]
 """
@@ -31,6 +36,7 @@ Run: python examples/benchmark_lens.py [--quick] [--seeds N] [--trials N] [--onl
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -187,7 +193,8 @@ def section_calibration(shape, seeds, frames):
     lc = (-60.0, 45.0)
     k1 = lr.lens_for_corner_shift(2.0, shape, lc)
     k2 = -0.3 * k1
-    truth = np.array([k1, k2, *lc])
+    prism = (-0.001, 0.002)  # about the shared real image's (section 6)
+    truth = np.array([k1, k2, *lc, *prism])
     z, est, sig = [], [], []
     for s in range(seeds):
         rng = np.random.default_rng(500 + s)
@@ -196,16 +203,16 @@ def section_calibration(shape, seeds, frames):
             fld = lr.Field(center_um=(rng.uniform(20_000, 90_000), rng.uniform(20_000, 90_000)),
                            theta=rng.uniform(-math.pi, math.pi), pixel_um=1.0,
                            strain=lr.strain(rng.uniform(-0.005, 0.005), rng.uniform(-0.003, 0.003), rng.uniform(0, 3)),
-                           k1=k1, k2=k2, lens_center_px=lc)
+                           k1=k1, k2=k2, lens_center_px=lc, prism=prism)
             imgs.append(lr.render(CODED, fld, shape, noise=NOISE, rng=rng))
         cal = phasepose.calibrate(np.array(imgs), CODED)
-        e = np.array([cal.k1, cal.k2, *cal.center_px])
+        e = np.array([cal.k1, cal.k2, *cal.center_px, *cal.prism])
         sd = np.sqrt(np.diag(cal.covariance))
         est.append(e)
         sig.append(sd)
         z.append((e - truth) / sd)
     z, est, sig = np.array(z), np.array(est), np.array(sig)
-    names = ("k1", "k2", "cx px", "cy px")
+    names = ("k1", "k2", "cx px", "cy px", "s1", "s2")
     print("| parameter | truth | mean estimate | mean sigma | scatter | max abs (est - truth)/sigma |")
     print("|---|---|---|---|---|---|")
     for k, n in enumerate(names):
@@ -239,29 +246,213 @@ def section_speed(shape, reps):
     print(f"  lens estimated from the image / measure of an ideal image: {np.median(ratios_est):.1f}")
 
 
-def section_real_image():
+def _real_image():
     import os
 
     root = Path(os.environ.get("PHASEPOSE_SAMPLE_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
     path = root / "megarena-12bit-9um.jpg"
-    print("\n== 6. Real image: whole field against its central 256 x 256 px crop")
     if not path.exists():
         print(f"  skipped: {path} not found (PHASEPOSE_SAMPLE_DATA)")
+        return None
+    return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+
+
+def _theta(J):
+    return math.atan2(J[0, 1] - J[1, 0], J[0, 0] + J[1, 1])
+
+
+def _similarity_over(T, xk, a, step=4.0):
+    """The best similarity (least squares, uniform weight) of ``T - T(xk)`` over the square of
+    half-side ``a`` px about ``xk``: what a rigid fit of that crop sees. Returns (shift px (2,),
+    its linear part (2, 2)): the shift is the crop's bias at its centre."""
+    yy, xx = np.mgrid[-a + step / 2:a:step, -a + step / 2:a:step]
+    g = np.stack([xx.ravel(), yy.ravel()], 1)
+    d = T.forward(g + xk) - T.forward(xk[None])[0] - g
+    one, zero = np.ones(len(g)), np.zeros(len(g))
+    A = np.concatenate([np.stack([one, zero, g[:, 0], -g[:, 1]], 1), np.stack([zero, one, g[:, 1], g[:, 0]], 1)])
+    q, *_ = np.linalg.lstsq(A, np.concatenate([d[:, 0], d[:, 1]]), rcond=None)
+    return q[:2], np.array([[1.0 + q[2], -q[3]], [q[3], 1.0 + q[2]]])
+
+
+def section_real_image():
+    print("\n== 6. Real image: the whole field against its own 256 x 256 px crops")
+    img = _real_image()
+    if img is None:
         return
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     H, W = img.shape
     P = PERIODIC.period_um
+
+    def off(m, ref):
+        # a decoded pose's angle is the periodic one's plus k quarter turns, its pattern
+        # point the periodic one's turned by them (p = s R(theta)^T x)
+        k = round((m.theta_rad - ref.theta_rad) / (math.pi / 2))
+        c, sn = math.cos(k * math.pi / 2), math.sin(k * math.pi / 2)
+        d = np.asarray(m.center_um) - np.array([[c, sn], [-sn, c]]) @ np.asarray(ref.center_um)
+        d -= P * np.round(d / P)
+        return np.hypot(*d) / P, 1e3 * (m.theta_rad - ref.theta_rad - k * math.pi / 2)
+
     crop = phasepose.measure(img[H // 2 - 128: H // 2 + 128, W // 2 - 128: W // 2 + 128], PERIODIC)
     res = _lens.lens_field(img, PERIODIC, options=lens_options(PERIODIC, {}))
-    for name, m in (("rigid measure", phasepose.measure(img, PERIODIC)), ("through its lens estimate", res.measurement)):
-        d = np.asarray(m.center_um) - np.asarray(crop.center_um)
-        d -= P * np.round(d / P)
-        print(f"  {name:26s} centre point off the crop's by {np.hypot(*d) / P:.4f} period, "
-              f"theta by {1e3 * (m.theta_rad - crop.theta_rad):+.3f} mrad")
-    cal = res.calibration
-    print(f"  lens: k1 = {cal.k1:.4f} +- {cal.sigma_k1:.4f}, k2 = {cal.k2:.4f} +- {cal.sigma_k2:.4f}, centre "
-          f"({cal.center_px[0]:.1f}, {cal.center_px[1]:.1f}) +- ({cal.sigma_center_px[0]:.1f}, "
-          f"{cal.sigma_center_px[1]:.1f}) px")
+    radial_only = _lens.fit_field_map
+
+    def no_prism(*a, **k):
+        return radial_only(*a, **{**k, "prism": False})
+
+    _lens.fit_field_map = no_prism
+    try:
+        res_radial = _lens.lens_field(img, PERIODIC, options=lens_options(PERIODIC, {}))
+    finally:
+        _lens.fit_field_map = radial_only
+    cal = phasepose.calibrate(img, PERIODIC)
+    runs = [
+        ("default `measure` (periodic)", phasepose.measure(img, PERIODIC)),
+        ("default `measure` (decoded)", phasepose.measure(img, CODED)),
+        ("`field=\"rigid\"`", phasepose.measure(img, PERIODIC, field="rigid")),
+        ("`field=\"affine\"`", phasepose.measure(img, PERIODIC, field="affine")),
+        ("`field=\"lens\"`", res.measurement),
+        ("`field=\"lens\"`, radial lens alone (no prism)", res_radial.measurement),
+        ("`calibration=phasepose.calibrate(img)`", phasepose.measure(img, PERIODIC, calibration=cal)),
+    ]
+    print(f"  the crop's own default measurement: model {crop.field.model}")
+    print("| whole field | model | centre point off the crop's, period | theta off the crop's, mrad |")
+    print("|---|---|---|---|")
+    for name, m in runs:
+        e, dth = off(m, crop)
+        print(f"| {name} | {m.field.model} | {e:.4f} | {dth:+.3f} |")
+    lens = res.calibration
+    print(f"  lens (field='lens'): k1 = {lens.k1:.4f} +- {lens.sigma_k1:.4f}, k2 = {lens.k2:.4f} +- {lens.sigma_k2:.4f}, "
+          f"centre ({lens.center_px[0]:.1f}, {lens.center_px[1]:.1f}) +- ({lens.sigma_center_px[0]:.1f}, "
+          f"{lens.sigma_center_px[1]:.1f}) px, prism (s1, s2) = ({1e3 * lens.s1:.2f}, {1e3 * lens.s2:.2f}) +- "
+          f"({1e3 * lens.sigma_prism[0]:.2f}, {1e3 * lens.sigma_prism[1]:.2f}) x 1e-3 (at r_n: "
+          f"({lens.s1 * lens.radius_px:+.2f}, {lens.s2 * lens.radius_px:+.2f}) px)")
+    for name, r in (("lens and prism", res), ("radial lens alone", res_radial)):
+        mis, aff = _lens.lens_misfits(r)
+        print(f"  tiles of the lens path ({len(r.tiles.centers)}), {name}: {mis:.3f} px rms off the lens map, "
+              f"{aff:.3f} px off the best affine map (share {mis / aff:.3f}; field='auto' asks <= "
+              f"{_lens.LENS_MAX_MISFIT_SHARE})")
+    # the crop's own bias: its rigid fit sees the best similarity of the field over it
+    T, m = res.field_map, res.measurement
+    J = np.array(m.field.jacobian_um_per_px)
+    Jr = J @ np.linalg.inv(T.jacobian(np.zeros((1, 2)))[0])
+    a = 128.0
+    xc = np.array([W / 2 - 0.5 - (W - 1) / 2, H / 2 - 0.5 - (H - 1) / 2])  # the crop's centre, px
+    for name, Tb in (("the fitted field", T), ("its radial part alone", dataclasses.replace(T, prism=(0.0, 0.0))),
+                     ("its prism alone", dataclasses.replace(T, k1=0.0, k2=0.0))):
+        b, lin = _similarity_over(Tb, xc, a)
+        rot = _theta(Jr @ lin) - _theta(Jr @ Tb.jacobian(xc[None])[0])
+        print(f"  the central crop's bias from {name}: ({b[0]:+.3f}, {b[1]:+.3f}) px = "
+              f"{np.hypot(*(Jr @ b)) / P:.4f} period, rotation {1e3 * rot:+.4f} mrad")
+    rn, c = T.radius, np.asarray(T.center)
+    print(f"  closed form, radial part: k1 (4 a^2 / 3) |c| / r_n^2 = {abs(T.k1) * 4 * a * a / 3 * np.hypot(*c) / rn**2:.3f} "
+          f"px; prism part: |s| (2 a^2 / 3) / r_n = {np.hypot(*T.prism) * 2 * a * a / 3 / rn:.3f} px")
+    # predict and compare: the pattern point at each crop's centre, from the whole-field fits
+    print("| crop centre (x, y) px | crop's model | lens fit - crop, period | lens fit with the crop's bias - crop, "
+          "period | rigid fit - crop, period | theta: lens fit, with bias, rigid - crop, mrad |")
+    print("|---|---|---|---|---|---|")
+    rigid = runs[2][1]
+    c0, T0 = np.asarray(m.center_um), T.forward(np.zeros((1, 2)))[0]
+    s, th = rigid.pixel_size_um, rigid.theta_rad
+    Jrig = s * np.array([[math.cos(th), math.sin(th)], [-math.sin(th), math.cos(th)]])
+    worst = np.zeros(3)
+    for oy in (-100, 0, 190):  # crops higher up hold too few dots to be found as a lattice
+        for ox in (-300, 0, 300):
+            r0, q0 = H // 2 - 128 + oy, W // 2 - 128 + ox
+            try:
+                mc = phasepose.measure(img[r0:r0 + 256, q0:q0 + 256], PERIODIC)
+            except phasepose.MeasurementError:
+                print(f"| ({ox:+d}, {oy:+d}) | not measured | | | | |")
+                continue
+            xk = xc + np.array([ox, oy])
+            Tx = T.forward(xk[None])[0]
+            b, lin = _similarity_over(T, xk, a)
+            preds = (c0 + Jr @ (Tx - T0), c0 + Jr @ (Tx + b - T0), np.asarray(rigid.center_um) + Jrig @ xk)
+            es = []
+            for p in preds:
+                d = p - np.asarray(mc.center_um)
+                es.append(np.hypot(*(d - P * np.round(d / P))) / P)
+            Jk = Jr @ T.jacobian(xk[None])[0]
+            ths = (_theta(Jk), _theta(Jr @ lin), th)
+            dths = [1e3 * (t - mc.theta_rad) for t in ths]
+            worst = np.maximum(worst, [es[1], abs(dths[1]), es[2]])
+            print(f"| ({xk[0]:+.0f}, {xk[1]:+.0f}) | {mc.field.model} | {es[0]:.4f} | {es[1]:.4f} | {es[2]:.4f} | "
+                  f"{dths[0]:+.3f}, {dths[1]:+.3f}, {dths[2]:+.3f} |")
+    print(f"  worst over the crops: lens fit with the crop's bias {worst[0]:.4f} period, {worst[1]:.3f} mrad; "
+          f"rigid fit {worst[2]:.4f} period")
+    print(f"  (a 256 px crop's own share of the image's residual beyond the lens, section 7: about "
+          f"0.071 px x (88 / 256)^0.5 = {0.071 * (88 / 256) ** 0.5:.3f} px)")
+
+
+def _fine_tiles(img, pattern, side):
+    """The lens path's fit of ``img``, and square tiles of ``side`` px measured against it:
+    (result, centres px, residuals to the fitted lens map px, the tiles' noise rms px)."""
+    from phasepose._tiles import tile_phases
+
+    opts = lens_options(pattern, {})
+    res = _lens.lens_field(img, pattern, options=opts)
+    T = res.field_map
+    arr32 = np.asarray(img, np.float32)
+    st, _ = _lens._measure_through(T, arr32.astype(float), arr32, None, None, pattern, opts)
+    rows, cols = st.region
+    Y = _lens._smooth_field(T.forward, *_lens._pixel_coords(arr32.shape))
+    w = _lens._raw_weights(st, T, arr32.shape, Y, None, None)
+    im = arr32[rows, cols].astype(float)
+    if w is not None:
+        im = im * w
+    h, wd = im.shape
+    tiles = [(slice(r, r + side), slice(c, c + side)) for r in range(0, h - side + 1, side)
+             for c in range(0, wd - side + 1, side)]
+    tp = tile_phases(im, w, st.xi, st.fit, T, mapped=Y[rows, cols], tiles=tiles, min_valid=0.25)
+    q = _lens._tile_quadrature(tp)
+    wq = _lens._GL_WEIGHTS
+    y = tp.positions + np.einsum("q,nqi->ni", wq, T.forward(q)) - T.forward(tp.centers)
+    r = y - _lens._model(res.params, q, wq, T.radius)
+    return res, tp.centers, r, math.sqrt(float(np.mean(np.trace(tp.cov, axis1=1, axis2=2))))
+
+
+def section_real_residual():
+    print("\n== 7. Real image: what its tiles show beyond the lens and prism (decoded, missing dots masked)")
+    img = _real_image()
+    if img is None:
+        return
+    res, *_ = _fine_tiles(img, CODED, 88)
+    m, cal = res.measurement, res.calibration
+    fld = lr.Field(center_um=tuple(m.center_um), theta=m.theta_rad, pixel_um=m.pixel_size_um, k1=cal.k1, k2=cal.k2,
+                   lens_center_px=cal.center_px, prism=cal.prism)
+    lo, hi = np.percentile(img, [1, 99])
+    syn = lr.render(CODED, fld, img.shape, background=lo, contrast=hi - lo, noise=3.0, rng=1)
+    syn8 = np.clip(np.round(syn), 0, 255).astype(np.uint8)
+    jpeg = cv2.imdecode(cv2.imencode(".jpg", syn8, [cv2.IMWRITE_JPEG_QUALITY, 50])[1], cv2.IMREAD_GRAYSCALE)
+    images = (("the real image", img), ("render through its fitted lens, 8 bit", syn8),
+              ("the same, JPEG quality 50", jpeg))
+    sides = (44, 88, 176)
+    print("| image | " + " | ".join(f"tiles of {s} px: rms off the lens map / noise, px" for s in sides) + " |")
+    print("|---|" + "---|" * len(sides))
+    for name, im in images:
+        cells = []
+        for side in sides:
+            _, _, r, noise = _fine_tiles(im, CODED, side)
+            cells.append(f"{math.sqrt(float(np.mean((r**2).sum(1)))):.3f} / {noise:.3f}")
+        print(f"| {name} | " + " | ".join(cells) + " |")
+    # the structure of the real image's residual (tiles of 6 periods)
+    _, c, r, noise = _fine_tiles(img, CODED, 88)
+    rms = math.sqrt(float(np.mean((r**2).sum(1))))
+    print(f"  tiles of 88 px: {len(r)}, residual rms {rms:.3f} px, median {np.median(np.hypot(*r.T)):.3f}, "
+          f"max {np.hypot(*r.T).max():.3f} px, noise {noise:.3f} px")
+    x = c / res.field_map.radius
+    for deg in (2, 3, 5):
+        A = np.stack([x[:, 0] ** i * x[:, 1] ** j for i in range(deg + 1) for j in range(deg + 1 - i)], 1)
+        left = np.stack([r[:, k] - A @ np.linalg.lstsq(A, r[:, k], rcond=None)[0] for k in range(2)], 1)
+        print(f"  a polynomial of degree {deg} in x, y ({A.shape[1]} terms per axis) leaves "
+              f"{math.sqrt(float(np.mean((left**2).sum(1)))):.3f} px rms")
+    for k, name in ((1, "row"), (0, "column")):
+        keys = np.round(c[:, k])
+        groups = [r[keys == v] for v in np.unique(keys)]
+        prof = np.array([g.mean(0) for g in groups])
+        n = len(r) / len(prof)
+        share = sum(len(g) * float((g.mean(0) ** 2).sum()) for g in groups) / float((r**2).sum())
+        print(f"  the residual's mean along each {name} of tiles: {math.sqrt(float(np.mean((prof**2).sum(1)))):.3f} px "
+              f"rms (a field of no {name} dependence: ~{rms / math.sqrt(n):.3f}); a function of the {name} alone "
+              f"takes up {100 * share:.0f} % of its variance (by chance: ~{100 / n:.0f} %)")
 
 
 def main(argv=None):
@@ -270,7 +461,7 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--trials", type=int, default=24)
     ap.add_argument("--reps", type=int, default=5)
-    ap.add_argument("--only", default="1,2,3,4,5,6", help="sections to run, e.g. 1,3")
+    ap.add_argument("--only", default="1,2,3,4,5,6,7", help="sections to run, e.g. 1,3")
     args = ap.parse_args(argv)
     only = {int(v) for v in args.only.split(",")}
     shape = (448, 512) if args.quick else (856, 1024)
@@ -289,6 +480,8 @@ def main(argv=None):
         section_speed(shape, 2 if args.quick else args.reps)
     if 6 in only:
         section_real_image()
+    if 7 in only:
+        section_real_residual()
 
 
 if __name__ == "__main__":
