@@ -384,7 +384,8 @@ def section_real_image():
 
 def _fine_tiles(img, pattern, side):
     """The lens path's fit of ``img``, and square tiles of ``side`` px measured against it:
-    (result, centres px, residuals to the fitted lens map px, the tiles' noise rms px)."""
+    (result, centres px, residuals to the fitted lens map px, the tiles' noise rms px,
+    their fit points ``(x_d, wq, y, cov)``)."""
     from phasepose._tiles import tile_phases
 
     opts = lens_options(pattern, {})
@@ -406,7 +407,41 @@ def _fine_tiles(img, pattern, side):
     wq = _lens._GL_WEIGHTS
     y = tp.positions + np.einsum("q,nqi->ni", wq, T.forward(q)) - T.forward(tp.centers)
     r = y - _lens._model(res.params, q, wq, T.radius)
-    return res, tp.centers, r, math.sqrt(float(np.mean(np.trace(tp.cov, axis1=1, axis2=2))))
+    return res, tp.centers, r, math.sqrt(float(np.mean(np.trace(tp.cov, axis1=1, axis2=2)))), (q, wq, y, tp.cov)
+
+
+def _extra_terms(points, radius):
+    """The tiles' excess misfit (px) to the radial lens and affine map, and with extra terms
+    fitted beside it (linearised about that fit): decentring, prism, quadratic, cubic, and
+    displacements that depend on the row (or the column) alone."""
+    q, wq, y, cov = points
+    p, _ = _lens.fit_field_map(q, wq, y, cov, radius, prism=False)
+    r = y - _lens._model(p, q, wq, radius)
+    J = _lens._model_jacobian(p, q, wq, radius)[:, :, _lens._RADIAL]
+    Wt = _lens._whitened(cov)
+    x, yy = q[..., 0] / radius, q[..., 1] / radius
+
+    def both(f):  # a scalar field in x and in y
+        return [(f, 0 * f), (0 * f, f)]
+
+    sets = {
+        "radial lens alone": [],
+        "+ decentring (p1, p2)": [(3 * x * x + yy * yy, 2 * x * yy), (2 * x * yy, x * x + 3 * yy * yy)],
+        "+ thin prism (s1, s2)": both(x * x + yy * yy),
+        "+ any quadratic field": [t for i in range(3) for t in both(x ** i * yy ** (2 - i))],
+        "+ any cubic field": [t for d in (2, 3) for i in range(d + 1) for t in both(x ** i * yy ** (d - i))],
+        "+ any function of the row (degree 6)": [t for k in range(2, 7) for t in both(yy ** k)],
+        "+ any function of the column (degree 6)": [t for k in range(2, 7) for t in both(x ** k)],
+    }
+    out = {}
+    for name, extra in sets.items():
+        cols = [J[:, :, k] for k in range(J.shape[2])]
+        cols += [np.stack([fx @ wq, fy @ wq], -1) for fx, fy in extra]
+        A = np.stack(cols, -1)
+        Aw = np.einsum("nij,njk->nik", Wt, A).reshape(-1, A.shape[-1])
+        step, *_ = np.linalg.lstsq(Aw, np.einsum("nij,nj->ni", Wt, r).ravel(), rcond=None)
+        out[name] = _lens._excess_rms(r - np.einsum("nik,k->ni", A, step), cov)
+    return out
 
 
 def section_real_residual():
@@ -414,7 +449,10 @@ def section_real_residual():
     img = _real_image()
     if img is None:
         return
-    res, *_ = _fine_tiles(img, CODED, 88)
+    res, *_, points = _fine_tiles(img, CODED, 88)
+    print(f"  tiles of 88 px ({len(points[2])}): their misfit beyond their noise to")
+    for name, v in _extra_terms(points, res.field_map.radius).items():
+        print(f"    {name:42s} {v:.3f} px")
     m, cal = res.measurement, res.calibration
     fld = lr.Field(center_um=tuple(m.center_um), theta=m.theta_rad, pixel_um=m.pixel_size_um, k1=cal.k1, k2=cal.k2,
                    lens_center_px=cal.center_px, prism=cal.prism)
@@ -430,11 +468,11 @@ def section_real_residual():
     for name, im in images:
         cells = []
         for side in sides:
-            _, _, r, noise = _fine_tiles(im, CODED, side)
+            _, _, r, noise, _ = _fine_tiles(im, CODED, side)
             cells.append(f"{math.sqrt(float(np.mean((r**2).sum(1)))):.3f} / {noise:.3f}")
         print(f"| {name} | " + " | ".join(cells) + " |")
     # the structure of the real image's residual (tiles of 6 periods)
-    _, c, r, noise = _fine_tiles(img, CODED, 88)
+    _, c, r, noise, _ = _fine_tiles(img, CODED, 88)
     rms = math.sqrt(float(np.mean((r**2).sum(1))))
     print(f"  tiles of 88 px: {len(r)}, residual rms {rms:.3f} px, median {np.median(np.hypot(*r.T)):.3f}, "
           f"max {np.hypot(*r.T).max():.3f} px, noise {noise:.3f} px")
