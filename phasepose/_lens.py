@@ -6,8 +6,9 @@ The lattice fit is rigid. A lens (and a sheared or tilted target) is handled aro
 1. measure the image with the rigid pipeline; measure tiles of the raw image against the
    lattice of that fit seen through the current field ``T`` (the identity at first;
    :mod:`phasepose._tiles`);
-2. fit the tiles' positions with the field model ``y = b + M L(x_d)`` (``L`` the radial
-   lens of :mod:`phasepose._calibration`, ``M`` an affine map) by weighted least squares;
+2. fit the tiles' positions with the field model ``y = b + M L(x_d)`` (``L`` the lens of
+   :mod:`phasepose._calibration`, radial terms and a thin prism; ``M`` an affine map) by
+   weighted least squares;
 3. resample the raw image onto the coordinates ``T(x_d) = S L(x_d)``, where ``S`` is the
    symmetric unimodular part of ``M`` (its rotation, scale and ``b`` are the rigid fit's
    to find), and measure that image with the rigid pipeline; repeat from 1 with the new
@@ -572,7 +573,7 @@ LENS_TEST_MIN_CORNER_PX = 0.005
 # affine fit (a plane wave over each tile), a lens moving the corners by 2 px biases a
 # corner tile of 8 periods by ~0.006 px through its curvature, so the bound is looser than
 # that of the lens path's own, converged tiles (LENS_MAX_MISFIT_PX). Relative: a real
-# target's own errors, dust and JPEG leave small tiles a few 0.01 px off any smooth map
+# target's own errors (dot placement, dust) leave small tiles a few 0.01 px off any smooth map
 # (the shared real image's nine: 0.08 px from the lens map, 2.2 px from the affine one, a
 # share of 0.04; with its missing dots, decoded: 0.4 of 2.9, 0.14); with 18 numbers for 12
 # parameters the share is loose, the lens path's own tiles decide (LENS_MAX_MISFIT_SHARE).
@@ -721,8 +722,8 @@ def measure_fitted(image, pattern, options: dict) -> Measurement:
 # beyond both the field is not a lens (a pixel size that varies over the field, a warped
 # target) and the map extrapolated to the image centre is not to be trusted. The lens's
 # own tiles on the renders of examples/benchmark_lens.py fit it to a few 1e-4 px; a real
-# target's own errors, dust and JPEG leave tiles of 12 periods a few 0.01 px off any
-# smooth map (the shared real image's: 0.05 px, against 1.5-1.65 px off the best affine
+# target's own errors (dot placement, dust; not the estimator nor JPEG: docs/lens.md) leave
+# tiles of 12 periods a few 0.01 px off any smooth map (the shared real image's: 0.05 px, against 1.5-1.65 px off the best affine
 # map, a share of 0.03-0.04). A share of 0.1 asks the lens to take up 99 % of the variance
 # of the field's departure from an affine map; a field of the two quadratic terms no lens
 # makes (x^2 - y^2, -2 x y), moving the corners by 2 px, leaves a share of 0.5.

@@ -689,8 +689,7 @@ def _calibrate_run(args) -> int:
     scx, scy = cal.sigma_center_px
     print(f"{cal.frames} of {len(src)} frames used: k1 = {cal.k1:.6g} +- {cal.sigma_k1:.2g}, "
           f"k2 = {cal.k2:.6g} +- {cal.sigma_k2:.2g}, centre = ({cx:.2f} +- {scx:.2f}, {cy:.2f} +- {scy:.2f}) px "
-          f"from the image centre (radius {cal.radius_px:.1f} px), prism (s1, s2) = ({cal.s1:.3g} +- "
-          f"{cal.sigma_prism[0]:.2g}, {cal.s2:.3g} +- {cal.sigma_prism[1]:.2g})")
+          f"from the image centre (radius {cal.radius_px:.1f} px)")
     print(f"wrote {args.output}")
     return EXIT_OK
 
