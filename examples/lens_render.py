@@ -35,6 +35,9 @@ class Field:
     lens_center_px: tuple[float, float] = (0.0, 0.0)
     radius_px: float | None = None
     prism: tuple[float, float] = (0.0, 0.0)  # (s1, s2)
+    # Brown's decentring (p1, p2), about the distortion centre in units of r_n (not in the
+    # model of phasepose: with k2 = 0 it is a shift of the centre, docs/lens.md)
+    decentring: tuple[float, float] = (0.0, 0.0)
 
     def radius(self, shape) -> float:
         return self.radius_px if self.radius_px is not None else 0.5 * math.hypot(shape[0], shape[1])
@@ -42,8 +45,15 @@ class Field:
     def undistort(self, x_d, shape):
         c = np.asarray(self.lens_center_px, float)
         d = np.asarray(x_d, float) - c
-        r2 = np.sum(d * d, axis=-1, keepdims=True) / self.radius(shape) ** 2
-        return c + d * (1 + self.k1 * r2 + self.k2 * r2 * r2) + self.radius(shape) * r2 * np.asarray(self.prism, float)
+        rn = self.radius(shape)
+        r2 = np.sum(d * d, axis=-1, keepdims=True) / rn**2
+        out = c + d * (1 + self.k1 * r2 + self.k2 * r2 * r2) + rn * r2 * np.asarray(self.prism, float)
+        p1, p2 = self.decentring
+        if p1 or p2:
+            u, v = d[..., 0] / rn, d[..., 1] / rn
+            out = out + rn * np.stack([p1 * (3 * u * u + v * v) + 2 * p2 * u * v,
+                                       2 * p1 * u * v + p2 * (u * u + 3 * v * v)], axis=-1)
+        return out
 
     def affine(self) -> np.ndarray:
         """``dp / dx_u``, um/px."""

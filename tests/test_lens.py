@@ -234,6 +234,26 @@ def test_lens_path_recovers_a_thin_prism():
     assert auto.field.lens.prism == pytest.approx(cal.prism, abs=1e-12)
 
 
+def test_decentring_is_a_shift_of_the_centre():
+    # Brown's decentring term about c with k2 = 0 is exactly a radial lens about
+    # c + delta, delta = -(p1, p2) r_n / k1, up to an affine map (docs/lens.md, "The model"):
+    # the lens path finds that centre and the pose, with no prism
+    shape = (448, 512)
+    lc, delta = (-60.0, -65.0), np.array([15.0, -10.0])
+    k1 = lr.lens_for_corner_shift(2.0, shape, lc)
+    rn = half_diagonal(shape)
+    fld = lr.Field(center_um=(3.3, 1.1), theta=0.25, pixel_um=1.0, k1=k1, lens_center_px=lc,
+                   decentring=tuple(-k1 * delta / rn))
+    img = lr.render(PERIODIC, fld, shape, noise=20.0, rng=7)
+    res = lens_field(img, PERIODIC, options=lens_options(PERIODIC, {}))
+    err, dth = _centre_error_px(res.measurement, fld, shape, 9.0)
+    assert err < 0.002 and abs(dth) < 20e-6, (err, dth)
+    cal = res.calibration
+    assert np.all(np.abs(np.subtract(cal.center_px, np.add(lc, delta))) < 4 * np.array(cal.sigma_center_px)), \
+        (cal.center_px, cal.sigma_center_px)
+    assert np.all(np.abs(cal.prism) < 4 * np.array(cal.sigma_prism))
+
+
 def test_lens_fits_rule():
     from phasepose._lens import LENS_MAX_MISFIT_PX, LENS_MAX_MISFIT_SHARE, lens_fits
 
