@@ -143,6 +143,16 @@ class FieldModel:
         """The lens's distortion centre, px below the image centre; NaN without a lens."""
         return math.nan if self.lens is None else float(self.lens.center_px[1])
 
+    @property
+    def lens_s1(self) -> float:
+        """The lens's thin prism ``s1`` (dimensionless, along x), NaN without a lens."""
+        return math.nan if self.lens is None else self.lens.s1
+
+    @property
+    def lens_s2(self) -> float:
+        """The lens's thin prism ``s2`` (dimensionless, along y), NaN without a lens."""
+        return math.nan if self.lens is None else self.lens.s2
+
 
 #: The keys of :meth:`Measurement.to_dict` that come from its :class:`FieldModel` (name in
 #: the dict -> attribute).
@@ -151,7 +161,7 @@ FIELD_KEYS = {"field_model": "model", "field_anisotropy": "anisotropy",
               "field_sigma_shear": "sigma_shear", "field_tilt_rad": "tilt_rad",
               "field_tilt_direction_rad": "tilt_direction_rad", "field_score": "score",
               "field_lens_k1": "lens_k1", "field_lens_k2": "lens_k2", "field_lens_center_x_px": "lens_center_x_px",
-              "field_lens_center_y_px": "lens_center_y_px"}
+              "field_lens_center_y_px": "lens_center_y_px", "field_lens_s1": "lens_s1", "field_lens_s2": "lens_s2"}
 
 
 @dataclass(frozen=True, repr=False)

@@ -124,6 +124,9 @@ COLUMN_DOCS = {
     "field_lens_k2": "radial distortion k2 of that lens, dimensionless; empty without a lens",
     "field_lens_center_x_px": "the lens's distortion centre, px right of the image centre; empty without a lens",
     "field_lens_center_y_px": "the lens's distortion centre, px below the image centre; empty without a lens",
+    "field_lens_s1": "the lens's thin prism s1 (x_u gains r_n rho^2 s1 along x, docs/lens.md), dimensionless; "
+                     "empty without a lens",
+    "field_lens_s2": "the lens's thin prism s2 (along y), dimensionless; empty without a lens",
     "tracked": "true when the frame was measured from the previous frame's fit (tracking), false when "
                "by the full single-frame path (first frame, a fallback, or tracking off)",
     "x_unwrapped_um": "x of one material point of the pattern followed over time, um "
@@ -164,7 +167,8 @@ def table_columns(targets: bool = False) -> tuple:
 ADDED_COLUMNS = ("center_u_um", "center_v_um", "decoding_p_wrong", "field_model", "field_anisotropy",
                  "field_sigma_anisotropy", "field_shear", "field_sigma_shear", "field_tilt_rad",
                  "field_tilt_direction_rad", "field_score", "field_lens_k1", "field_lens_k2",
-                 "field_lens_center_x_px", "field_lens_center_y_px", "tracked", "polarity")
+                 "field_lens_center_x_px", "field_lens_center_y_px", "tracked", "polarity", "field_lens_s1",
+                 "field_lens_s2")
 
 
 def now_iso() -> str:
