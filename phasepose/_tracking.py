@@ -51,7 +51,7 @@ import numpy as np
 
 from ._coded import absolute_measurement, decode_stages, fine_fit
 from ._errors import MeasurementError
-from ._lattice import Grid, LatticeFit, component_bases, component_sums
+from ._lattice import Grid, LatticeFit, component_bases, component_sums, sample_start
 from ._lens import Stage, lens_called_for
 from ._measure import check_options, measure, measure_options
 from ._measurement import Measurement
@@ -74,7 +74,7 @@ from ._pipeline import (
 )
 from ._threads import limited_blas
 
-__all__ = ["MAX_STEP_PERIODS", "Selection", "TrackState", "Tracker", "measure_tracked"]
+__all__ = ["MAX_STEP_PERIODS", "CropGeometry", "Selection", "TrackState", "Tracker", "measure_tracked"]
 
 #: Largest motion between two frames that is tracked, in periods along each lattice axis.
 MAX_STEP_PERIODS = 0.35
@@ -123,6 +123,9 @@ class TrackState:
         The last crop fit's noise variance per pixel, grey levels^2.
     selection : Selection or None
         The harmonic set that the next frame keeps (None: it selects its own).
+    crop : CropGeometry or None
+        The last crop fit's window, coordinates, taper and orders (None: a crop that the
+        next frame does not reuse).
     """
 
     fit: LatticeFit
@@ -131,6 +134,40 @@ class TrackState:
     contraction: float | None = None
     noise_var: float | None = None
     selection: Selection | None = None
+    crop: CropGeometry | None = None
+
+
+@dataclass(frozen=True)
+class CropGeometry:
+    """What a crop fit's window, coordinates and taper were (:class:`phasepose._pipeline.CropFit`).
+
+    Attributes
+    ----------
+    window : (slice, slice)
+        Rows and columns of the crop.
+    xi : (numpy.ndarray, numpy.ndarray)
+        Pixel coordinates of its columns and rows from the image centre, px.
+    taper : (numpy.ndarray, numpy.ndarray)
+        Its edge taper along the columns and the rows.
+    taper_px : float
+        Width of the taper, px.
+    orders : numpy.ndarray (M, 2) of int
+        The orders the crop fit models.
+    """
+
+    window: tuple[slice, slice]
+    xi: tuple[np.ndarray, np.ndarray]
+    taper: tuple[np.ndarray, np.ndarray]
+    taper_px: float
+    orders: np.ndarray
+
+    @classmethod
+    def of(cls, crop: CropFit, prep: Prepared) -> CropGeometry | None:
+        """The geometry of ``crop`` when a later frame can reuse it: a rigid fit of a crop
+        smaller than the region."""
+        if crop.fit.carriers is not None or crop.shape == prep.img.shape:
+            return None
+        return cls(crop.window, crop.xi, crop.taper, crop.taper_px, crop.fit.orders)
 
 
 @dataclass(frozen=True)
@@ -174,13 +211,38 @@ def _wrap(a):
     return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
 
 
-def _start(prep: Prepared, state: TrackState) -> LatticeFit:
-    """The previous fit with this frame's phases, continuous from the previous ones."""
-    prev = state.fit
-    step = _wrap(_phase_estimate(prep, prev) - prev.phi)
+def _continued(phi, prev: LatticeFit) -> np.ndarray:
+    """Phases ``phi`` (rad) moved by whole turns to continue ``prev``'s (_Fallback when
+    the lattice moved too far)."""
+    step = _wrap(np.asarray(phi) - prev.phi)
     if np.max(np.abs(step)) > 2 * math.pi * MAX_STEP_PERIODS:
         raise _Fallback("moved too far")
-    return dataclasses.replace(prev, phi=prev.phi + step)
+    return prev.phi + step
+
+
+def _start(prep: Prepared, state: TrackState) -> LatticeFit:
+    """The previous fit with this frame's phases, continuous from the previous ones."""
+    return dataclasses.replace(state.fit, phi=_continued(_phase_estimate(prep, state.fit), state.fit))
+
+
+def _sampled_crop(prep: Prepared, state: TrackState, o: dict, phi=None, crop_weights=None) -> CropFit | None:
+    """The crop of a tracked frame without a fit: at the previous frame's wavenumber and
+    direction, the phases (unless given: ``phi``, rad), amplitudes and mean level by
+    projection, and this frame's noise level and variance model from the noise sample
+    there (:func:`phasepose._lattice.sample_start`), where a crop fit of one cheap pass
+    samples them too. None when the last crop's geometry does not carry over (another
+    window)."""
+    g, prev = state.crop, state.fit
+    if g is None or crop_window(prep, 2 * math.pi / prev.kappa) != g.window:
+        return None
+    rs, cs = g.window
+    sub_w = crop_weights if crop_weights is not None else (None if prep.weights is None else prep.weights[rs, cs])
+    sub = prep.img[rs, cs] if sub_w is None else prep.img[rs, cs] * sub_w
+    fit = sample_start(sub, g.xi, sub_w, kappa=prev.kappa, theta=prev.theta, orders=g.orders, phi=phi, taper=g.taper,
+                       estimate_variance=o["weighting"] == "auto")
+    if phi is None:
+        fit.phi = _continued(fit.phi, prev)
+    return CropFit(fit, g.window, sub, sub_w, g.xi, g.taper, g.taper_px)
 
 
 def _check_tracked(fit: LatticeFit, start: LatticeFit, prev: LatticeFit, half_width: float, min_snr: float,
@@ -218,14 +280,22 @@ def _selection(crop: CropFit, model: LatticeModel, fit: LatticeFit, harmonics: b
     return Selection(model.orders, fit.kappa, fit.theta, per_noise)
 
 
-def _harmonics(crop: CropFit, state: TrackState, harmonics: bool) -> tuple[LatticeModel, Selection | None]:
-    """The harmonic set of a tracked frame: the one kept over the frames while the carriers
-    stay close to those where it was selected, else selected on the frame's crop; and the
-    selection it keeps (None: selected here)."""
+def _kept(state: TrackState) -> Selection | None:
+    """The harmonic set kept over the frames, while the carriers stay close to those where
+    it was selected (None: the frame selects its own)."""
     sel, prev = state.selection, state.fit
     if (sel is not None and abs(prev.kappa / sel.kappa - 1.0) <= _MAX_SELECTION_DRIFT
             and abs(prev.theta - sel.theta) <= _MAX_SELECTION_DRIFT and np.array_equal(prev.orders, sel.orders)):
-        return LatticeModel(sel.orders, prev.amps, False), sel
+        return sel
+    return None
+
+
+def _harmonics(crop: CropFit, state: TrackState, harmonics: bool) -> tuple[LatticeModel, Selection | None]:
+    """The harmonic set of a tracked frame: the one kept (:func:`_kept`), else selected on
+    the frame's crop; and the selection it keeps (None: selected here)."""
+    sel = _kept(state)
+    if sel is not None:
+        return LatticeModel(sel.orders, state.fit.amps, False), sel
     return select_harmonics(crop, harmonics=harmonics), None
 
 
@@ -257,13 +327,19 @@ def _half_width(prep: Prepared) -> float:
 
 def _track_periodic(image, pattern, state: TrackState, o: dict) -> tuple[Measurement, TrackState]:
     prep = prepare_image(image, o["roi"], o["mask"])
-    start = _start(prep, state)
-    crop = _fit_tracked_crop(prep, start, state, o)
+    # With the harmonic set kept, the crop is only sampled (its phases, noise and variance
+    # model); else it is fitted, for the selection.
+    crop = _sampled_crop(prep, state, o) if _kept(state) is not None else None
+    if crop is not None:
+        start = dataclasses.replace(state.fit, phi=crop.fit.phi)
+    else:
+        start = _start(prep, state)
+        crop = _fit_tracked_crop(prep, start, state, o)
     model, kept = _harmonics(crop, state, o["harmonics"])
     fit = fit_field(prep, crop, model, weighting=o["weighting"], field=o["field"])
     _check_tracked(fit, start, state.fit, _half_width(prep), o["min_snr"])
     m = periodic_measurement(fit, pattern.period_um, pattern.polarity)
-    return m, _next_state(fit, prep, None, crop.fit, state, _kept_selection(crop, model, fit, kept, o["harmonics"]))
+    return m, _next_state(fit, prep, None, crop, state, _kept_selection(crop, model, fit, kept, o["harmonics"]))
 
 
 def _track_coded(image, pattern: MegarenaPattern, state: TrackState, o: dict) -> tuple[Measurement, TrackState]:
@@ -294,18 +370,20 @@ def _track_coded(image, pattern: MegarenaPattern, state: TrackState, o: dict) ->
     m1, m2 = cell_indices(prep, nodes, slice(0, H), slice(0, W))
     w = missing_dot_weights(prep, nodes, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
     w_crop = missing_dot_weights(prep, nodes, crop_cells.m1, crop_cells.m2, crop_cells.score >= 0.5, window=window)
-    crop = _fit_tracked_crop(prep, start, state, o, crop_weights=w_crop, window=window)
+    crop = _sampled_crop(prep, state, o, phi=start.phi, crop_weights=w_crop) if _kept(state) is not None else None
+    if crop is None:
+        crop = _fit_tracked_crop(prep, start, state, o, crop_weights=w_crop, window=window)
+        _check_tracked(crop.fit, start, state.fit, _half_width(prep), o["min_snr"], residual=False)
     model, kept = _harmonics(crop, state, o["harmonics"])
-    _check_tracked(crop.fit, start, state.fit, _half_width(prep), o["min_snr"], residual=False)
     masked = prep.img
     masked *= w  # the prepared image is not needed any more (as in the single-frame path)
     fit = fit_field(prep, crop, model, weighting=o["weighting"], weights=w, masked_image=masked, field=o["field"])
     _check_tracked(fit, start, state.fit, _half_width(prep), o["min_snr"])
     m = absolute_measurement(fit, pattern, decoded)
-    return m, _next_state(fit, prep, decoded, crop.fit, state, _kept_selection(crop, model, fit, kept, o["harmonics"]))
+    return m, _next_state(fit, prep, decoded, crop, state, _kept_selection(crop, model, fit, kept, o["harmonics"]))
 
 
-def _next_state(fit: LatticeFit, prep: Prepared, decoded: Decoded | None, crop: LatticeFit,
+def _next_state(fit: LatticeFit, prep: Prepared, decoded: Decoded | None, crop_fit: CropFit,
                 prev: TrackState | None, selection: Selection | None) -> TrackState:
     """What the next frame starts from: ``fit`` with its phases reduced to ``[-pi, pi)``
     (the decoded indices shifted to match), so that they stay small however far a
@@ -316,9 +394,12 @@ def _next_state(fit: LatticeFit, prep: Prepared, decoded: Decoded | None, crop: 
         axes = tuple(dataclasses.replace(ax, index0=ax.index0 + d * int(k))
                      for ax, d, k in zip(decoded.axes, decoded.dirs, n))
         decoded = dataclasses.replace(decoded, axes=axes)
-    # (a crop fit of one pass sees no contraction: the last one seen is kept)
+    # (a crop fit of one pass, or a sampled crop, sees no contraction: the last one seen is kept)
+    crop = crop_fit.fit
     contraction = crop.contraction if math.isfinite(crop.contraction) else (prev and prev.contraction)
-    return TrackState(fit, prep.shape, decoded, contraction, noise_rms(crop) ** 2, selection)
+    geometry = prev.crop if prev is not None and prev.crop is not None and prev.crop.window == crop_fit.window \
+        else CropGeometry.of(crop_fit, prep)
+    return TrackState(fit, prep.shape, decoded, contraction, noise_rms(crop) ** 2, selection, geometry)
 
 
 def _full_path(image, pattern, o: dict) -> tuple[Measurement, TrackState]:
@@ -333,13 +414,13 @@ def _full_path(image, pattern, o: dict) -> tuple[Measurement, TrackState]:
         if o["field"] == "auto" and _through_lens(image, m, fit, s.weights, s.prep):
             raise _ThroughLens
         sel = _selection(s.crop, s.model, fit, o["harmonics"])
-        return m, _next_state(fit, s.prep, s.decoded, s.crop.fit, None, sel)
+        return m, _next_state(fit, s.prep, s.decoded, s.crop, None, sel)
     prep, crop, model, fit = periodic_stages(image, **stage_opts)
     m = periodic_measurement(fit, pattern.period_um, pattern.polarity)
     if o["field"] == "auto" and _through_lens(image, m, fit, prep.weights, prep):
         raise _ThroughLens
     sel = _selection(crop, model, fit, o["harmonics"])
-    return m, _next_state(fit, prep, None, crop.fit, None, sel)
+    return m, _next_state(fit, prep, None, crop, None, sel)
 
 
 class _ThroughLens(Exception):

@@ -15,7 +15,7 @@ The measurement stages use only the names listed here.
 
 from .affine import AffineCarrierFit, fit_affine_carriers
 from .binned import aliases_apart, binned_start
-from .fit import WEIGHTINGS, LatticeFit, carrier_snr, fit_lattice
+from .fit import WEIGHTINGS, LatticeFit, carrier_snr, fit_lattice, sample_start
 from .model import (
     Grid,
     alias_separations,
@@ -45,6 +45,7 @@ __all__ = [
     "fit_lattice",
     "phase_identifiable",
     "residual_rows",
+    "sample_start",
     "wrap_frequencies",
     "newton_step",
     "residual_curvature",

@@ -35,7 +35,7 @@ import numpy as np
 from . import hessian, model, noise, passes
 from .newton import newton_step, residual_curvature
 
-__all__ = ["LatticeFit", "fit_lattice", "carrier_snr", "WEIGHTINGS", "FIELD_MODELS"]
+__all__ = ["LatticeFit", "fit_lattice", "sample_start", "carrier_snr", "WEIGHTINGS", "FIELD_MODELS"]
 
 log = logging.getLogger(__name__)
 
@@ -306,21 +306,7 @@ class _Iteration:
             K = model.carrier_matrix(kappa, theta) if carriers is None else np.asarray(carriers, dtype=float)
             p = np.concatenate([p[:2], K.ravel()])
         bases = _bases(orders, p, grid)
-        # ``image`` comes masked (zero where the weights are): the taper is applied on the
-        # column and row factors of every projection.
-        n_w = grid.moments[0, 0]
-        projected = None
-        if phi is None or amps is None or a0 is None:
-            projected = passes.image_rows(image, bases, grid)
-            S0, _, _, total = passes.reduce_rows(projected, np.zeros(M), bases, grid)
-            if phi is None:
-                # D ~ (a/2) N e^{i(Phi - phi_true)}: phi_true = -arg S at Phi = 0
-                p[0] = -np.angle(S0[0])
-                p[1] = -np.angle(S0[1])
-            if a0 is None:
-                a0 = total / n_w
-            if amps is None:
-                amps = (S0 * np.exp(1j * (orders @ p[:2]))).real / (0.5 * n_w)
+        a0, amps, projected = _projected_start(image, grid, orders, bases, p, phi is None, amps, a0)
         return cls(image=image, grid=grid, orders=orders, options=options, p=p, a0=float(a0),
                    amps=np.asarray(amps, dtype=float).copy(), bases=bases, projected=projected,
                    variance=variance, scale=noise_var,
@@ -529,6 +515,71 @@ class _Iteration:
             noise_rms=self.noise_rms, contraction=max(self.observed) if self.observed else math.nan,
             carriers=carriers, score=score, strain=strain,
         )
+
+
+def _projected_start(image, grid: model.Grid, orders, bases: model.Bases, p, phases: bool, amps, a0):
+    """The parameters of a start left out (None), by projection of the image: the phases
+    (``phases``: set in ``p``) from the fundamentals', the levels. Returns ``a0``,
+    ``amps`` and the projections (None when nothing was left out)."""
+    # ``image`` comes masked (zero where the weights are): the taper is applied on the
+    # column and row factors of every projection.
+    n_w = grid.moments[0, 0]
+    projected = None
+    if phases or amps is None or a0 is None:
+        projected = passes.image_rows(image, bases, grid)
+        S0, _, _, total = passes.reduce_rows(projected, np.zeros(orders.shape[0]), bases, grid)
+        if phases:
+            # D ~ (a/2) N e^{i(Phi - phi_true)}: phi_true = -arg S at Phi = 0
+            p[0] = -np.angle(S0[0])
+            p[1] = -np.angle(S0[1])
+        if a0 is None:
+            a0 = total / n_w
+        if amps is None:
+            amps = (S0 * np.exp(1j * (orders @ p[:2]))).real / (0.5 * n_w)
+    return a0, amps, projected
+
+
+def sample_start(image: np.ndarray, grid_xi: tuple[np.ndarray, np.ndarray], weights: np.ndarray | None, *,
+                 kappa: float, theta: float, orders: np.ndarray, phi: np.ndarray | None = None,
+                 taper: tuple[np.ndarray, np.ndarray] | None = None, estimate_variance: bool = True) -> LatticeFit:
+    """The start of a rigid fit and its noise sample, without a pass of the fit.
+
+    The parameters that :func:`fit_lattice` takes from projections of the image at the
+    wavenumber and direction given (the phases, unless given, from the fundamentals'; the
+    amplitudes and the mean level), and the noise level and variance model of a start's
+    noise sample there (:data:`phasepose._lattice.noise.START_NOISE_SAMPLE` pixels): what a
+    fit with ``finish=False`` that ends after one cheap pass takes them from, for a start
+    already within the basin (the previous frame of a sequence).
+
+    Parameters
+    ----------
+    image, grid_xi, weights, kappa, theta, orders, taper
+        As for :func:`fit_lattice`.
+    phi : (2,) or None
+        The phases (rad); None: from the projections of the fundamentals.
+    estimate_variance : bool
+        Estimate the variance model from the noise sample.
+
+    Returns
+    -------
+    LatticeFit
+        At the start: converged, with no iterations, NaN covariance and amplitude
+        uncertainties; its ``noise_rms``, ``residual_rms`` and ``variance`` from the sample.
+    """
+    orders = np.asarray(orders, dtype=int)
+    grid = model.Grid(grid_xi[0], grid_xi[1], weights, taper)
+    p = np.array([0.0 if phi is None else phi[0], 0.0 if phi is None else phi[1], float(theta), float(kappa)])
+    bases = _bases(orders, p, grid)
+    a0, amps, _ = _projected_start(image, grid, orders, bases, p, phi is None, None, None)
+    Phi = orders @ p[:2]
+    left, right_t = model.synthesis_factors(a0, amps, Phi, bases)
+    r_n, mu_n, w_n, n_eff, ss_rate = noise.noise_sample(image, left, right_t, grid, p, target=noise.START_NOISE_SAMPLE)
+    variance = noise.variance_model_from(r_n, mu_n, w_n, n_eff, a0, amps) if estimate_variance else None
+    M = orders.shape[0]
+    return LatticeFit(phi=p[:2].copy(), theta=float(theta), kappa=float(kappa), a0=float(a0), orders=orders,
+                      amps=np.asarray(amps, dtype=float), cov=np.full((4, 4), math.nan), sigma_amps=np.full(M, math.nan),
+                      residual_rms=math.sqrt(ss_rate), n_pixels=grid.n, iterations=0, converged=True,
+                      variance=variance, noise_rms=math.sqrt(float(np.sum(r_n**2)) / max(n_eff, 1.0)))
 
 
 def _bases(orders, p, grid: model.Grid) -> model.Bases:
