@@ -249,6 +249,11 @@ def main(argv=None):
     ap.add_argument("--memory-frames", type=int, default=5000, help="frames of the long stack (default 5000)")
     ap.add_argument("--memory-size", type=int, default=256,
                     help="frame side for the memory test (default 256: 5000 frames of 1024 take 10 GiB of disk)")
+    ap.add_argument("--tracking-shapes", default=None,
+                    help="frame shapes of the tracking comparison, e.g. 512x512,856x1024 (default: all four)")
+    ap.add_argument("--tracking-kinds", default="periodic,coded",
+                    help="targets of the tracking comparison (default periodic,coded)")
+    ap.add_argument("--skip-stages", action="store_true", help="skip the stage shares of the single-frame path")
     ap.add_argument("--skip-tracking", action="store_true")
     ap.add_argument("--skip-memory", action="store_true")
     ap.add_argument("--skip-throughput", action="store_true")
@@ -258,6 +263,8 @@ def main(argv=None):
         memory_child(*args._memory_child)
         return 0
     shapes = TRACKING_SHAPES
+    if args.tracking_shapes:
+        shapes = tuple(tuple(int(v) for v in s.split("x")) for s in args.tracking_shapes.split(","))
     if args.quick:
         shapes = ((512, 512), (856, 1024))
         args.tracking_frames, args.tracking_reps = 6, 2
@@ -270,7 +277,7 @@ def main(argv=None):
                   f"{args.tracking_frames} frames, in this process, median of {args.tracking_reps} interleaved runs")
             print(f"  {'target':9s} {'frame':>11s} {'stack s':>8s} {'measure s':>9s} {'ratio':>6s} {'cpu ratio':>9s} "
                   f"{'tracked':>8s} {'pose':>6s} {'centre':>6s} {'sigmas':>7s}")
-            for kind in ("periodic", "coded"):
+            for kind in args.tracking_kinds.split(","):
                 for shape in shapes:
                     (t_st, t_m), (c_st, c_m), n_tr, worst, w_c, w_s = tracking_ratio(
                         kind, shape, args.tracking_frames, args.tracking_reps)
@@ -280,9 +287,10 @@ def main(argv=None):
             print("  (ratio: wall time, cpu ratio: CPU time of this process; pose, centre: largest |difference| "
                   "from measure over the stack in its standard deviations; sigmas: largest relative difference "
                   "of the standard deviations)")
-            shares, per_frame = stage_shares((856, 1024), args.tracking_frames, args.tracking_reps)
-            print(f"  stages of the single-frame periodic path, 856 x 1024 ({per_frame * 1e3:.1f} ms CPU a frame): "
-                  + ", ".join(f"{k} {100 * v:.0f} %" for k, v in shares.items()))
+            if not args.skip_stages:
+                shares, per_frame = stage_shares((856, 1024), args.tracking_frames, args.tracking_reps)
+                print(f"  stages of the single-frame periodic path, 856 x 1024 ({per_frame * 1e3:.1f} ms CPU a frame): "
+                      + ", ".join(f"{k} {100 * v:.0f} %" for k, v in shares.items()))
         if not args.skip_throughput:
             pat, frames = moving_frames("periodic", (args.size, args.size), args.frames, rng=2)
             p, p2 = os.path.join(d, "throughput.tif"), os.path.join(d, "two.tif")
