@@ -242,6 +242,8 @@ def _sampled_crop(prep: Prepared, state: TrackState, o: dict, phi=None, crop_wei
                        estimate_variance=o["weighting"] == "auto")
     if phi is None:
         fit.phi = _continued(fit.phi, prev)
+    if state.contraction is not None:  # for the whole-field fit's start, as a crop fit of one pass carries it
+        fit.contraction = state.contraction
     return CropFit(fit, g.window, sub, sub_w, g.xi, g.taper, g.taper_px)
 
 
