@@ -172,6 +172,71 @@ def test_a_jump_falls_back_to_the_single_frame_path():
     _same(m, phasepose.measure(other, PERIODIC))
 
 
+def test_sample_start_is_the_start_of_a_fit_of_one_cheap_pass():
+    # The oracle: a crop fit that ends after one cheap pass samples its noise at its start
+    # (the parameters before its step); sample_start must give that start and that sample,
+    # to the bit, without the pass.
+    from phasepose._lattice import edge_taper, fit_lattice, sample_start
+
+    img = _render(PERIODIC, (1.0, 2.0, 0.1), (512, 512), 4)
+    prep = phasepose._pipeline.prepare_image(img)
+    ref = phasepose.measure(img, PERIODIC)
+    rs, cs = slice(80, 432), slice(80, 432)
+    sub, xi = prep.img[rs, cs], (prep.xi[0][cs], prep.xi[1][rs])
+    taper = (edge_taper(352, 29.4), edge_taper(352, 29.4))
+    kappa = 2 * math.pi * ref.pixel_size_um / PERIODIC.period_um
+    theta = ref.theta_rad + 1e-4
+    orders = np.array([(1, 0), (0, 1), (1, 1), (1, -1)])
+    # without phases: those of the fundamentals' projections, as fit_lattice takes them
+    free = sample_start(sub, xi, None, kappa=kappa, theta=theta, orders=orders, taper=taper)
+    start = fit_lattice(sub, xi, None, kappa=kappa, theta=theta, phi=None, orders=orders, weighting="uniform",
+                        taper=taper, max_iter=0)
+    np.testing.assert_array_equal(free.phi, start.phi)
+    np.testing.assert_array_equal(free.amps, start.amps)
+    assert free.a0 == start.a0
+    # from phases near the optimum, one cheap pass suffices and the fit samples its start
+    phi = free.phi + 1e-3
+    one = fit_lattice(sub, xi, None, kappa=kappa, theta=theta, phi=phi, orders=orders, weighting="uniform",
+                      taper=taper, finish=False, contraction=1e-3, noise_var=free.noise_rms**2)
+    assert one.iterations == 1 and one.converged
+    got = sample_start(sub, xi, None, kappa=kappa, theta=theta, orders=orders, phi=phi, taper=taper)
+    assert got.noise_rms == one.noise_rms and got.residual_rms == one.residual_rms
+    assert got.variance == one.variance and got.variance is not None
+    assert got.iterations == 0 and got.kappa == kappa and got.theta == theta
+    np.testing.assert_array_equal(got.phi, phi)
+
+
+def test_frames_that_keep_their_harmonics_sample_the_crop(monkeypatch):
+    # 512 x 512: the crop (24 periods) is smaller than the frame, and the periodic renders'
+    # harmonic set is kept, so tracked frames only sample the crop: no crop fit.
+    frames, _ = _moving(PERIODIC, (1.0, 2.0, 0.1), 4, (512, 512), seed=3)
+    _, state, _ = measure_tracked(frames[0], PERIODIC, None)
+    assert state.crop is not None and state.selection is not None
+    import phasepose._tracking as tracking
+
+    def no_crop_fit(*args, **kwargs):
+        raise AssertionError("the crop was fitted")
+
+    monkeypatch.setattr(tracking, "fit_crop", no_crop_fit)
+    for f in frames[1:]:
+        m, state, tracked = measure_tracked(f, PERIODIC, state)
+        assert tracked
+        _assert_close(m, phasepose.measure(f, PERIODIC))
+
+
+def test_a_jump_falls_back_from_a_sampled_crop():
+    pose, shape = (1.0, 2.0, 0.1), (512, 512)
+    a = _render(PERIODIC, pose, shape, 1)
+    _, state, _ = measure_tracked(a, PERIODIC, None)
+    assert state.crop is not None  # the next frame samples its crop
+    for moved in (_render(PERIODIC, (pose[0] + 0.5 * PERIODIC.period_um, pose[1], pose[2]), shape, 2),
+                  synth.render(PERIODIC, pose, synth.Camera(shape=shape, pixel_size_um=PX * 1.1), rng=3),
+                  _render(PERIODIC, (pose[0], pose[1], pose[2] + 0.02), shape, 5)):
+        m, _, tracked = measure_tracked(moved, PERIODIC, state)
+        assert not tracked
+        _same(m, phasepose.measure(moved, PERIODIC))
+
+
 @pytest.mark.parametrize("shift_periods", [1.0, 0.7, 40.0])
 def test_a_coded_target_moved_by_whole_cells_is_decoded_afresh(shift_periods):
     # One period along x (or 0.7, which looks like -0.3 modulo the lattice, or 40, another
