@@ -161,7 +161,7 @@ def test_a_jump_falls_back_to_the_single_frame_path():
     half = _render(PERIODIC, (pose[0] + 0.5 * PERIODIC.period_um, pose[1], pose[2]), shape, 2)
     m, state, tracked = measure_tracked(a, PERIODIC, None)
     assert not tracked
-    m, state2, tracked = measure_tracked(half, PERIODIC, state)
+    m, _, tracked = measure_tracked(half, PERIODIC, state)
     assert not tracked  # half a period: beyond MAX_STEP_PERIODS
     assert MAX_STEP_PERIODS < 0.5
     _same(m, phasepose.measure(half, PERIODIC))
@@ -303,7 +303,7 @@ def test_cli_no_tracking_is_bit_identical_to_measure(tmp_path):
         out = tmp_path / f"poses{flag or ''}.csv"
         cmd = [sys.executable, "-m", "phasepose", "measure", str(stack), "-p", str(pat), "-o", str(out),
                "--no-progress"] + ([flag] if flag else [])
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
         assert proc.returncode == 0, proc.stderr
         tables[flag] = phasepose.read_poses(out)
     off, on = tables["--no-tracking"], tables[None]

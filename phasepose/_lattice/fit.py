@@ -35,7 +35,7 @@ import numpy as np
 from . import hessian, model, noise, passes
 from .newton import newton_step, residual_curvature
 
-__all__ = ["LatticeFit", "fit_lattice", "sample_start", "carrier_snr", "WEIGHTINGS", "FIELD_MODELS"]
+__all__ = ["FIELD_MODELS", "WEIGHTINGS", "LatticeFit", "carrier_snr", "fit_lattice", "sample_start"]
 
 log = logging.getLogger(__name__)
 
