@@ -152,6 +152,56 @@ def stage_shares(shape, n, reps):
     return {k: v / total for k, v in med.items()}, total / n
 
 
+def tracked_shares(shape, n, reps):
+    """CPU time of the parts of a tracked periodic frame (phasepose._tracking), in shares of
+    the single-frame measurement of the same frames (``phasepose.measure``), medians over
+    ``reps`` interleaved passes over ``n`` moving frames: what a tracked frame still runs."""
+    import phasepose
+    import phasepose._pipeline as pipeline
+    import phasepose._tracking as tracking
+
+    _, frames = moving_frames("periodic", shape, n)
+    parts = {"prepare": (tracking, "prepare_image"), "crop": (tracking, "_sampled_crop"),
+             "whole field": (tracking, "fit_field"), "  of it the binned start": (pipeline, "binned_start"),
+             "measurement": (tracking, "periodic_measurement")}
+    spent = dict.fromkeys(parts, 0.0)
+    saved = {k: getattr(mod, name) for k, (mod, name) in parts.items()}
+
+    def timer(key, fun):
+        def timed_part(*args, **kwargs):
+            c = time.process_time()
+            try:
+                return fun(*args, **kwargs)
+            finally:
+                spent[key] += time.process_time() - c
+        return timed_part
+
+    per = {k: [] for k in parts}
+    single, total = [], []
+    for _ in range(reps):
+        for k, (mod, name) in parts.items():
+            setattr(mod, name, timer(k, saved[k]))
+        spent.update(dict.fromkeys(parts, 0.0))
+        try:
+            state, c = None, 0.0
+            for f in frames:
+                c0 = time.process_time()
+                _, state, tracked = tracking.measure_tracked(f, phasepose.PeriodicPattern(period_um=9.0), state)
+                c += time.process_time() - c0 if tracked else 0.0
+        finally:
+            for k, (mod, name) in parts.items():
+                setattr(mod, name, saved[k])
+        total.append(c)
+        for k in parts:
+            per[k].append(spent[k])
+        c0 = time.process_time()
+        for f in frames[1:]:
+            phasepose.measure(f, phasepose.PeriodicPattern(period_um=9.0))
+        single.append(time.process_time() - c0)
+    ref = float(np.median(single))
+    return {k: float(np.median(v)) / ref for k, v in per.items()}, float(np.median(total)) / ref, ref / (n - 1)
+
+
 def runner_overhead(path, n, out_dir):
     """Seconds per frame of measure_stack itself (reading the TIFF, the row, the CSV), with
     an estimator that returns a fixed result at once."""
@@ -291,6 +341,10 @@ def main(argv=None):
                 shares, per_frame = stage_shares((856, 1024), args.tracking_frames, args.tracking_reps)
                 print(f"  stages of the single-frame periodic path, 856 x 1024 ({per_frame * 1e3:.1f} ms CPU a frame): "
                       + ", ".join(f"{k} {100 * v:.0f} %" for k, v in shares.items()))
+                shares, whole, per_frame = tracked_shares((856, 1024), args.tracking_frames, args.tracking_reps)
+                print(f"  a tracked periodic frame, 856 x 1024, in shares of a single-frame measurement "
+                      f"({per_frame * 1e3:.1f} ms CPU): {100 * whole:.0f} % in all, "
+                      + ", ".join(f"{k.strip()} {100 * v:.0f} %" for k, v in shares.items()))
         if not args.skip_throughput:
             pat, frames = moving_frames("periodic", (args.size, args.size), args.frames, rng=2)
             p, p2 = os.path.join(d, "throughput.tif"), os.path.join(d, "two.tif")

@@ -8,10 +8,18 @@ fundamentals at the previous carriers; from there the stages of
 :mod:`phasepose._pipeline` run as in the single-frame path, each made cheaper by what the
 previous frame left:
 
-- the crop fit (which estimates this frame's noise and variance model) starts with the
-  previous crop fit's contraction and noise level, and so takes one cheap pass instead of
-  two; on a coded target its crop is masked as the single-frame path masks it (by the
-  cells read in the crop), so that it judges the harmonics alike;
+- while the harmonic set is kept (below), the central crop is not fitted but sampled
+  (:func:`phasepose._lattice.sample_start`): at the previous frame's wavenumber and
+  direction, its phases, amplitudes and mean level by projection, and this frame's noise
+  level and variance model from the crop's noise sample there, where a crop fit of one
+  cheap pass samples them too (its step is not needed: the whole-field fit starts from a
+  fit of a binned copy). Such a crop has no score of the affine model: ``field="auto"``
+  tests the whole field's rigid fit alone (the single-frame path also tests the crop's,
+  which on a rigid lattice alone calls for the affine model in 5e-4 of the frames). Else
+  the crop fit (which estimates this frame's noise
+  and variance model) starts with the previous crop fit's contraction and noise level, and
+  so takes one cheap pass; on a coded target its crop is masked as the single-frame path
+  masks it (by the cells read in the crop), so that it judges the harmonics alike;
 - the harmonic set is kept from frame to frame while none of its decisions is a close call
   (every harmonic kept far above the significance threshold, every other candidate far
   below, the carriers where the aliasing was judged), else selected on the frame's crop;
@@ -20,9 +28,12 @@ previous frame left:
 The variance model and the harmonic set are this frame's on purpose: the weights of the
 whole-field fit come from the variance model, and where the last harmonics kept are close
 calls two alike frames keep different sets; either, carried over from another frame,
-moves the pose by a tenth of a standard deviation or more. The whole-field fit (its start
-on a binned copy and its weighted pass) is the larger part of a single-frame measurement
-(``docs/benchmarks.md``), which bounds what tracking saves.
+moves the pose by a tenth of a standard deviation or more. The whole-field fit is the
+single-frame one on purpose too: its result is a one-step estimate from the fit of a
+binned copy, a few hundredths of a standard deviation (up to a tenth on a coded target's
+masked field) from the weighted optimum, and a start from the previous frame lands
+elsewhere by as much; its weighted pass over the pixels alone is about 45 % of a
+single-frame measurement (``docs/benchmarks.md``), which bounds what tracking saves.
 
 A tracked result is returned only when it passes every check of the single-frame path
 (:func:`phasepose._pipeline.check_fit`) and these, else the frame is measured by the full
