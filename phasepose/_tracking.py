@@ -16,10 +16,10 @@ previous frame left:
   fit of a binned copy). Such a crop has no score of the affine model: ``field="auto"``
   tests the whole field's rigid fit alone (the single-frame path also tests the crop's,
   which on a rigid lattice alone calls for the affine model in 5e-4 of the frames). Else
-  the crop fit (which estimates this frame's noise
-  and variance model) starts with the previous crop fit's contraction and noise level, and
-  so takes one cheap pass; on a coded target its crop is masked as the single-frame path
-  masks it (by the cells read in the crop), so that it judges the harmonics alike;
+  the crop fit (which estimates this frame's noise and variance model) starts with the
+  previous crop fit's contraction and noise level, and so takes one cheap pass;
+- on a coded target the crop is masked as the single-frame path masks it (by the cells
+  read in the crop), so that it judges the harmonics alike;
 - the harmonic set is kept from frame to frame while none of its decisions is a close call
   (every harmonic kept far above the significance threshold, every other candidate far
   below, the carriers where the aliasing was judged), else selected on the frame's crop;
@@ -32,7 +32,7 @@ moves the pose by a tenth of a standard deviation or more. The whole-field fit i
 single-frame one on purpose too: its result is a one-step estimate from the fit of a
 binned copy, a few hundredths of a standard deviation (up to a tenth on a coded target's
 masked field) from the weighted optimum, and a start from the previous frame lands
-elsewhere by as much; its weighted pass over the pixels alone is about 45 % of a
+elsewhere by as much; its weighted pass over the pixels alone is about half of a
 single-frame measurement (``docs/benchmarks.md``), which bounds what tracking saves.
 
 A tracked result is returned only when it passes every check of the single-frame path
