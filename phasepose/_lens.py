@@ -15,8 +15,9 @@ The lattice fit is rigid. A lens (and a sheared or tilted target) is handled aro
 4. report the pose at the raw image centre: the pattern point ``p(T(0))`` and the polar
    decomposition of the full Jacobian ``J_r dT/dx_d(0)``.
 
-Resampling correlates and smooths the noise: the fit's white-noise covariance is scaled by
-the kernel's noise gain at the lattice's frequencies (:func:`noise_gain`).
+The resampling is :mod:`phasepose._resample`'s. It correlates and smooths the noise: the
+fit's white-noise covariance is scaled by the kernel's noise gain at the lattice's
+frequencies (:meth:`~phasepose._resample.Resampler.noise_gain`).
 """
 
 from __future__ import annotations
@@ -45,31 +46,27 @@ from ._measurement import FieldModel, Measurement
 from ._patterns import MegarenaPattern
 from ._periodic import periodic_measurement, periodic_stages
 from ._threads import limited_blas
+from ._resample import Resampler
 from ._tiles import TilePhases, tile_phases
 from ._validate import as_grey_image, saturation_level
 
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "INTERPOLATION",
     "FieldMap",
     "LensResult",
     "Stage",
     "fit_field_map",
-    "kernel_weights",
     "lens_field",
     "lens_called_for",
     "lens_test",
     "lens_misfit",
     "measure_fitted",
     "map_of_params",
-    "noise_gain",
     "pooled_lens_fit",
     "remap_maps",
 ]
 
-#: The resampling kernel (OpenCV's): Lanczos, 8 taps (docs/method.md for the choice).
-INTERPOLATION = cv2.INTER_LANCZOS4
 # Iterations of the lens estimate, and the correction (px, non-rigid part, over the tiles)
 # below which it stops: 1e-4 px is a tenth of the accuracy aimed at.
 _MAX_ITER = 8
@@ -77,8 +74,6 @@ _TOL_PX = 1e-4
 # Prior on the distortion centre, px: it only matters where the distortion is nil (k1 = k2
 # = 0, where the centre is undetermined), and is otherwise far wider than its sigma.
 _CENTER_PRIOR = 1.0  # in units of the normalising radius
-# The noise gain is averaged over every _GAIN_STEP-th pixel of the maps.
-_GAIN_STEP = 8
 # Step of the coarse grid on which the resampling maps are computed exactly, px.
 _MAP_STEP = 8
 
@@ -264,94 +259,6 @@ def remap_maps(T: FieldMap, shape):
     return mx.astype(np.float32), my.astype(np.float32), mx, my, valid
 
 
-def _lanczos4(t):
-    """OpenCV's Lanczos weights of the 8 taps at offsets ``t`` (..., 8), normalised to sum 1."""
-    w = np.sinc(t) * np.sinc(t / 4.0)
-    return w / np.sum(w, axis=-1, keepdims=True)
-
-
-_TAPS = np.arange(-3, 5)  # the kernel's taps from the source's floor
-
-
-def kernel_weights(mx, my):
-    """The kernel's weights along the columns and rows at source positions ``mx``, ``my``
-    ((N, 8) each), and the mean noise variance gain ``sum w^2`` of the 2-D kernel."""
-    wx = _lanczos4(_TAPS[None, :] - (np.ravel(mx) % 1.0)[:, None])
-    wy = _lanczos4(_TAPS[None, :] - (np.ravel(my) % 1.0)[:, None])
-    return wx, wy, float(np.mean(np.sum(wx**2, 1) * np.sum(wy**2, 1)))
-
-
-def noise_gain(weights, omega, info) -> float:
-    """Variance of the pose from a resampled image over the fit's white-noise variance.
-
-    Resampling at sub-pixel shift ``s`` (per axis, the Lanczos kernel ``w``) turns white
-    noise of variance ``sigma^2`` into noise of variance ``sigma^2 sum w^2`` (what the
-    fit's residual sees, taken as white) whose spectral density at the frequency ``w`` of a
-    lattice component is ``sigma^2 |H_s(w)|^2``; the signal passes with ``H_s(w)`` too. So the
-    variance of the phase of each component is ``mean |H|^2 / mean sum w^2`` times what the
-    fit reports; the pose's, the mean of those ratios weighted by each component's share of
-    the position information.
-
-    Parameters
-    ----------
-    weights : (numpy.ndarray, numpy.ndarray, float)
-        :func:`kernel_weights` at (a sample of) the output pixels.
-    omega : numpy.ndarray (M, 2)
-        Angular frequencies of the fitted components, rad/px.
-    info : numpy.ndarray (M,)
-        Their position information (``a^2 |n|^2``).
-
-    Returns
-    -------
-    float
-        The factor (1 for an identity resampling).
-    """
-    wx, wy, g = weights
-    omega = np.asarray(omega, float)
-    hx = np.abs(wx @ np.exp(1j * np.outer(_TAPS, omega[:, 0]))) ** 2  # (N, M)
-    hy = np.abs(wy @ np.exp(1j * np.outer(_TAPS, omega[:, 1]))) ** 2
-    ratios = np.mean(hx * hy, axis=0) / g
-    return float(np.sum(info * ratios) / np.sum(info))
-
-
-def _valid_window(valid, roi, max_trim: int = 16):
-    """The largest window within ``roi`` (or the image) that shrinks by at most ``max_trim`` px a
-    side to leave out the invalid pixels near the edges (the kernel's reach outside the raw
-    image): an roi costs the fit nothing, a mask makes it weighted. Returns ``(roi, still_invalid)``."""
-    H, W = valid.shape
-    r0, r1, c0, c1 = (0, H, 0, W) if roi is None else (int(v) for v in roi)
-    lim = (r0 + max_trim, r1 - max_trim, c0 + max_trim, c1 - max_trim)
-    while not valid[r0:r1, c0:c1].all():
-        edges = [(~valid[r0, c0:c1]).sum() if r0 < lim[0] else -1, (~valid[r1 - 1, c0:c1]).sum() if r1 > lim[1] else -1,
-                 (~valid[r0:r1, c0]).sum() if c0 < lim[2] else -1, (~valid[r0:r1, c1 - 1]).sum() if c1 > lim[3] else -1]
-        k = int(np.argmax(edges))
-        if edges[k] <= 0:
-            break
-        if k == 0:
-            r0 += 1
-        elif k == 1:
-            r1 -= 1
-        elif k == 2:
-            c0 += 1
-        else:
-            c1 -= 1
-    return (r0, r1, c0, c1), not valid[r0:r1, c0:c1].all()
-
-
-def _resample(arr32, maps, valid, user_mask, sat_mask, roi):
-    """The resampled image, the roi to fit and the pixels to ignore (None: none)."""
-    mx32, my32 = maps
-    out = cv2.remap(arr32, mx32, my32, INTERPOLATION, borderMode=cv2.BORDER_REPLICATE)
-    roi, invalid_left = _valid_window(valid, roi)
-    bad = ~valid if invalid_left else np.zeros(valid.shape, bool)
-    for m in (user_mask, sat_mask):
-        if m is not None:
-            # a pixel is ignored when its kernel touches an ignored raw pixel
-            touch = cv2.remap(m.astype(np.float32), mx32, my32, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            bad |= cv2.dilate((touch > 0).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
-    return out, roi, (bad if bad.any() else None)
-
-
 # Measuring one resampled image ---------------------------------------------------------------
 
 
@@ -414,7 +321,7 @@ class LensResult:
     iterations : int
         Rigid measurements made.
     noise_gain : float
-        :func:`noise_gain` of the last resampling.
+        The noise gain of the last resampling (:meth:`~phasepose._resample.Resampler.noise_gain`).
     """
 
     measurement: Measurement
@@ -453,20 +360,18 @@ def _prepare(image, pattern, calibration, opts):
     return arr, arr.astype(np.float32), user_mask, sat_mask
 
 
-# The maps of the last few fields (a calibrated lens is the same for every frame).
+# The resamplers of the last few fields (a calibrated lens is the same for every frame).
 _MAP_CACHE: dict = {}
 _MAP_CACHE_SIZE = 4
 
 
-def _cached_maps(T: FieldMap, shape):
-    """``(maps for cv2.remap in fixed point, kernel weights at a sample of them, valid)`` of ``T``."""
+def _cached_resampler(T: FieldMap, shape) -> Resampler:
+    """The :class:`~phasepose._resample.Resampler` of ``T`` (its maps and what depends on them only)."""
     key = (T.k1, T.k2, T.center, T.radius, T.S.tobytes(), tuple(shape))
     hit = _MAP_CACHE.get(key)
     if hit is None:
-        mx32, my32, mx, my, valid = remap_maps(T, shape)
-        # the fixed-point maps OpenCV makes of float ones anyway, made once
-        fixed = cv2.convertMaps(mx32, my32, cv2.CV_16SC2)
-        hit = (fixed, kernel_weights(mx[::_GAIN_STEP, ::_GAIN_STEP], my[::_GAIN_STEP, ::_GAIN_STEP]), valid)
+        _, _, mx, my, _ = remap_maps(T, shape)
+        hit = Resampler(mx, my)
         if len(_MAP_CACHE) >= _MAP_CACHE_SIZE:
             _MAP_CACHE.pop(next(iter(_MAP_CACHE)))
         _MAP_CACHE[key] = hit
@@ -477,11 +382,11 @@ def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts
     """Resample through ``T`` (not at all for the identity) and measure: (stage, noise gain)."""
     if T.identity:
         return _measure_stage(arr, pattern, user_mask, opts, opts["roi"], field), 1.0
-    fixed, weights, valid = _cached_maps(T, arr.shape)
-    img, roi, bad = _resample(arr32, fixed, valid, user_mask, sat_mask, opts["roi"])
+    rs = _cached_resampler(T, arr.shape)
+    img, roi, bad = rs.for_fit(arr32, opts["roi"], (user_mask, sat_mask))
     st = _measure_stage(img, pattern, bad, opts, roi, field)
     omega, info = _information(st.fit)
-    return st, noise_gain(weights, omega, info)
+    return st, rs.noise_gain(omega, info)
 
 
 def _raw_weights(st: Stage, T: FieldMap, shape, Y, user_mask, sat_mask):

@@ -23,7 +23,7 @@ from phasepose._calibration import (
     radial_jacobian,
     radial_undistort,
 )
-from phasepose._lens import FieldMap, kernel_weights, lens_field, noise_gain, remap_maps
+from phasepose._lens import FieldMap, lens_field, remap_maps
 from phasepose._periodic import periodic_stages
 from phasepose._tiles import tile_phases
 
@@ -75,36 +75,6 @@ def test_resampling_maps_follow_the_exact_inverse():
     assert np.max(np.abs(mx - (W - 1) / 2 - exact[..., 0])) < 2e-6
     assert np.max(np.abs(my - (H - 1) / 2 - exact[..., 1])) < 2e-6
     assert valid[H // 2, W // 2] and not valid[0, 0]
-
-
-# The noise gain of the resampling ---------------------------------------------------------------
-
-
-def test_noise_gain_against_resampled_white_noise():
-    # A constant sub-pixel shift: the resampled noise's variance is sum w^2 of the kernel, and
-    # its spectral density at a frequency w is |H(w)|^2, both measured on the resampled noise.
-    rng = np.random.default_rng(7)
-    shape = (512, 512)
-    noise = rng.normal(0.0, 1.0, shape).astype(np.float32)
-    s = (0.37, 0.61)
-    X, Y = np.meshgrid(np.arange(shape[1], dtype=np.float32) + s[0], np.arange(shape[0], dtype=np.float32) + s[1])
-    out = cv2.remap(noise, X, Y, cv2.INTER_LANCZOS4, borderMode=cv2.BORDER_REFLECT)[16:-16, 16:-16]
-    wx, wy, g = kernel_weights(np.full(1, s[0]), np.full(1, s[1]))
-    # the variance of 230k samples is known to 0.3 %; OpenCV's 1/32 px table rounds the shift
-    assert out.var() == pytest.approx(g, rel=0.02)
-    # one component at (0.7, 0.3) rad/px: the spectrum of the resampled noise there over that
-    # of the same noise before (so that the realisation cancels), over the variance gain
-    omega = np.array([[0.7, 0.3]])
-    fx = np.fft.fftfreq(out.shape[1]) * 2 * np.pi
-    fy = np.fft.fftfreq(out.shape[0]) * 2 * np.pi
-    near = (np.abs(fx[None, :] - 0.7) < 0.05) & (np.abs(fy[:, None] - 0.3) < 0.05)
-    power = [np.mean(np.abs(np.fft.fft2(a)[near]) ** 2) for a in (out, noise[16:-16, 16:-16])]
-    ratio = noise_gain((wx, wy, g), omega, np.ones(1))
-    # the band's bins share the transfer to ~1 %; the 1/32 px table moves it a little more
-    assert power[0] / power[1] / g == pytest.approx(ratio, rel=0.03)
-    assert ratio > 1.2  # the smoothing lowers the residual's variance more than the carrier's
-    # the identity resampling changes nothing
-    assert noise_gain(kernel_weights(np.zeros(4), np.zeros(4)), omega, np.ones(1)) == pytest.approx(1.0)
 
 
 # The tiles ---------------------------------------------------------------------------------------

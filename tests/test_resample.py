@@ -1,0 +1,186 @@
+"""The resampler of the lens path (phasepose/_resample.py) against band-limited oracles."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import phasepose
+from phasepose._calibration import half_diagonal
+from phasepose._lens import FieldMap, remap_maps
+from phasepose._resample import (
+    REACH,
+    Resampler,
+    half_pixel_filter,
+    kernel_weights,
+    upsample2,
+)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+import lens_render as lr
+
+SHAPE = (240, 320)
+# a lens moving the corners by ~1 px about an off-centre point, and a sheared S
+T_TEST = FieldMap(0.004, -0.001, (-30.0, 20.0), half_diagonal(SHAPE), np.array([[1.002, 0.0025], [0.0025, 0.998]]))
+
+
+@pytest.fixture(scope="module")
+def maps():
+    _, _, mx, my, _ = remap_maps(T_TEST, SHAPE)
+    return mx, my, Resampler(mx, my)
+
+
+def _plane_wave(k, phase=0.3, amplitude=1000.0):
+    return lambda x, y: amplitude * np.exp(1j * (k[0] * x + k[1] * y + phase))
+
+
+def test_half_pixel_filter_passes_the_band():
+    h = half_pixel_filter()
+    assert len(h) == 2 * (REACH[0] + 1) and np.allclose(h, h[::-1])
+    t = np.arange(-REACH[0], REACH[1] + 1) - 0.5  # tap offsets from the half-pixel point
+    for om in np.linspace(0.0, 2.2, 23):
+        response = np.sum(h * np.exp(1j * om * t))
+        # symmetric about the half pixel: no phase; the least-squares fit holds 1.5e-3 up to
+        # 2.1 rad/px and 3.7e-3 at the band's end, 2.2 rad/px (measured)
+        assert abs(response.imag) < 1e-12
+        assert abs(response.real - 1.0) < (2e-3 if om <= 2.1 else 4e-3), om
+
+
+def test_upsampled_grid_against_plane_waves():
+    H, W = 64, 80
+    yy, xx = np.mgrid[:H, :W].astype(float)
+    f = _plane_wave((0.9, -0.5))
+    img = f(xx, yy).real.astype(np.float32)
+    U = upsample2(img)
+    Y, X = np.mgrid[: 2 * H, : 2 * W] / 2.0
+    inner = (slice(16, -16), slice(16, -16))
+    assert np.array_equal(U[::2, ::2], img)  # the raw pixels are kept
+    err = np.abs(U - f(X, Y).real)[inner]
+    # the filter's response error (1e-3) of an amplitude of 1000, twice for the (1, 1) phase
+    assert err.max() < 2.5, err.max()
+
+
+def test_kernel_weights_are_what_the_resampler_applies(maps):
+    mx, my, rs = maps
+    rng = np.random.default_rng(2)
+    img = rng.normal(1000.0, 50.0, SHAPE).astype(np.float32)
+    out = rs.resample(img)
+    for r, c in [(120, 160), (30, 40), (200, 290), (17, 300)]:
+        n, m = int(np.floor(mx[r, c])), int(np.floor(my[r, c]))
+        wx = kernel_weights([mx[r, c] - n])[0]
+        wy = kernel_weights([my[r, c] - m])[0]
+        patch = img[m - REACH[0]: m + REACH[1] + 1, n - REACH[0]: n + REACH[1] + 1].astype(float)
+        # float32 arithmetic of two filters and a bilinear step on values of ~1000
+        assert wy @ patch @ wx == pytest.approx(float(out[r, c]), abs=2e-3)
+
+
+def test_resampled_plane_waves_against_the_exact_positions(maps):
+    # The oracle: a plane wave evaluated exactly at the mapped positions. The complex wave's
+    # ratio out / exact is (1 + amplitude error) exp(i phase error); the phase error over the
+    # frequency is the position error, px. Measured (docs/benchmarks.md, "Resampling kernel"):
+    # rms 5e-4 px at 0.7 rad/px, 5e-3 px at 2.1 rad/px; OpenCV's Lanczos-4, whose 1/32 px table
+    # rounds the positions, 1e-2 px at every frequency.
+    mx, my, rs = maps
+    yy, xx = np.mgrid[: SHAPE[0], : SHAPE[1]].astype(float)
+    inner = np.zeros(SHAPE, bool)
+    inner[16:-16, 16:-16] = True
+    inner &= rs.valid
+    mx32, my32 = mx.astype(np.float32), my.astype(np.float32)
+    for om, bound_rms, bound_mean in ((0.43, 4e-4, 1.5e-4), (0.7, 1e-3, 3e-4), (2.1, 1e-2, 3e-3)):
+        rms_new, rms_lanczos = [], []
+        for th in np.linspace(0.0, math.pi, 5, endpoint=False):
+            f = _plane_wave(om * np.array([math.cos(th), math.sin(th)]))
+            img, exact = f(xx, yy), f(mx, my)
+            out = rs.resample(img.real.astype(np.float32)) + 1j * rs.resample(img.imag.astype(np.float32))
+            d = np.angle((out / exact)[inner]) / om
+            lz = [cv2.remap(a.astype(np.float32), mx32, my32, cv2.INTER_LANCZOS4) for a in (img.real, img.imag)]
+            dl = np.angle(((lz[0] + 1j * lz[1]) / exact)[inner]) / om
+            rms_new.append(np.sqrt(np.mean(d**2)))
+            rms_lanczos.append(np.sqrt(np.mean(dl**2)))
+            assert abs(d.mean()) < bound_mean, (om, th, d.mean())
+        assert np.mean(rms_new) < bound_rms, (om, rms_new)
+        assert np.mean(rms_new) < np.mean(rms_lanczos), (om, rms_new, rms_lanczos)
+
+
+def test_noise_gain_against_resampled_white_noise():
+    # A constant sub-pixel shift: the resampled noise's variance is sum w^2 of the kernel, and
+    # its spectral density at a frequency w over the input's is |H(w)|^2, both measured on the
+    # resampled noise; noise_gain is their ratio at the component.
+    rng = np.random.default_rng(7)
+    shape = (512, 512)
+    noise = rng.normal(0.0, 1.0, shape).astype(np.float32)
+    s = (0.37, 0.61)
+    X, Y = np.meshgrid(np.arange(shape[1]) + s[0], np.arange(shape[0]) + s[1])
+    rs = Resampler(X, Y)
+    out = rs.resample(noise)[16:-16, 16:-16]
+    inp = noise[16:-16, 16:-16]
+    wx, wy = kernel_weights([s[0]])[0], kernel_weights([s[1]])[0]
+    g = np.sum(wx**2) * np.sum(wy**2)
+    # the variance of 230k samples is known to 0.3 %; the gain histogram's bin centre is
+    # within 1/128 px of the shift
+    assert out.var() == pytest.approx(g, rel=0.02)
+    omega = np.array([[0.7, 0.3]])
+    fx = np.fft.fftfreq(out.shape[1]) * 2 * np.pi
+    fy = np.fft.fftfreq(out.shape[0]) * 2 * np.pi
+    near = (np.abs(fx[None, :] - 0.7) < 0.05) & (np.abs(fy[:, None] - 0.3) < 0.05)
+    power = [np.mean(np.abs(np.fft.fft2(a)[near]) ** 2) for a in (out, inp)]
+    ratio = rs.noise_gain(omega, np.ones(1))
+    # the band's bins share the transfer to ~1 %
+    assert power[0] / power[1] / g == pytest.approx(ratio, rel=0.03)
+    assert ratio > 1.2  # the smoothing lowers the residual's variance more than the carrier's
+    # no shift: the kernel is the identity and changes nothing
+    X0, Y0 = np.meshgrid(np.arange(64.0), np.arange(48.0))
+    assert Resampler(X0, Y0).noise_gain(omega, np.ones(1)) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_masked_pixels_reach_the_outputs_that_read_them(maps):
+    mx, my, rs = maps
+    mask = np.zeros(SHAPE, bool)
+    mask[100, 150] = True
+    mask[40, 41] = True
+    touched = rs.touched(mask)
+    # brute force: every output whose kernel's footprint (floor - 5 .. floor + 6) holds a
+    # masked pixel
+    fx, fy = np.floor(mx), np.floor(my)
+    expect = np.zeros(SHAPE, bool)
+    for r, c in zip(*np.nonzero(mask)):
+        expect |= (fx - REACH[0] <= c) & (c <= fx + REACH[1]) & (fy - REACH[0] <= r) & (r <= fy + REACH[1])
+    assert np.array_equal(touched, expect)
+
+
+def test_fit_window_leaves_out_the_pixels_the_kernel_cannot_read(maps):
+    _, _, rs = maps
+    img = np.zeros(SHAPE, np.float32)
+    out, roi, bad = rs.for_fit(img, None)
+    r0, r1, c0, c1 = roi
+    assert rs.valid[r0:r1, c0:c1].all() and bad is None
+    assert (r0, c0) > (0, 0) and out.shape == SHAPE
+    assert rs.window(None) is rs.window(None)  # made once
+    with pytest.raises(ValueError, match="resampling maps"):
+        rs.resample(np.zeros((10, 10), np.float32))
+
+
+def test_pose_through_a_known_lens():
+    # A render through a lens, resampled through its true map and measured rigidly: the
+    # pattern point at the raw centre, p(T(0)). Measured 1.2e-5 px at 856 x 1024 px
+    # (docs/benchmarks.md, "Resampling kernel"); the bound is a tenth of the 1e-3 px aimed at.
+    shape = (448, 512)
+    lc = (-60.0, -65.0)
+    k1 = lr.lens_for_corner_shift(2.0, shape, lc)
+    pattern = phasepose.PeriodicPattern(period_um=9.0)
+    fld = lr.Field(center_um=(3.3, 1.1), theta=0.2, pixel_um=1.0, k1=k1, lens_center_px=lc)
+    img = lr.render(pattern, fld, shape).astype(np.float32)
+    T = FieldMap(k1, 0.0, lc, half_diagonal(shape))
+    _, _, mx, my, _ = remap_maps(T, shape)
+    rs = Resampler(mx, my)
+    out, roi, _ = rs.for_fit(img, None)
+    m = phasepose.measure(out, pattern, roi=roi)
+    c, s = math.cos(m.theta_rad), math.sin(m.theta_rad)
+    centre = np.asarray(m.center_um) + m.pixel_size_um * np.array([[c, s], [-s, c]]) @ T.forward(np.zeros((1, 2)))[0]
+    d = centre - fld.truth(shape)[0]
+    assert float(np.hypot(*(d - 9.0 * np.round(d / 9.0)))) < 1e-4
