@@ -11,15 +11,21 @@ Sections:
    scale 0.3 % and their combinations, periodic and coded targets, measured with the default
    ``measure`` (``field="auto"``): the models it chose, decoded right, centre error (median
    and max over the cases and seeds), local rotation error; ``field="rigid"`` beside it.
-2. Resampling kernel: the centre error of the rigid fit of a noise-free render resampled
-   through its true map, OpenCV's cubic against Lanczos-4.
+2. Resampling kernel: plane waves resampled through a lens against their exact values at
+   the mapped positions (position and amplitude errors), and the centre error of the rigid
+   fit of noise-free renders resampled through their true map, for the kernel used and
+   the alternatives (OpenCV's cubic and Lanczos-4 with their 1/32 px tables, exact
+   bilinear, scipy's cubic spline), with their time.
 3. Honest sigmas: var / sigma^2 of the centre and the angle over noisy trials, with the
    lens estimated from each image, and with a calibration.
 4. Calibration: k1, k2 and the centre from a few frames at different poses, each with its
    own affine part, over several seeds: (estimate - truth) / sigma, and the scatter of the
    estimates against their mean sigma.
-5. Speed: measure through a calibration against measure on an ideal image of the same size,
-   and the lens estimate from one image, interleaved medians.
+5. Speed, as multiples of one float32 ``scipy.fft.rfft2`` of the image timed in the same
+   rounds (interleaved medians, with the default BLAS threads and with one): measure of an
+   ideal render, measure through a calibration (a render, the shared real image with its
+   own lens estimate as the calibration, a stack), the resampling alone against OpenCV's
+   Lanczos-4, and the lens estimated from one image.
 6. Real image (the shared sample, when present): the pattern point at the image centre and
    the angle from the whole field, rigid and through its lens estimate, against the
    measurement of its own central 256 x 256 px crop (all as periodic lattices: the crop is
@@ -38,6 +44,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import scipy.fft as sfft
+from scipy import ndimage
 from scipy.linalg import polar
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -46,6 +54,7 @@ import lens_render as lr
 import phasepose
 from phasepose import _lens
 from phasepose._calibrate import lens_options
+from phasepose._resample import Resampler
 
 PERIODIC = phasepose.PeriodicPattern(period_um=9.0)
 CODED = phasepose.MegarenaPattern(period_um=9.0, code_depth=12)
@@ -121,32 +130,120 @@ def section_accuracy(shape, seeds):
           f"max {1e6 * np.max(allrot):.2f} urad; decoded right: {'all' if ok else 'NOT ALL'}")
 
 
-def section_kernel(shape):
-    print("\n== 2. Resampling kernel: rigid fit of a noise-free render resampled through its true map")
+def kernels(mx, my):
+    """The resampling kernels compared: name -> function (float32 image -> resampled image)."""
+    mx32, my32 = mx.astype(np.float32), my.astype(np.float32)
+    fixed = cv2.convertMaps(mx32, my32, cv2.CV_16SC2)
+    rs = Resampler(mx, my)
+    coords = np.stack([my, mx])
+    return {
+        "OpenCV cubic (Keys, a = -0.75), 1/32 px table": lambda a: cv2.remap(a, *fixed, cv2.INTER_CUBIC,
+                                                                             borderMode=cv2.BORDER_REPLICATE),
+        "OpenCV Lanczos-4, 1/32 px table": lambda a: cv2.remap(a, *fixed, cv2.INTER_LANCZOS4,
+                                                               borderMode=cv2.BORDER_REPLICATE),
+        "OpenCV bilinear, exact positions": lambda a: cv2.remap(a, mx32, my32, cv2.INTER_LINEAR,
+                                                                borderMode=cv2.BORDER_REPLICATE),
+        "scipy map_coordinates, cubic spline": lambda a: ndimage.map_coordinates(a, coords, order=3, mode="nearest"),
+        "2x upsampling + bilinear (used)": rs.resample,
+    }
+
+
+def section_kernel(shape, reps=5, trials=24):
+    print("\n== 2. Resampling kernel")
+    # the oracle: complex plane waves, evaluated exactly at the mapped positions of a lens (corners
+    # moved by ~1 px about (-30, 20) px) and a sheared S; out / exact = (1 + amplitude error)
+    # exp(i phase error), the phase error over the frequency a position error, px
+    osh = (240, 320)
+    T = _lens.FieldMap(0.004, -0.001, (-30.0, 20.0), phasepose.CameraCalibration(shape_px=osh).radius_px,
+                       np.array([[1.002, 0.0025], [0.0025, 0.998]]))
+    _, _, mx, my, _ = _lens.remap_maps(T, osh)
+    yy, xx = np.mgrid[: osh[0], : osh[1]].astype(float)
+    inner = np.zeros(osh, bool)
+    inner[16:-16, 16:-16] = True
+    ks = kernels(mx, my)
+    print(f"  plane waves of amplitude 1000 at 5 angles through a lens and shear ({osh[0]} x {osh[1]} px): "
+          "position error rms / |mean| px, amplitude error rms (relative)")
+    oms = (0.2, 0.43, 0.7, 1.0, 1.4, 2.1)
+    print("| kernel | " + " | ".join(f"{om} rad/px" for om in oms) + " |")
+    print("|---|" + "---|" * len(oms))
+    for name, fn in ks.items():
+        cells = []
+        for om in oms:
+            rms, mean, amp = [], [], []
+            for th in np.linspace(0.0, math.pi, 5, endpoint=False):
+                k = om * np.array([math.cos(th), math.sin(th)])
+                wave = lambda x, y: 1000.0 * np.exp(1j * (k[0] * x + k[1] * y + 0.3))  # noqa: B023
+                img, exact = wave(xx, yy), wave(mx, my)
+                r = ((fn(img.real.astype(np.float32)) + 1j * fn(img.imag.astype(np.float32))) / exact)[inner]
+                d = np.angle(r) / om
+                rms.append(np.sqrt(np.mean(d**2)))
+                mean.append(abs(d.mean()))
+                amp.append(np.sqrt(np.mean((np.abs(r) - 1) ** 2)))
+            cells.append(f"{np.mean(rms):.1e} / {np.max(mean):.1e}, {np.mean(amp):.1e}")
+        print(f"| {name} | " + " | ".join(cells) + " |")
+
+    print(f"  rigid fit of noise-free renders ({shape[0]} x {shape[1]} px) resampled through their true map, "
+          "and the time of the resampling over one float32 rfft2 of the image (interleaved medians)")
     lc = (-60.0, -65.0)
     k1 = lr.lens_for_corner_shift(2.0, shape, lc)
-    fld = lr.Field(center_um=(3.3, 1.1), theta=0.2, pixel_um=1.0, strain=lr.strain(0.005, 0.003, 0.4), k1=k1,
-                   lens_center_px=lc)
-    img = lr.render(PERIODIC, fld, shape)
-    # the true T: the lens, then the symmetric unimodular part of the strain (the rest is rigid)
-    _, P = polar(np.eye(2) + fld.strain)
-    S = P / math.sqrt(np.linalg.det(P))
-    T = _lens.FieldMap(k1, 0.0, lc, phasepose.CameraCalibration(shape_px=shape).radius_px, S)
-    mx32, my32, *_ = _lens.remap_maps(T, shape)
-    p0, th0, _, _ = fld.truth(shape)
-    for name, interp in (("cubic (Keys, a = -0.75)", cv2.INTER_CUBIC), ("Lanczos-4", cv2.INTER_LANCZOS4)):
-        out = cv2.remap(img.astype(np.float32), mx32, my32, interp, borderMode=cv2.BORDER_REPLICATE)
-        m = phasepose.measure(out, PERIODIC, roi=(8, shape[0] - 8, 8, shape[1] - 8))
-        # the pattern point at the raw centre: p(T(0)), with p the rigid fit of the resampled image
-        c, sn = math.cos(m.theta_rad), math.sin(m.theta_rad)
-        Jr = m.pixel_size_um * np.array([[c, sn], [-sn, c]])
-        origin = np.zeros((1, 2))
-        centre = np.asarray(m.center_um) + Jr @ T.forward(origin)[0]
-        J = Jr @ T.jacobian(origin)[0]
-        d = centre - p0
-        d -= 9.0 * np.round(d / 9.0)
-        dth = math.atan2(J[0, 1] - J[1, 0], J[0, 0] + J[1, 1]) - th0
-        print(f"  {name:24s} centre error {np.hypot(*d):.6f} px, rotation {1e6 * dth:+.3f} urad")
+    radius = phasepose.CameraCalibration(shape_px=shape).radius_px
+    fields = {
+        "barrel 2 px at (-60, -65), shear 0.5 %, aniso 0.3 %": lr.Field(
+            center_um=(3.3, 1.1), theta=0.2, pixel_um=1.0, strain=lr.strain(0.005, 0.003, 0.4), k1=k1,
+            lens_center_px=lc),
+        "anisotropic scale 0.04 % only (moves by 0.2 px at most)": lr.Field(
+            center_um=(3.3, 1.1), theta=0.2, pixel_um=1.0, strain=lr.strain(0.0, 0.0004, 0.4)),
+    }
+    print("| kernel | " + " | ".join(f"{f}: centre px, rotation urad" for f in fields) + " | time / rfft2 |")
+    print("|---|" + "---|" * (len(fields) + 1))
+    rows, times = {}, None
+    for fld in fields.values():
+        img = lr.render(PERIODIC, fld, shape).astype(np.float32)
+        # the true T: the lens, then the symmetric unimodular part of the strain (the rest is rigid)
+        _, P = polar(np.eye(2) + fld.strain)
+        S = P / math.sqrt(np.linalg.det(P))
+        T = _lens.FieldMap(fld.k1, 0.0, fld.lens_center_px, radius, S)
+        _, _, mx, my, _ = _lens.remap_maps(T, shape)
+        p0, th0, _, _ = fld.truth(shape)
+        ks = kernels(mx, my)
+        if times is None:
+            fns = {"rfft2": lambda a=img: sfft.rfft2(a, workers=1)}
+            fns.update({name: (lambda fn=fn, a=img: fn(a)) for name, fn in ks.items()})
+            times = interleaved(fns, reps)
+        for name, fn in ks.items():
+            m = phasepose.measure(fn(img), PERIODIC, roi=(8, shape[0] - 8, 8, shape[1] - 8))
+            # the pattern point at the raw centre: p(T(0)), with p the rigid fit of the resampled image
+            c, sn = math.cos(m.theta_rad), math.sin(m.theta_rad)
+            Jr = m.pixel_size_um * np.array([[c, sn], [-sn, c]])
+            origin = np.zeros((1, 2))
+            centre = np.asarray(m.center_um) + Jr @ T.forward(origin)[0]
+            J = Jr @ T.jacobian(origin)[0]
+            d = centre - p0
+            d -= 9.0 * np.round(d / 9.0)
+            dth = math.atan2(J[0, 1] - J[1, 0], J[0, 0] + J[1, 1]) - th0
+            rows.setdefault(name, []).append(f"{np.hypot(*d):.6f}, {1e6 * dth:+.2f}")
+    for name, cells in rows.items():
+        print(f"| {name} | " + " | ".join(cells) + f" | {times[name] / times['rfft2']:.2f} |")
+
+    # the noise gain in the sigmas: measure(calibration=...) of noisy renders through the lens
+    gshape = (448, 512)
+    k1 = lr.lens_for_corner_shift(2.0, gshape, lc)
+    fld = lr.Field(center_um=(3.3, 1.1), theta=0.25, pixel_um=1.0, k1=k1, lens_center_px=lc)
+    cal = phasepose.CameraCalibration(k1=k1, center_px=lc, shape_px=gshape)
+    clean = lr.render(PERIODIC, fld, gshape)
+    v = []
+    for t in range(trials):
+        m = phasepose.measure(clean + np.random.default_rng(300 + t).normal(0.0, 60.0, gshape), PERIODIC,
+                              calibration=cal)
+        _, dth, d = centre_error(m, fld, gshape, True)
+        v.append((d[0], d[1], dth, m.sigma_center_u_um, m.sigma_center_v_um, m.sigma_theta_rad))
+    v = np.array(v)
+    r = (v[:, :3].std(0, ddof=1) / v[:, 3:].mean(0)) ** 2
+    rs = Resampler(*_lens.remap_maps(_lens.FieldMap.of_calibration(cal), gshape)[2:4])
+    om = 2 * math.pi / 9.0 * np.array([[1.0, 0.0], [0.0, 1.0]])
+    print(f"  noise gain: measure(calibration=...) of {trials} noisy renders ({gshape[0]} x {gshape[1]} px, noise 60, "
+          f"barrel 2 px at (-60, -65)): var / sigma^2 centre u {r[0]:.2f}, v {r[1]:.2f}, theta {r[2]:.2f} "
+          f"(+-{math.sqrt(2 / (trials - 1)):.2f}); the gain at the fundamentals {rs.noise_gain(om, np.ones(2)):.3f}")
 
 
 def section_sigmas(shape, trials):
@@ -214,8 +311,34 @@ def section_calibration(shape, seeds, frames):
               f"{np.max(np.abs(z[:, k])):.2f} |")
 
 
-def section_speed(shape, reps):
-    print(f"\n== 5. Speed ({shape[0]} x {shape[1]} px coded target, medians of {reps} interleaved repeats)")
+def interleaved(fns, reps):
+    """Median wall time (s) of each function over ``reps`` rounds, each round calling every
+    function once in turn (after a warm-up call each), so that the machine's drifts in speed
+    affect them alike."""
+    for fn in fns.values():
+        fn()
+    ts = {name: [] for name in fns}
+    for _ in range(reps):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            ts[name].append(time.perf_counter() - t0)
+    return {name: float(np.median(v)) for name, v in ts.items()}
+
+
+def real_image():
+    import os
+
+    root = Path(os.environ.get("PHASEPOSE_SAMPLE_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+    path = root / "megarena-12bit-9um.jpg"
+    return cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.exists() else None
+
+
+def section_speed(shape, reps, frames=8):
+    from threadpoolctl import threadpool_limits
+
+    print(f"\n== 5. Speed ({shape[0]} x {shape[1]} px coded target, medians of {reps} interleaved repeats, "
+          "as multiples of one float32 scipy.fft.rfft2 of the image, workers=1)")
     lc = (-60.0, -65.0)
     k1 = lr.lens_for_corner_shift(2.0, shape, lc)
     fld = lr.Field(center_um=(40_000.0, 30_000.0), theta=0.3, pixel_um=1.0, k1=k1, lens_center_px=lc)
@@ -223,20 +346,46 @@ def section_speed(shape, reps):
     img = lr.render(CODED, fld, shape, noise=NOISE, rng=1).astype(np.float32)
     img_ideal = lr.render(CODED, ideal, shape, noise=NOISE, rng=1).astype(np.float32)
     cal = phasepose.CameraCalibration(k1=k1, center_px=lc, shape_px=shape)
-    phasepose.measure(img, CODED, calibration=cal)  # the maps, made once per calibration
-    ratios_cal, ratios_est = [], []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        phasepose.measure(img_ideal, CODED)
-        t1 = time.perf_counter()
-        phasepose.measure(img, CODED, calibration=cal)
-        t2 = time.perf_counter()
-        phasepose.measure(img, CODED, field="lens")
-        t3 = time.perf_counter()
-        ratios_cal.append((t2 - t1) / (t1 - t0))
-        ratios_est.append((t3 - t2) / (t1 - t0))
-    print(f"  through a calibration / measure of an ideal image: {np.median(ratios_cal):.2f}")
-    print(f"  lens estimated from the image / measure of an ideal image: {np.median(ratios_est):.1f}")
+    a32 = img.astype(np.float32)
+    T = _lens.FieldMap.of_calibration(cal)
+    _, _, mx, my, _ = _lens.remap_maps(T, shape)
+    rs = Resampler(mx, my)
+    fns = {
+        "rfft2": lambda: sfft.rfft2(a32, workers=1),
+        "measure, ideal render": lambda: phasepose.measure(img_ideal, CODED),
+        "measure through a calibration, render": lambda: phasepose.measure(img, CODED, calibration=cal),
+        "the resampling (image, roi, masks)": lambda: rs.for_fit(a32, None),
+        "OpenCV Lanczos-4 remap, for comparison": lambda: cv2.remap(a32, mx.astype(np.float32), my.astype(np.float32),
+                                                                    cv2.INTER_LANCZOS4),
+        "lens estimated from the render (field='lens')": lambda: phasepose.measure(img, CODED, field="lens"),
+    }
+    real = real_image()
+    if real is not None:
+        # its lens as estimated from the image itself, then used as a calibration
+        est = _lens.lens_field(real, CODED, options=lens_options(CODED, {})).calibration
+        cal_real = phasepose.CameraCalibration(est.k1, est.k2, est.center_px, est.radius_px, shape_px=real.shape)
+        r32 = real.astype(np.float32)
+        fns["rfft2, real image"] = lambda: sfft.rfft2(r32, workers=1)
+        fns["measure, real image (default)"] = lambda: phasepose.measure(real, CODED)
+        fns["measure through a calibration, real image"] = lambda: phasepose.measure(real, CODED, calibration=cal_real)
+    stack = np.repeat(img[None], frames, axis=0)
+    fns[f"measure_stack(calibration=...), {frames} frames, per frame"] = lambda: phasepose.measure_stack(
+        stack, CODED, calibration=cal, unwrap=False)
+    print("| what | BLAS default | BLAS 1 thread |")
+    print("|---|---|---|")
+    rows = {}
+    for label, limit in (("default", None), ("1 thread", 1)):
+        if limit is None:
+            t = interleaved(fns, reps)
+        else:
+            with threadpool_limits(limits=1, user_api="blas"):
+                t = interleaved(fns, reps)
+        for name, v in t.items():
+            ref = t["rfft2, real image"] if "real image" in name else t["rfft2"]
+            per = v / frames if name.startswith("measure_stack") else v
+            rows.setdefault(name, []).append(f"{per / ref:.2f} ({1e3 * per:.1f} ms)")
+    for name, cells in rows.items():
+        print(f"| {name} | {cells[0]} | {cells[1]} |")
 
 
 def section_real_image():
@@ -279,7 +428,7 @@ def main(argv=None):
     if 1 in only:
         section_accuracy(shape, seeds)
     if 2 in only:
-        section_kernel(shape)
+        section_kernel(shape, args.reps, trials)
     if 3 in only:
         section_sigmas((320, 384) if args.quick else (448, 512), trials)
     if 4 in only:
