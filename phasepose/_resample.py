@@ -91,11 +91,15 @@ def upsample2(img: np.ndarray) -> np.ndarray:
     H, W = img.shape
     U = np.empty((H, 2, 2 * W), np.float32)
     ix = cv2.filter2D(img, -1, _H32[None, :], anchor=(REACH[0], 0), borderType=cv2.BORDER_REPLICATE)
-    # even rows: the raw row and its half-pixel samples interleaved; odd rows: those rows
-    # filtered along the columns (written in place: OpenCV takes the strided views)
-    cv2.merge([img, ix], dst=U[:, 0, :].reshape(H, W, 2))
-    cv2.filter2D(U[:, 0, :], -1, _H32[:, None], dst=U[:, 1, :], anchor=(0, REACH[0]),
-                 borderType=cv2.BORDER_REPLICATE)
+    iy = cv2.filter2D(img, -1, _H32[:, None], anchor=(0, REACH[0]), borderType=cv2.BORDER_REPLICATE)
+    ixy = cv2.filter2D(ix, -1, _H32[:, None], anchor=(0, REACH[0]), borderType=cv2.BORDER_REPLICATE)
+    # even rows: a raw row and its half-pixel samples interleaved; odd rows: the same half a
+    # pixel down
+    for a, pair in ((0, [img, ix]), (1, [iy, ixy])):
+        view = U[:, a, :].reshape(H, W, 2)
+        out = cv2.merge(pair, dst=view)
+        if not np.shares_memory(out, U):  # OpenCV made its own array instead of the strided view
+            view[...] = out
     return U.reshape(2 * H, 2 * W)
 
 
@@ -193,11 +197,11 @@ class Resampler:
         """
         out = self.resample(img32)
         roi, invalid_left = self.window(roi)
-        bad = ~self.valid if invalid_left else np.zeros(self.shape, bool)
+        bad = ~self.valid if invalid_left else None
         for m in masks:
             if m is not None:
-                bad |= self.touched(m)
-        return out, roi, (bad if bad.any() else None)
+                bad = self.touched(m) if bad is None else bad | self.touched(m)
+        return out, roi, (bad if bad is not None and bad.any() else None)
 
     def noise_gain(self, omega, info) -> float:
         """Variance of the pose from a resampled image over the fit's white-noise variance.
