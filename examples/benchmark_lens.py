@@ -225,25 +225,30 @@ def section_kernel(shape, reps=5, trials=24):
     for name, cells in rows.items():
         print(f"| {name} | " + " | ".join(cells) + f" | {times[name] / times['rfft2']:.2f} |")
 
-    # the noise gain in the sigmas: measure(calibration=...) of noisy renders through the lens
+    # the noise gain in the sigmas: measure(calibration=...) of noisy renders through the lens,
+    # against the rigid measure of the same noise on an ideal render (its own var / sigma^2)
     gshape = (448, 512)
     k1 = lr.lens_for_corner_shift(2.0, gshape, lc)
     fld = lr.Field(center_um=(3.3, 1.1), theta=0.25, pixel_um=1.0, k1=k1, lens_center_px=lc)
+    ideal = lr.Field(center_um=(3.3, 1.1), theta=0.25, pixel_um=1.0)
     cal = phasepose.CameraCalibration(k1=k1, center_px=lc, shape_px=gshape)
-    clean = lr.render(PERIODIC, fld, gshape)
-    v = []
-    for t in range(trials):
-        m = phasepose.measure(clean + np.random.default_rng(300 + t).normal(0.0, 60.0, gshape), PERIODIC,
-                              calibration=cal)
-        _, dth, d = centre_error(m, fld, gshape, True)
-        v.append((d[0], d[1], dth, m.sigma_center_u_um, m.sigma_center_v_um, m.sigma_theta_rad))
-    v = np.array(v)
-    r = (v[:, :3].std(0, ddof=1) / v[:, 3:].mean(0)) ** 2
+    ratios = {}
+    for name, f, kw in (("through the calibration", fld, {"calibration": cal}), ("ideal render, rigid", ideal, {})):
+        clean = lr.render(PERIODIC, f, gshape)
+        v = []
+        for t in range(trials):
+            m = phasepose.measure(clean + np.random.default_rng(300 + t).normal(0.0, 60.0, gshape), PERIODIC, **kw)
+            _, dth, d = centre_error(m, f, gshape, True)
+            v.append((d[0], d[1], dth, m.sigma_center_u_um, m.sigma_center_v_um, m.sigma_theta_rad))
+        v = np.array(v)
+        ratios[name] = (v[:, :3].std(0, ddof=1) / v[:, 3:].mean(0)) ** 2
     rs = Resampler(*_lens.remap_maps(_lens.FieldMap.of_calibration(cal), gshape)[2:4])
     om = 2 * math.pi / 9.0 * np.array([[1.0, 0.0], [0.0, 1.0]])
-    print(f"  noise gain: measure(calibration=...) of {trials} noisy renders ({gshape[0]} x {gshape[1]} px, noise 60, "
-          f"barrel 2 px at (-60, -65)): var / sigma^2 centre u {r[0]:.2f}, v {r[1]:.2f}, theta {r[2]:.2f} "
-          f"(+-{math.sqrt(2 / (trials - 1)):.2f}); the gain at the fundamentals {rs.noise_gain(om, np.ones(2)):.3f}")
+    print(f"  noise gain (at the fundamentals {rs.noise_gain(om, np.ones(2)):.3f}): var / sigma^2 of centre u, v and "
+          f"theta over {trials} noisy renders ({gshape[0]} x {gshape[1]} px, noise 60, barrel 2 px at (-60, -65)), "
+          f"known to +-{math.sqrt(2 / (trials - 1)):.2f}")
+    for name, r in ratios.items():
+        print(f"    {name:24s} {r[0]:.2f} {r[1]:.2f} {r[2]:.2f}")
 
 
 def section_sigmas(shape, trials):

@@ -139,16 +139,22 @@ class Resampler:
     def __init__(self, mx, my):
         mx = np.asarray(mx, float)
         my = np.asarray(my, float)
+        if mx.shape != my.shape or mx.ndim != 2:
+            raise ValueError(f"the source maps must be two arrays of one 2-D shape (got {mx.shape}, {my.shape})")
         H, W = mx.shape
         self.shape = (H, W)
         self.maps = ((2.0 * mx).astype(np.float32), (2.0 * my).astype(np.float32))
-        fx, fy = np.floor(mx), np.floor(my)
-        # the kernel reads n - 5 .. n + 6 along each axis
+        # the floors of the positions the interpolation is given (float32), which the kernel
+        # reads from n - 5 to n + 6 along each axis
+        fx, fy = (np.floor(m * np.float32(0.5)) for m in self.maps)
         self.valid = (fx >= REACH[0]) & (fx <= W - 1 - REACH[1]) & (fy >= REACH[0]) & (fy <= H - 1 - REACH[1])
-        self._floor = (fx.astype(np.float32), fy.astype(np.float32))
-        # the joint distribution of the sub-pixel positions over the valid pixels
-        # (the kernel's weights at each bin's mean position along each axis)
-        sx, sy = (mx - fx)[self.valid], (my - fy)[self.valid]
+        self._floor = None  # the floors as maps, made when a mask first needs them
+        # the joint distribution of the sub-pixel positions over the valid pixels, from every
+        # other row and column (a smooth map: the same to ~1e-3), and the kernel's weights at
+        # each bin's mean position along each axis
+        sub = (slice(None, None, 2), slice(None, None, 2))
+        v = self.valid[sub]
+        sx, sy = ((m[sub] * np.float32(0.5) - f[sub])[v].astype(float) for m, f in zip(self.maps, (fx, fy)))
         bx, by = (np.minimum((s * _GAIN_BINS).astype(int), _GAIN_BINS - 1) for s in (sx, sy))
         hist = np.bincount(bx * _GAIN_BINS + by, minlength=_GAIN_BINS**2).reshape(_GAIN_BINS, _GAIN_BINS)
         self._hist = hist / max(hist.sum(), 1)
@@ -169,6 +175,8 @@ class Resampler:
         # the mask grown by the kernel's reach (anchor: offsets -5 .. +6), read at the floors
         grown = cv2.dilate(mask.astype(np.uint8), np.ones((sum(REACH) + 1,) * 2, np.uint8),
                            anchor=(REACH[0], REACH[0]), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        if self._floor is None:
+            self._floor = tuple(np.floor(m * np.float32(0.5)) for m in self.maps)
         return cv2.remap(grown, *self._floor, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE) > 0
 
     def window(self, roi, max_trim: int = 16):
