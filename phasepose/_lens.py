@@ -386,7 +386,11 @@ def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts
     img, roi, bad = rs.for_fit(arr32, opts["roi"], (user_mask, sat_mask))
     st = _measure_stage(img, pattern, bad, opts, roi, field)
     omega, info = _information(st.fit)
-    return st, rs.noise_gain(omega, info)
+    gain = rs.noise_gain(omega, info)
+    # the tiles fit the raw image with this fit's components: give them the raw image's
+    # amplitudes (the kernel flattens the harmonics by a few per cent)
+    st.fit = dataclasses.replace(st.fit, amps=np.asarray(st.fit.amps, float) / rs.transfer(omega))
+    return st, gain
 
 
 def _raw_weights(st: Stage, T: FieldMap, shape, Y, user_mask, sat_mask):

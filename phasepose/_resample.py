@@ -211,6 +211,29 @@ class Resampler:
                 bad = self.touched(m) if bad is None else bad | self.touched(m)
         return out, roi, (bad if bad is not None and bad.any() else None)
 
+    def transfer(self, omega) -> np.ndarray:
+        """The mean over the output pixels of the kernel's gain ``|H(w)|`` at each frequency:
+        what the fit of a resampled image finds for a component's amplitude, over the raw
+        image's.
+
+        Parameters
+        ----------
+        omega : numpy.ndarray (M, 2)
+            Angular frequencies, rad/px.
+
+        Returns
+        -------
+        numpy.ndarray (M,)
+            The factors (1 at zero frequency; 0.9 to 1 over the band of the half-pixel filter).
+        """
+        hx, hy = self._responses(omega)
+        return np.einsum("ab,am,bm->m", self._hist, np.abs(hx), np.abs(hy))
+
+    def _responses(self, omega):
+        omega = np.asarray(omega, float)
+        wx, wy = self._weights
+        return (wx @ np.exp(1j * np.outer(_TAPS, omega[:, 0])), wy @ np.exp(1j * np.outer(_TAPS, omega[:, 1])))
+
     def noise_gain(self, omega, info) -> float:
         """Variance of the pose from a resampled image over the fit's white-noise variance.
 
@@ -235,10 +258,8 @@ class Resampler:
         float
             The factor.
         """
-        omega = np.asarray(omega, float)
         wx, wy = self._weights
-        hx = np.abs(wx @ np.exp(1j * np.outer(_TAPS, omega[:, 0]))) ** 2  # (bins, M)
-        hy = np.abs(wy @ np.exp(1j * np.outer(_TAPS, omega[:, 1]))) ** 2
+        hx, hy = (np.abs(h) ** 2 for h in self._responses(omega))  # (bins, M)
         P = self._hist  # (x bins, y bins)
         power = np.einsum("ab,am,bm->m", P, hx, hy)
         var = float(np.sum(wx**2, axis=1) @ P @ np.sum(wy**2, axis=1))

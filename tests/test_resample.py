@@ -184,3 +184,22 @@ def test_pose_through_a_known_lens():
     centre = np.asarray(m.center_um) + m.pixel_size_um * np.array([[c, s], [-s, c]]) @ T.forward(np.zeros((1, 2)))[0]
     d = centre - fld.truth(shape)[0]
     assert float(np.hypot(*(d - 9.0 * np.round(d / 9.0)))) < 1e-4
+
+
+def test_transfer_is_the_mean_gain_a_fit_finds(maps):
+    # the amplitude a fit finds for a resampled plane wave, over the wave's: the mean of
+    # out / exact over the valid pixels (its phase is ~1e-3 rad, so its modulus is the gain)
+    mx, my, rs = maps
+    yy, xx = np.mgrid[: SHAPE[0], : SHAPE[1]].astype(float)
+    k = np.array([[1.9, 0.6], [0.4, 0.3], [-1.2, 0.9]])
+    gains = rs.transfer(k)
+    for kk, g in zip(k, gains):
+        f = _plane_wave(kk)
+        img = f(xx, yy)
+        out = rs.resample(img.real.astype(np.float32)) + 1j * rs.resample(img.imag.astype(np.float32))
+        measured = abs(np.mean((out / f(mx, my))[rs.valid]))
+        # the histogram's bins of 1/64 px and the phase errors' cosine: 1e-4
+        assert measured == pytest.approx(g, abs=5e-4), (kk, measured, g)
+    assert gains[0] < 0.97 < gains[1]  # the kernel flattens 2 rad/px by a few per cent
+    # at zero frequency: the raw samples' gain 1 and the half-pixel filter's sum, 1 - 6e-4
+    assert rs.transfer(np.zeros((1, 2)))[0] == pytest.approx(1.0, abs=1e-3)
