@@ -39,7 +39,6 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -50,6 +49,7 @@ from scipy.linalg import polar
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import lens_render as lr
+from benchmark_estimator import interleaved_times
 
 import phasepose
 from phasepose import _lens
@@ -317,18 +317,8 @@ def section_calibration(shape, seeds, frames):
 
 
 def interleaved(fns, reps):
-    """Median wall time (s) of each function over ``reps`` rounds, each round calling every
-    function once in turn (after a warm-up call each), so that the machine's drifts in speed
-    affect them alike."""
-    for fn in fns.values():
-        fn()
-    ts = {name: [] for name in fns}
-    for _ in range(reps):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            ts[name].append(time.perf_counter() - t0)
-    return {name: float(np.median(v)) for name, v in ts.items()}
+    """Median wall time (s) of each function over ``reps`` interleaved rounds."""
+    return {name: med for name, (med, _) in interleaved_times(fns, reps).items()}
 
 
 def real_image():
