@@ -262,8 +262,14 @@ def test_ideal_image_gives_the_rigid_measurement():
     m0 = phasepose.measure(img, PERIODIC)
     m = phasepose.measure(img, PERIODIC, field="lens")
     d = np.asarray(m.center_um) - np.asarray(m0.center_um)
-    # no lens, no shear: the field found is nil within its noise, the pose the rigid one's
-    assert np.hypot(*d) < 3 * m0.sigma_center_u_um + 1e-4
+    # no lens, no shear: the field found is nil within its noise, the pose the rigid one's.
+    # On the same pixels the rigid fit is efficient here, so the difference of the two has
+    # the variance sigma_lens^2 - sigma_rigid^2 (the field's own uncertainty at the centre,
+    # prism included, is most of the lens path's sigma); 3.5 sigma per axis (0.05 % each),
+    # plus 0.1 nm for the resampling's deterministic error.
+    sd = np.sqrt(np.maximum(np.array([m.sigma_center_u_um, m.sigma_center_v_um]) ** 2
+                            - np.array([m0.sigma_center_u_um, m0.sigma_center_v_um]) ** 2, 0.0))
+    assert np.all(np.abs(d) < 3.5 * sd + 1e-4), (d, sd)
     assert abs(m.theta_rad - m0.theta_rad) < 3 * m0.sigma_theta_rad
     assert m.sigma_center_u_um >= m0.sigma_center_u_um * 0.9
 
