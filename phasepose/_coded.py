@@ -32,13 +32,15 @@ from ._megarena import (
     Decoded,
     cell_frame,
     cell_indices,
-    choose_polarity,
+    code_evidence,
     decode_cells,
     missing_dot_weights,
     node_fit,
     node_phase,
+    polarity_readings,
     read_cells,
     read_window,
+    soft_decode,
 )
 from ._patterns import MegarenaPattern
 from ._pipeline import (
@@ -58,7 +60,7 @@ from ._pipeline import (
     select_harmonics,
 )
 
-__all__ = ["measure_coded", "CodedStages", "decode_stages", "fine_fit", "phase_change", "absolute_measurement"]
+__all__ = ["CodedStages", "absolute_measurement", "decode_stages", "fine_fit", "measure_coded", "phase_change"]
 
 log = logging.getLogger(__name__)
 
@@ -160,27 +162,47 @@ def decode_stages(image, pattern: MegarenaPattern, *, roi, mask, period_range_px
     try:
         return stages_from_carriers(prep, pattern, carriers, **opts)
     except DecodingError as err:
-        # Under heavy blur the 3x3 super-cell's harmonic can outweigh the dots' own
-        # fundamental so far that the carrier search takes it for the lattice: the cells
-        # read at that period follow no code. The dots' lattice, three times finer, is then
+        # The cells read on the lattice found follow no code: the carrier search may have
+        # taken another lattice of the image for the dots' own (RELATED_LATTICES). Each is
         # looked for on its own, and must decode as any other would.
-        finer = finer_carriers(prep, carriers, period_range_px, false_alarm, frac)
-        if finer is None:
-            raise
-        try:
-            return stages_from_carriers(prep, pattern, finer, **opts)
-        except (DecodingError, PatternNotFoundError):
-            raise err from None
+        for factor, turn in RELATED_LATTICES:
+            other = related_carriers(prep, carriers, factor, turn, period_range_px, false_alarm, frac)
+            if other is None:
+                continue
+            try:
+                return stages_from_carriers(prep, pattern, other, **opts)
+            except (DecodingError, PatternNotFoundError):
+                continue
+        raise err from None
 
 
-def finer_carriers(prep: Prepared, carriers, period_range_px, false_alarm: float, dot_fraction: float):
-    """The carriers of a lattice three times finer than ``carriers`` with the same axes, or None.
+#: Lattices of a Megarena image that the carrier search can take for the dots' own, as
+#: ``(factor, turn)``: the dots' period is the found one times ``factor``, their axes
+#: turned by ``turn`` rad. In the order tried:
+#:
+#: - ``(1/3, 0)``: the 3x3 super-cell's fundamental, where heavy blur has weakened the
+#:   dots' own (a blur of 2 px at 6 px per period keeps 11 % of it, 78 % of the
+#:   super-cell's at 18 px);
+#: - ``(4/3, 0)``: the super-cell's fourth harmonic, 4/3 of the dots' frequency, where
+#:   dust or an occluder has put its broadband power there;
+#: - ``(sqrt 2, pi/4)``: the diagonal harmonic (1, 1) of the dots, where it outweighs the
+#:   fundamentals (their lattice, read as the dots, holds the interstices too).
+RELATED_LATTICES = ((1.0 / 3.0, 0.0), (4.0 / 3.0, 0.0), (math.sqrt(2.0), math.pi / 4))
+
+
+def related_carriers(prep: Prepared, carriers, factor: float, turn: float, period_range_px, false_alarm: float,
+                     dot_fraction: float):
+    """The carriers of the lattice ``factor`` times coarser than ``carriers``, turned by ``turn``, or None.
 
     Parameters
     ----------
     prep : Prepared
     carriers : CarrierEstimate
         A lattice found whose cells follow no code.
+    factor : float
+        Period of the lattice looked for over that of ``carriers``.
+    turn : float
+        Angle of its axes from those of ``carriers``, rad.
     period_range_px, false_alarm
         As for :func:`phasepose.measure`.
     dot_fraction : float
@@ -189,22 +211,26 @@ def finer_carriers(prep: Prepared, carriers, period_range_px, false_alarm: float
     Returns
     -------
     CarrierEstimate or None
-        The strongest lattice at periods below 0.4 of the one found (beyond the super-cell's
-        second harmonic, at half of it), if its period is a third of it (within 5 %) and
-        its axes are the same (within 0.05 rad); None otherwise.
+        The strongest lattice at periods within 10 % of ``factor`` times the one found
+        (below 0.4 of it for ``factor = 1/3``: beyond the super-cell's second harmonic, at
+        half of it), if it lies in ``period_range_px``, its period is ``factor`` times the
+        one found (within 5 %) and its axes are turned by ``turn`` (within 0.05 rad); None
+        otherwise.
     """
     period = 2 * math.pi / carriers.kappa
-    lo = float(period_range_px[0])
-    if period / 3 < lo:
+    lo, hi = float(period_range_px[0]), float(period_range_px[1])
+    want = factor * period
+    if not lo <= want <= hi:
         return None
+    search = (lo, 0.4 * period) if factor < 0.4 else (max(lo, want / 1.1), min(hi, 1.1 * want))
     try:
-        finer = locate_carriers(prep, period_range_px=(lo, 0.4 * period), false_alarm=false_alarm, superlattice=3,
+        found = locate_carriers(prep, period_range_px=search, false_alarm=false_alarm, superlattice=3,
                                 dot_fraction=dot_fraction)
     except PatternNotFoundError:
         return None
-    turn = (finer.theta - carriers.theta + math.pi / 4) % (math.pi / 2) - math.pi / 4
-    if abs(finer.kappa / (3 * carriers.kappa) - 1) < 0.05 and abs(turn) < 0.05:
-        return finer
+    off = (found.theta - carriers.theta - turn + math.pi / 4) % (math.pi / 2) - math.pi / 4
+    if abs(factor * found.kappa / carriers.kappa - 1) < 0.05 and abs(off) < 0.05:
+        return found
     return None
 
 
@@ -237,9 +263,53 @@ def stages_from_carriers(prep: Prepared, pattern: MegarenaPattern, carriers, *, 
     crop = fit_crop(prep, carriers.kappa, carriers.theta, harmonics=harmonics, weighting=weighting)
     fit = crop.fit
     check_fit(fit, min_snr)
-    polarity, cells = choose_polarity(prep, fit, crop.window, frac, pattern.polarity)
-    dark = polarity == "dark"
+    opts = {"harmonics": harmonics, "min_snr": min_snr, "weighting": weighting, "field": field}
+    decode = {"max_p_wrong": max_p_wrong, "guard_bits": guard_bits, "max_bit_errors": max_bit_errors}
+    readings = polarity_readings(prep, fit, crop.window, frac, pattern.polarity)
+    if len(readings) == 1:
+        polarity, cells = readings[0]
+        return _decoded_stages(prep, pattern, polarity, _code_readings(prep, pattern, crop, polarity, cells, **opts),
+                               decode, harmonics=harmonics)
+    # The code's structure cannot tell bright dots from dark ones (heavy blur): the code
+    # itself must. Both readings are decoded, each with the other's evidence as a rival
+    # hypothesis in its posterior (rival_share), so that at most one can pass.
+    tries = {p: list(_code_readings(prep, pattern, crop, p, c, **opts)) for p, c in readings}
+    evidence = {p: max(_log_evidence(r[4], pattern.bits) for r in rs) for p, rs in tries.items()}
+    if any(math.isnan(e) for e in evidence.values()):
+        raise DecodingError("cannot tell bright dots from dark ones: the code reads about as well both ways, and "
+                            "one reading has too few cells to weigh it; give the pattern polarity=\"bright\" or "
+                            "\"dark\" if the contrast is known")
+    errors = []
+    for p, _ in readings:
+        rival = evidence["dark" if p == "bright" else "bright"]
+        try:
+            return _decoded_stages(prep, pattern, p, tries[p], dict(decode, rival_log_evidence=rival),
+                                   harmonics=harmonics)
+        except DecodingError as err:
+            errors.append(f"read as {p} dots: {err}")
+    raise DecodingError("cannot tell bright dots from dark ones, and neither reading decodes: " + "; ".join(errors))
 
+
+def _log_evidence(cells, code) -> float:
+    """The evidence of the cells for the code (:func:`code_evidence`), NaN if none can be had."""
+    try:
+        post, renormalised = soft_decode(cells, code, guard=False)
+    except DecodingError:
+        return math.nan
+    return code_evidence(post, renormalised)
+
+
+def _code_readings(prep: Prepared, pattern: MegarenaPattern, crop: CropFit, polarity: str, cells, *, harmonics: bool,
+                   min_snr: float, weighting: str, field: str):
+    """The readings of the code window for one contrast of the dots, in the order to decode them.
+
+    The crop refitted with its missing dots (by ``cells``) masked, then affine when the
+    field model asks for it; yields ``(affine, crop, model, nodes, cells)`` per crop whose
+    cells are to be decoded (the affine crop first where the field calls for it, the rigid
+    one as its fallback), lazily.
+    """
+    frac = pattern.dot_size_um / pattern.period_um
+    fit = crop.fit
     # the crop refitted with its missing dots masked (they would bias it)
     present = cells.score >= 0.5  # unread (NaN) cells are masked too: they may be missing dots
     w = missing_dot_weights(prep, node_fit(fit, polarity), cells.m1, cells.m2, present, window=crop.window)
@@ -256,23 +326,38 @@ def stages_from_carriers(prep: Prepared, pattern: MegarenaPattern, carriers, *, 
         # with "auto", the rigid crop stays the fallback: the affine one extrapolated to the
         # edges of a field that is not affine (a lens's distortion) can read worse
         crops = [affine] + (crops if field == "auto" else [])
-
-    # read the cells and decode
-    for k, crop in enumerate(crops):
+    for crop in crops:
         model = select_harmonics(crop, harmonics=harmonics)
-        fit = crop.fit
-        check_fit(fit, min_snr)
-        nodes = node_fit(fit, polarity)
-        cells = read_cells(prep, nodes, *read_window(prep.img.shape, 2 * math.pi / fit.kappa, pattern.code_depth),
-                           frac, dark=dark)
+        check_fit(crop.fit, min_snr)
+        nodes = node_fit(crop.fit, polarity)
+        cells = read_cells(prep, nodes, *read_window(prep.img.shape, 2 * math.pi / crop.fit.kappa,
+                                                     pattern.code_depth), frac, dark=polarity == "dark")
+        yield affine, crop, model, nodes, cells
+
+
+def _decoded_stages(prep: Prepared, pattern: MegarenaPattern, polarity: str, readings, decode: dict, *,
+                    harmonics: bool) -> CodedStages:
+    """The code decoded from the first of ``readings`` (:func:`_code_readings`) that decodes,
+    and the missing-dot weights of the whole field.
+
+    Raises
+    ------
+    DecodingError
+        No reading decodes: the last one's refusal.
+    """
+    readings = iter(readings)
+    item = next(readings)
+    while True:
+        affine, crop, model, nodes, cells = item
         try:
-            decoded = decode_cells(cells, pattern.bits, pattern.code_depth, max_p_wrong=max_p_wrong,
-                                   guard_bits=guard_bits, max_bit_errors=max_bit_errors)
+            decoded = decode_cells(cells, pattern.bits, pattern.code_depth, **decode)
             break
         except DecodingError:
-            if k == len(crops) - 1:
+            item = next(readings, None)
+            if item is None:
                 raise
-    if dark:
+    fit = crop.fit
+    if polarity == "dark":
         decoded = dataclasses.replace(decoded, polarity=polarity)
 
     # the whole field, with the missing dots masked

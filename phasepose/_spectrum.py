@@ -28,9 +28,20 @@ from scipy.special import gammaln
 from ._errors import PatternNotFoundError
 from ._geometry import reduce_quarter_turn
 
-__all__ = ["CarrierEstimate", "find_carriers", "hann_window", "peak_threshold", "DEFAULT_FALSE_ALARM", "DEFAULT_PERIOD_RANGE",
-           "FIRST_CROP_PERIOD_PX", "WIDE_SEARCH_PERIODS", "FEW_PERIODS",
-           "WIDE_SEARCH_SHARE", "FFT_WORKERS", "set_fft_workers"]
+__all__ = [
+    "DEFAULT_FALSE_ALARM",
+    "DEFAULT_PERIOD_RANGE",
+    "FEW_PERIODS",
+    "FFT_WORKERS",
+    "FIRST_CROP_PERIOD_PX",
+    "WIDE_SEARCH_PERIODS",
+    "WIDE_SEARCH_SHARE",
+    "CarrierEstimate",
+    "find_carriers",
+    "hann_window",
+    "peak_threshold",
+    "set_fft_workers",
+]
 
 #: Threads of the carrier-search FFT (-1: all cores). One: the crops searched (at most
 #: 512 px) are too small for a second thread to repay its start-up.
@@ -486,6 +497,6 @@ def _search(image, weights, need: int, period_range_px, min_periods: float, fals
     # (a lattice at the range's very end): a relative frequency error of 0.5 period / side.
     slack = 0.5 * period / min(ch, cw)
     if not (pmin * (1.0 - slack) <= period <= pmax * (1.0 + slack)):
-        raise PatternNotFoundError(f"lattice period {period:.2f} px is outside period_range_px={tuple(period_range_px)}")
+        raise _NoLattice(f"lattice period {period:.2f} px is outside period_range_px={tuple(period_range_px)}")
     return _Found(CarrierEstimate(kappa=kappa, theta=theta, peak_snr=float(min(snr1, snr2)), threshold=thr1),
                   min(ch, cw) / period)

@@ -15,14 +15,18 @@ a smooth, non-rigid warp (:func:`warped_dots`), then light, dust and the sensor'
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import phasepose
 from phasepose import MeasurementError, MegarenaPattern
+from phasepose._pipeline import locate_carriers, prepare_image
 
 # ---- a non-uniform field of Gaussian dots ------------------------------------------------------
 
@@ -210,6 +214,7 @@ def test_eight_bit_non_uniform_field_more_views(seed):
 # ---- a 12-bit target at ~20 px per period, rotated, under uneven light and debris ------------
 
 CODED12 = MegarenaPattern(period_um=9.0, code_depth=12)
+CODED10 = MegarenaPattern(period_um=9.0, code_depth=10)
 
 
 def twelve_bit_view(c_um, theta, seed, n=1024):
@@ -252,8 +257,8 @@ def test_twelve_bit_rotated_view_under_uneven_light_decodes(c_um, seed):
 # ---- heavy blur on a fine lattice -------------------------------------------------------------
 
 
-@pytest.mark.parametrize("theta, seed", [(0.4, 0), (-2.2, 1)])
-def test_heavy_blur_at_six_px_per_period_decodes(theta, seed):
+@pytest.mark.parametrize("theta, seed, contrast", [(0.4, 0, 0.8), (-2.2, 1, 0.8), (1.1, 2, -0.8)])
+def test_heavy_blur_at_six_px_per_period_decodes(theta, seed, contrast):
     # A Gaussian blur of 2 px at 6 px per period keeps 11 % of the dots' fundamental
     # (exp(-2 pi^2 sigma^2 / p^2)) and 78 % of the 3x3 super-cell's at 18 px: the strongest
     # lattice in the spectrum is the super-cell. The dots themselves still stand 25 sigma
@@ -261,13 +266,96 @@ def test_heavy_blur_at_six_px_per_period_decodes(theta, seed):
     import synth
 
     c = (45_678.9, 23_456.7)
-    cam = synth.Camera(shape=(270, 270), pixel_size_um=1.5, psf_sigma_um=3.0)  # 45 periods
+    cam = synth.Camera(shape=(270, 270), pixel_size_um=1.5, psf_sigma_um=3.0, pattern_contrast=contrast)  # 45 periods
     img = synth.render(CODED12, pose_looking_at(*c, theta), cam, rng=seed)
-    # So blurred, the two readings of the contrast are too close for polarity="auto" to
-    # choose (a refusal, tested below): the contrast is given, as a user who knows it would.
-    with pytest.raises(phasepose.DecodingError, match="cannot tell bright dots from dark ones|super-cell"):
-        phasepose.measure(img, CODED12)
-    m = phasepose.measure(img, phasepose.MegarenaPattern(9.0, 12, polarity="bright"))
+    want = "bright" if contrast > 0 else "dark"
+    # So blurred, the super-cell misfits of the two readings of the contrast are too close
+    # for the code's structure to choose: the code itself does (the other reading's cells
+    # follow it hundreds of nats worse), and p_wrong counts the other reading.
+    m = phasepose.measure(img, CODED12)
+    assert m.polarity == want
+    assert m.decoding.p_wrong <= 1e-12
     assert abs(m.period_px - 6.0) < 1e-3
     assert (m.decoding.row_index, m.decoding.col_index) == (round(c[1] / 9.0), round(c[0] / 9.0))
     assert np.hypot(*(np.array(m.center_um) - c)) < 0.05
+    # the contrast given, as a user who knows it would, gives the same position
+    given = phasepose.measure(img, phasepose.MegarenaPattern(9.0, 12, polarity=want))
+    assert np.hypot(*(np.array(given.center_um) - m.center_um)) < 1e-6
+
+
+# ---- an opaque occluder near the centre --------------------------------------------------------
+
+
+def test_occluder_edge_is_not_taken_for_a_lattice():
+    # A 10-bit target at 25 px per period, 948 px a side, an opaque disc over 10 % of the
+    # field beside the centre. In the first carrier search's 300 px crop (12 periods) the
+    # disc's edge is the strongest structure of the band: its peaks refine to a "lattice"
+    # of 115 px, outside period_range_px. That is no lattice: the wider crop (38 periods)
+    # finds the dots' own.
+    import synth
+
+    c, theta = (5854.09, 8921.84), -1.8068
+    cam = synth.Camera(shape=(948, 948), pixel_size_um=9.0 / 25.0)
+    img = synth.render(CODED10, pose_looking_at(*c, theta), cam, rng=5).astype(float)
+    yy, xx = np.mgrid[:948, :948]
+    img[(yy - 417.6) ** 2 + (xx - 477.3) ** 2 < 169.1**2] = cam.offset_dn
+    m = phasepose.measure(img, CODED10)
+    assert abs(m.period_px - 25.0) < 0.01
+    assert (m.decoding.row_index, m.decoding.col_index) == (round(c[1] / 9.0), round(c[0] / 9.0))
+
+
+# ---- lattices that the carrier search can take for the dots' own -------------------------------
+
+
+def test_super_cell_harmonic_taken_for_the_lattice_is_recovered():
+    # A view of the stress table (examples/benchmark_decoding.py, dust, view 42): an 8-bit
+    # target at 25 px per period, 771 px a side, dark specks over 3 % of the field. The
+    # strongest square lattice of the first carrier search is at 18.8 px, the super-cell's
+    # fourth harmonic (3/4 of the period): the cells read on it follow no super-cell, and
+    # the lattice 4/3 coarser is looked for and decodes.
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
+    import benchmark_decoding as bd
+
+    spec = bd.draw_stress(2024, "dust", 42)
+    pat = MegarenaPattern(bd.P_UM, spec["depth"])
+    cam = bd.stress_camera(spec)
+    rng = np.random.default_rng(spec["render_seed"])
+    light = bd.speck_map(cam.shape, bd.DUST_COVER, spec["period_px"], rng)[0]
+    inten = bd.synth.intensity(pat, pose_looking_at(spec["cu"], spec["cv"], spec["theta"]), cam)
+    img = bd.expose_lit(inten, cam, light, rng)
+    prep = prepare_image(img, None, None)
+    found = locate_carriers(prep, period_range_px=(3.0, 60.0), false_alarm=1e-6, superlattice=3, dot_fraction=0.5)
+    assert abs(2 * math.pi / found.kappa - 0.75 * spec["period_px"]) < 0.2  # the class this test is about
+    m = phasepose.measure(img, pat)
+    assert abs(m.period_px - spec["period_px"]) < 0.01
+    assert (m.decoding.row_index, m.decoding.col_index) == (round(spec["cv"] / 9.0), round(spec["cu"] / 9.0))
+
+
+def test_diagonal_harmonic_taken_for_the_fundamentals_is_recovered(monkeypatch):
+    # Where the (1, 1) and (1, -1) harmonics outweigh the fundamentals, the carrier search
+    # finds a lattice sqrt(2) finer and turned by 45 degrees: it holds the interstices as
+    # well as the dots, and the cells read on it follow no code. The search is made to
+    # return that lattice here; the dots' own lattice must be looked for and decode.
+    import synth
+    from phasepose import _coded
+
+    c, theta = (23_456.7, 12_345.6), 0.35
+    cam = synth.Camera(shape=(640, 640), pixel_size_um=9.0 / 15.0, psf="none")
+    img = synth.render(CODED10, pose_looking_at(*c, theta), cam, rng=3)
+    calls = []
+    real = _coded.locate_carriers
+
+    def diagonal_first(prep, **kw):
+        found = real(prep, **kw)
+        calls.append(found)
+        if len(calls) > 1:
+            return found
+        turned = (found.theta + math.pi / 4 + math.pi / 4) % (math.pi / 2) - math.pi / 4
+        return dataclasses.replace(found, kappa=found.kappa * math.sqrt(2), theta=turned)
+
+    monkeypatch.setattr(_coded, "locate_carriers", diagonal_first)
+    m = phasepose.measure(img, CODED10)
+    assert len(calls) > 1  # the diagonal lattice was refused and another looked for
+    assert abs(m.period_px - 15.0) < 0.01
+    assert (m.decoding.row_index, m.decoding.col_index) == (round(c[1] / 9.0), round(c[0] / 9.0))
+    assert np.hypot(*(np.array(m.center_um) - c)) < 0.01

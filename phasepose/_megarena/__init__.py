@@ -5,10 +5,31 @@ dots (:mod:`.polarity`); see ``docs/megarena.md``.
 Other modules use only the names listed here.
 """
 
-from .cells import cell_frame, cell_indices, missing_dot_weights, read_cells, read_window
-from .decoding import DEFAULT_MAX_P_WRONG, CellModel, Decoded, Posterior, decode_cells, soft_decode
+from .cells import (
+    cell_frame,
+    cell_indices,
+    missing_dot_weights,
+    read_cells,
+    read_window,
+)
+from .decoding import (
+    DEFAULT_MAX_P_WRONG,
+    CellModel,
+    Decoded,
+    Posterior,
+    code_evidence,
+    decode_cells,
+    soft_decode,
+)
 from .layout import check_depth, code_bits, dot_present, line_sequence, n_lines
-from .polarity import POLARITIES, check_polarity_option, choose_polarity, node_fit, node_phase
+from .polarity import (
+    POLARITIES,
+    check_polarity_option,
+    choose_polarity,
+    node_fit,
+    node_phase,
+    polarity_readings,
+)
 
 __all__ = [
     # layout facts (phasepose._patterns)
@@ -27,6 +48,7 @@ __all__ = [
     "DEFAULT_MAX_P_WRONG",
     "Decoded",
     "decode_cells",
+    "code_evidence",
     # the posterior itself (examples/benchmark_decoding.py's calibration)
     "CellModel",
     "Posterior",
@@ -37,4 +59,5 @@ __all__ = [
     "choose_polarity",
     "node_fit",
     "node_phase",
+    "polarity_readings",
 ]

@@ -22,8 +22,15 @@ if TYPE_CHECKING:
     from .._lattice import LatticeFit
     from .._pipeline import Prepared
 
-__all__ = ["Cells", "cell_frame", "cell_indices", "read_window", "read_cells", "renormalise",
-           "missing_dot_weights"]
+__all__ = [
+    "Cells",
+    "cell_frame",
+    "cell_indices",
+    "missing_dot_weights",
+    "read_cells",
+    "read_window",
+    "renormalise",
+]
 
 # The code is read on a central square of 10 n periods (3.3 n bits per axis, beside the
 # n + guard that a vouched decoding needs): beyond, more bits add margin nobody needs and

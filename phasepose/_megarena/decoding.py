@@ -23,6 +23,7 @@ The format is described in ``docs/megarena.md``.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -33,9 +34,25 @@ from numpy.lib.stride_tricks import sliding_window_view
 from .._errors import DecodingError
 from .cells import Cells, renormalise
 
-__all__ = ["DEFAULT_MAX_P_WRONG", "AxisDecode", "Decoded", "CellModel", "AxisEvidence", "Posterior", "orientation",
-           "line_bits", "hard_figures", "cell_model", "posterior", "soft_decode", "decode_cells", "super_cell_fit",
-           "MAX_SUPER_CELL_MISFIT"]
+__all__ = [
+    "DEFAULT_MAX_P_WRONG",
+    "MAX_SUPER_CELL_MISFIT",
+    "AxisDecode",
+    "AxisEvidence",
+    "CellModel",
+    "Decoded",
+    "Posterior",
+    "cell_model",
+    "code_evidence",
+    "decode_cells",
+    "hard_figures",
+    "line_bits",
+    "orientation",
+    "posterior",
+    "rival_share",
+    "soft_decode",
+    "super_cell_fit",
+]
 
 log = logging.getLogger(__name__)
 
@@ -564,6 +581,9 @@ class Posterior:
         Posterior probability of the other orientations (any offsets).
     p_axis : (float, float)
         Posterior probability of another offset along each axis, at the best orientation.
+    log_evidence : float
+        Log of the cells' likelihood averaged over every position (orientations and
+        offsets, uniform prior), nats: how well they follow the code, wherever it is.
     """
 
     orientation: tuple[int, int, int, int]
@@ -572,6 +592,7 @@ class Posterior:
     p_wrong: float
     p_orientation: float
     p_axis: tuple[float, float]
+    log_evidence: float = math.nan
 
 
 def posterior(cells: Cells, code: np.ndarray, model: CellModel) -> Posterior:
@@ -706,8 +727,10 @@ def posterior(cells: Cells, code: np.ndarray, model: CellModel) -> Posterior:
     across = sum(math.exp(t - top) for i, (_, t, *_r) in enumerate(hyps) if i != i_best)
     rest = within + across
     p_wrong = rest / (1.0 + rest)
+    n_positions = 36 * a1.scores.size * a2.scores.size
+    evidence = float(np.logaddexp.reduce([t for _, t, *_r in hyps])) - math.log(n_positions)
     return Posterior(h, (a1, a2), model, p_wrong, across / (1.0 + rest),
-                     (a1.rest / (1.0 + a1.rest), a2.rest / (1.0 + a2.rest)))
+                     (a1.rest / (1.0 + a1.rest), a2.rest / (1.0 + a2.rest)), evidence)
 
 
 @dataclass
@@ -788,7 +811,7 @@ class Decoded:
         return Ic, c, A
 
 
-def soft_decode(cells: Cells, code: np.ndarray) -> tuple[Posterior, Cells]:
+def soft_decode(cells: Cells, code: np.ndarray, *, guard: bool = True) -> tuple[Posterior, Cells]:
     """The posterior of the code's position from the cells read, whatever its confidence.
 
     The super-cell's class table gives a first orientation, for which the scores are
@@ -802,6 +825,9 @@ def soft_decode(cells: Cells, code: np.ndarray) -> tuple[Posterior, Cells]:
         As read (:func:`~phasepose._megarena.cells.read_cells`).
     code : numpy.ndarray of uint8
         The target's bits.
+    guard : bool
+        Whether to refuse a class table that does not fit the super-cell (its best
+        orientation is the first guess otherwise).
 
     Returns
     -------
@@ -812,9 +838,14 @@ def soft_decode(cells: Cells, code: np.ndarray) -> tuple[Posterior, Cells]:
     Raises
     ------
     DecodingError
-        Too few cells to see the super-cell, or a class table that does not fit it.
+        Too few cells to see the super-cell, or (``guard``) a class table that does not fit it.
     """
-    h = orientation(cells)
+    if guard:
+        h = orientation(cells)
+    else:
+        rms, h = super_cell_fit(cells)
+        if math.isnan(rms):
+            raise DecodingError("too few lattice cells in view to see the 3x3 super-cell of the code")
     for _ in range(2):
         r1, r2, d1, d2 = h
         renorm = renormalise(cells, r1, d1, r2, d2)
@@ -845,8 +876,71 @@ def _refusal_cause(post: Posterior, visible, code_depth: int) -> str:
             "use a larger field of view, focus, or clean the target")
 
 
+def code_evidence(post: Posterior, cells: Cells) -> float:
+    """How much better the code explains the cells than no structure at all, nats.
+
+    The log Bayes factor of the code (:attr:`Posterior.log_evidence`) against the same
+    cells without the code's structure: each cell present or missing independently with
+    one share of present dots (fitted), under the same score model. Cells read on the
+    dots give hundreds of nats; cells read on the interstices of a lattice too blurred for
+    the super-cell to tell the two apart give far fewer (``docs/megarena.md``, "Dark dots").
+
+    Parameters
+    ----------
+    post : Posterior
+        The posterior of ``cells``.
+    cells : Cells
+        As renormalised for it (:func:`soft_decode`).
+
+    Returns
+    -------
+    float
+    """
+    l0, l1 = post.model.loglik(cells.score)
+    read = np.isfinite(cells.score)
+    l0, l1 = l0[read], l1[read]
+    w = 0.5
+    for _ in range(50):  # EM for the share of present dots
+        r = 1.0 / (1.0 + np.exp(np.log((1 - w) / w) + l0 - l1))
+        w = float(np.clip(r.mean(), 1e-6, 1 - 1e-6))
+    null = float(np.logaddexp(math.log(w) + l1, math.log(1 - w) + l0).sum())
+    return post.log_evidence - null
+
+
+def rival_share(log_evidence: float, rival_log_evidence: float | None) -> float:
+    """Posterior probability of a rival reading of the same image, against this one.
+
+    Two readings of one image (the cells on the bright features or on the dark ones) are
+    two hypotheses about it: under each, its own reading follows the code and the other
+    reading's cells, those of the features between the dots, have no structure of their
+    own. With equal priors, the rival holds the share ``B' / (B + B')`` of the posterior,
+    ``B = exp(log_evidence)`` a reading's Bayes factor of the code against no structure
+    (:func:`code_evidence`).
+
+    Parameters
+    ----------
+    log_evidence : float
+        This reading's evidence for the code (:func:`code_evidence`), nats.
+    rival_log_evidence : float or None
+        The rival's, nats; None: no rival (share 0).
+
+    Returns
+    -------
+    float
+        In ``[0, 1]``.
+    """
+    if rival_log_evidence is None:
+        return 0.0
+    d = rival_log_evidence - log_evidence
+    if d >= 0:
+        return 1.0 / (1.0 + math.exp(-d))
+    e = math.exp(max(d, -800.0))  # 0 below exp(-745)
+    return e / (1.0 + e)
+
+
 def decode_cells(cells: Cells, code: np.ndarray, code_depth: int, max_p_wrong: float = DEFAULT_MAX_P_WRONG,
-                 guard_bits: int | None = None, max_bit_errors: int | None = None) -> Decoded:
+                 guard_bits: int | None = None, max_bit_errors: int | None = None,
+                 rival_log_evidence: float | None = None) -> Decoded:
     """Orientation, bits and absolute indices from the cells read (module docstring).
 
     Parameters
@@ -865,6 +959,11 @@ def decode_cells(cells: Cells, code: np.ndarray, code_depth: int, max_p_wrong: f
     max_bit_errors : int or None
         Most readable bits per axis that may disagree with the code at the decoded offset
         (None: ``max(1, readable bits // 6)``); more means the image is not this code.
+    rival_log_evidence : float or None
+        The evidence for the code of a rival reading of the same image (the other contrast
+        of the dots, :func:`code_evidence`): its share of the posterior
+        (:func:`rival_share`) is part of ``p_wrong``, every position of the rival being
+        another than the decoded one.
 
     Returns
     -------
@@ -876,6 +975,9 @@ def decode_cells(cells: Cells, code: np.ndarray, code_depth: int, max_p_wrong: f
         ``p_wrong`` above ``max_p_wrong``, too many bit errors, or the guard not met.
     """
     post, cells = soft_decode(cells, code)
+    rival = 0.0 if rival_log_evidence is None else rival_share(code_evidence(post, cells), rival_log_evidence)
+    if rival > 0.0:
+        post = dataclasses.replace(post, p_wrong=post.p_wrong + (1.0 - post.p_wrong) * rival)
     r1, r2, d1, d2 = post.orientation
     names = ("first", "second")
     axes, locals_ = [], []
@@ -890,10 +992,13 @@ def decode_cells(cells: Cells, code: np.ndarray, code_depth: int, max_p_wrong: f
               "model %s", post.orientation, post.p_wrong, post.p_orientation, *post.p_axis, visible,
               [ax.errors for ax in axes], post.model)
     if not post.p_wrong <= max_p_wrong:
+        cause = (_refusal_cause(post, visible, code_depth) if not rival > 0.5 * post.p_wrong else
+                 f"the cells read as the other contrast of the dots follow the code about as well (its share "
+                 f"{rival:.2g}); blur or too few cells in view; "
+                 'give the pattern polarity="bright" or "dark" if the contrast is known')
         raise DecodingError(
             f"the absolute position is not certain enough: p_wrong = {post.p_wrong:.2g} (the probability that "
-            f"another position is the true one) exceeds max_p_wrong = {max_p_wrong:.2g}; "
-            + _refusal_cause(post, visible, code_depth)
+            f"another position is the true one) exceeds max_p_wrong = {max_p_wrong:.2g}; " + cause
         )
     for a, ax in enumerate(axes):
         cap = max(1, ax.visible // 6) if max_bit_errors is None else int(max_bit_errors)

@@ -8,18 +8,18 @@ sequence on rows and columns, and the dots ``(3k, 3l)`` left out to mark the ori
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
 __all__ = [
     "CODE_DEPTHS",
-    "check_depth",
     "LFSR_TAPS",
+    "check_depth",
     "code_bits",
+    "dot_present",
     "line_sequence",
     "n_lines",
-    "dot_present",
 ]
 
 #: Tap indices (bit 0 is the newest bit) of the Fibonacci LFSR for each code depth.
@@ -65,7 +65,7 @@ def check_depth(code_depth: int) -> int:
     return n
 
 
-@lru_cache(maxsize=None)
+@cache
 def _code_bits_cached(n: int) -> np.ndarray:
     taps = LFSR_TAPS[n]
     mask = (1 << n) - 1
@@ -102,7 +102,7 @@ def code_bits(code_depth: int) -> np.ndarray:
     return _code_bits_cached(check_depth(code_depth))
 
 
-@lru_cache(maxsize=None)
+@cache
 def _line_sequence_cached(n: int) -> np.ndarray:
     bits = _code_bits_cached(n)
     seq = np.ones(3 * bits.size, dtype=np.uint8)

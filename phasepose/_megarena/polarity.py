@@ -52,6 +52,7 @@ __all__ = [
     "harmonic_polarity",
     "node_fit",
     "node_phase",
+    "polarity_readings",
 ]
 
 #: The contrasts of the dots: brighter or darker than the background between them.
@@ -209,6 +210,44 @@ def choose_polarity(prep: Prepared, fit: LatticeFit, window: tuple[slice, slice]
         neither reading that follows the code, two that follow it about as well, or
         harmonics that say otherwise than the code.
     """
+    readings, figures, gap = _readings(prep, fit, window, dot_fraction, polarity)
+    if len(readings) > 1:
+        raise DecodingError(
+            f"cannot tell bright dots from dark ones: the code reads about as well both ways ({figures}; a "
+            f"difference of {gap} needed); blur or too few cells in view; "
+            'give the pattern polarity="bright" or "dark" if the contrast is known'
+        )
+    return readings[0]
+
+
+def polarity_readings(prep: Prepared, fit: LatticeFit, window: tuple[slice, slice], dot_fraction: float,
+                      polarity: str) -> list[tuple[str, Cells]]:
+    """The contrasts of the dots that the code's structure leaves open, with their cells.
+
+    As :func:`choose_polarity`, except where the super-cell misfits of the two readings
+    are too close for it to choose between them: both readings are returned then (the
+    better first), and the code itself must tell (:func:`~.decoding.rival_share`).
+
+    Parameters
+    ----------
+    prep, fit, window, dot_fraction, polarity
+        As for :func:`choose_polarity`.
+
+    Returns
+    -------
+    list of (str, Cells)
+        One or two ``(polarity, cells)``.
+
+    Raises
+    ------
+    DecodingError
+        As for :func:`choose_polarity`, except for two readings about as good.
+    """
+    return _readings(prep, fit, window, dot_fraction, polarity)[0]
+
+
+def _readings(prep, fit, window, dot_fraction, polarity):
+    """The readings left open (:func:`polarity_readings`), the misfit figures and the gap needed."""
     if polarity != "auto":
         check_contrast(fit, polarity)
     read = {p: read_cells(prep, node_fit(fit, p), *window, dot_fraction, dark=p == "dark") for p in POLARITIES}
@@ -224,7 +263,7 @@ def choose_polarity(prep: Prepared, fit: LatticeFit, window: tuple[slice, slice]
                 f"the code reads as {other} dots, but the pattern says {polarity} dots ({figures}): give the "
                 f"pattern {_fix(other)}"
             )
-        return polarity, read[polarity]
+        return [(polarity, read[polarity])], figures, None
     best = min(POLARITIES, key=lambda p: misfit[p])  # ties: bright
     other = "dark" if best == "bright" else "bright"
     said, z = harmonic_polarity(fit)
@@ -243,9 +282,5 @@ def choose_polarity(prep: Prepared, fit: LatticeFit, window: tuple[slice, slice]
         )
     gap = _MISFIT_GAP_CONFIRMED if said == best else _MISFIT_GAP
     if not misfit[other] - misfit[best] >= gap:
-        raise DecodingError(
-            f"cannot tell bright dots from dark ones: the code reads about as well both ways ({figures}; a "
-            f"difference of {gap} needed); blur or too few cells in view; "
-            'give the pattern polarity="bright" or "dark" if the contrast is known'
-        )
-    return best, read[best]
+        return [(best, read[best]), (other, read[other])], figures, gap
+    return [(best, read[best])], figures, gap
