@@ -9,7 +9,9 @@ dark dots (``-0.8``); the pattern is ``MegarenaPattern(polarity="auto")``, the d
    3 px at 4.5 to 12 px per period, and the contrast ``polarity="auto"`` chooses (or its
    refusal). Printed: the decisions (right, refused, wrong) and, over the views accepted,
    the largest misfit of the right reading, the smallest of the wrong one and the
-   smallest gap between them.
+   smallest gap between them. Then the whole decision of ``measure``, where the views that
+   the super-cell cannot decide are decoded both ways (docs/megarena.md, "Dark dots"):
+   right (position within 0.5 um and the right contrast), refused, wrong.
 2. **Minimum view** (``--trials``): per trial and contrast, central crops of 12, 15, ...
    periods (one code bit is 3 periods) of a 60-period render at 6.5 px per period are
    measured; the trial's minimum view is the smallest crop from which every larger one
@@ -51,7 +53,7 @@ def pose_at(cu, cv, th):
 
 def margin(n_views, rng):
     right, wrong, gaps = [], [], []
-    decisions = collections.Counter()
+    decisions, measured = collections.Counter(), collections.Counter()
     for k in range(n_views):
         pat = phasepose.MegarenaPattern(P, int(rng.choice([8, 10, 12])))
         period_px = rng.uniform(4.5, 12.0)
@@ -63,6 +65,13 @@ def margin(n_views, rng):
             cam = synth.Camera(shape=(side, side), pixel_size_um=P / period_px, psf_sigma_um=blur_px * P / period_px,
                                pattern_contrast=contrast)
             img = synth.render(pat, pose_at(*c, th), cam, rng=k)
+            try:
+                m = phasepose.measure(img, pat)
+            except phasepose.MeasurementError:
+                measured["refused"] += 1
+            else:
+                good = bool(np.hypot(*(np.array(m.center_um) - c)) <= 0.5) and m.polarity == want
+                measured["right" if good else "WRONG"] += 1
             try:
                 prep = prepare_image(img, None, None)
                 car = locate_carriers(prep, period_range_px=(3, 60), false_alarm=1e-6, superlattice=3,
@@ -87,10 +96,11 @@ def margin(n_views, rng):
             wrong.append(mis[other])
             gaps.append(mis[other] - mis[want])
     print(f"1. margin: {n_views} views x 2 contrasts, blur 0.3-3 px, 4.5-12 px/period")
-    print(f"   decisions: {dict(decisions)}")
+    print(f"   decisions of the super-cell alone: {dict(decisions)}")
     if right:
         print(f"   accepted: right reading's misfit at most {max(right):.3f}; wrong reading's at least "
               f"{min(wrong):.3f}; gap at least {min(gaps):.3f} (median {np.median(gaps):.3f})")
+    print(f"   measure (ambiguous views decoded both ways): {dict(measured)}")
 
 
 def min_view(depths, trials, rng):

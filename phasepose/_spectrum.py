@@ -399,10 +399,34 @@ def _search(image, weights, need: int, period_range_px, min_periods: float, fals
     # the strongest of the band's bins must stand out of the noise of its ring
     thr1 = peak_threshold(int(np.count_nonzero(band)), n_ring, false_alarm)
     snr1 = power[r, c] / noise
+    def power_at(fxx: float, fyy: float) -> tuple[float, int, int]:
+        # rfft half plane: use the conjugate for negative x frequencies
+        if fxx < 0:
+            fxx, fyy = -fxx, -fyy
+        cc_ = int(round(fxx * cw))
+        rr_ = int(round(fyy * ch)) % ch
+        best, br, bc = 0.0, rr_, cc_
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                r_, c_ = (rr_ + dr) % ch, cc_ + dc
+                if 0 <= c_ < power.shape[1] and power[r_, c_] > best:
+                    best, br, bc = power[r_, c_], r_, c_
+        return best, br, bc
+
+    def pair_power(rr: int, cc: int) -> float:
+        # the weaker of a bin's power and its 90-degree partner's: a square lattice has both
+        fxx, fyy = lattice_from(rr, cc)
+        return min(float(power[rr, cc]), power_at(-fyy, fxx)[0])
+
     if coarse is not None and coarse.any():
         pc = np.where(coarse, power, 0.0)
         rc, cc2 = np.unravel_index(int(np.argmax(pc)), pc.shape)
-        if pc[rc, cc2] / local_noise(fr[rc, cc2])[0] > thr1 and pc[rc, cc2] > power[r, c]:
+        # A lattice too coarse for the view outweighs its own harmonics in the band, in both
+        # of its fundamentals. On a coded target a single coarse bin can outweigh the
+        # band's strongest (the code's line structure, under heavy blur) without a partner
+        # at 90 degrees: that is no lattice, and the band's lattice is searched as usual.
+        if (pc[rc, cc2] / local_noise(fr[rc, cc2])[0] > thr1 and pc[rc, cc2] > power[r, c]
+                and pair_power(rc, cc2) > pair_power(r, c)):
             period = 1.0 / fr[rc, cc2]
             raise PatternNotFoundError(
                 f"a lattice of period ~{period:.1f} px has fewer than {min_periods} periods across "
@@ -420,20 +444,6 @@ def _search(image, weights, need: int, period_range_px, min_periods: float, fals
             f"has power ratio {snr1:.1f}, threshold {thr1:.1f}){cut}; check focus, contrast and "
             f"period_range_px={tuple(period_range_px)}"
         )
-
-    def power_at(fxx: float, fyy: float) -> tuple[float, int, int]:
-        # rfft half plane: use the conjugate for negative x frequencies
-        if fxx < 0:
-            fxx, fyy = -fxx, -fyy
-        cc_ = int(round(fxx * cw))
-        rr_ = int(round(fyy * ch)) % ch
-        best, br, bc = 0.0, rr_, cc_
-        for dr in (-1, 0, 1):
-            for dc in (-1, 0, 1):
-                r_, c_ = (rr_ + dr) % ch, cc_ + dc
-                if 0 <= c_ < power.shape[1] and power[r_, c_] > best:
-                    best, br, bc = power[r_, c_], r_, c_
-        return best, br, bc
 
     thr2 = math.log(9 / false_alarm)
     # The strongest peak is a fundamental: for square (or round) dots the harmonic

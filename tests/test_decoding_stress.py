@@ -307,28 +307,49 @@ def test_occluder_edge_is_not_taken_for_a_lattice():
 # ---- lattices that the carrier search can take for the dots' own -------------------------------
 
 
-def test_super_cell_harmonic_taken_for_the_lattice_is_recovered():
-    # A view of the stress table (examples/benchmark_decoding.py, dust, view 42): an 8-bit
-    # target at 25 px per period, 771 px a side, dark specks over 3 % of the field. The
-    # strongest square lattice of the first carrier search is at 18.8 px, the super-cell's
-    # fourth harmonic (3/4 of the period): the cells read on it follow no super-cell, and
-    # the lattice 4/3 coarser is looked for and decodes.
+def stress_view(condition, k):
+    """View ``k`` of a condition of the stress table (examples/benchmark_decoding.py, seed
+    2024): the image, its pattern and its spec (truth ``cu``, ``cv``, ``theta``)."""
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
     import benchmark_decoding as bd
 
-    spec = bd.draw_stress(2024, "dust", 42)
+    spec = bd.draw_stress(2024, condition, k)
     pat = MegarenaPattern(bd.P_UM, spec["depth"])
     cam = bd.stress_camera(spec)
     rng = np.random.default_rng(spec["render_seed"])
-    light = bd.speck_map(cam.shape, bd.DUST_COVER, spec["period_px"], rng)[0]
+    light = np.ones(cam.shape)
+    if condition == "dust":
+        light = bd.speck_map(cam.shape, bd.DUST_COVER, spec["period_px"], rng)[0]
     inten = bd.synth.intensity(pat, pose_looking_at(spec["cu"], spec["cv"], spec["theta"]), cam)
-    img = bd.expose_lit(inten, cam, light, rng)
+    return bd.expose_lit(inten, cam, light, rng), pat, spec
+
+
+def assert_right_cell(m, spec):
+    assert abs(m.period_px - spec["period_px"]) < 0.01
+    assert (m.decoding.row_index, m.decoding.col_index) == (round(spec["cv"] / 9.0), round(spec["cu"] / 9.0))
+    assert m.decoding.p_wrong <= 1e-12
+
+
+def test_super_cell_harmonic_taken_for_the_lattice_is_recovered():
+    # Dust, view 42: an 8-bit target at 25 px per period, 771 px a side, dark specks over
+    # 3 % of the field. The strongest square lattice of the first carrier search is at
+    # 18.8 px, the super-cell's fourth harmonic (3/4 of the period): the cells read on it
+    # follow no super-cell, and the lattice 4/3 coarser is looked for and decodes.
+    img, pat, spec = stress_view("dust", 42)
     prep = prepare_image(img, None, None)
     found = locate_carriers(prep, period_range_px=(3.0, 60.0), false_alarm=1e-6, superlattice=3, dot_fraction=0.5)
     assert abs(2 * math.pi / found.kappa - 0.75 * spec["period_px"]) < 0.2  # the class this test is about
-    m = phasepose.measure(img, pat)
-    assert abs(m.period_px - spec["period_px"]) < 0.01
-    assert (m.decoding.row_index, m.decoding.col_index) == (round(spec["cv"] / 9.0), round(spec["cu"] / 9.0))
+    assert_right_cell(phasepose.measure(img, pat), spec)
+
+
+def test_code_structure_too_coarse_for_the_view_is_no_lattice():
+    # Blur, view 61: a 10-bit target at 6 px per period blurred by 2 px, 229 px a side
+    # (38 periods). The strongest bin of the spectrum is at 46 px, fewer than 6 periods in
+    # view: the code's line structure, whose bin at 90 degrees has a quarter of its power,
+    # where the band's super-cell lattice has both of its fundamentals stronger. That is no
+    # lattice too coarse for the view (which would have both), and the view decodes.
+    img, pat, spec = stress_view("blur", 61)
+    assert_right_cell(phasepose.measure(img, pat), spec)
 
 
 def test_diagonal_harmonic_taken_for_the_fundamentals_is_recovered(monkeypatch):
