@@ -3,9 +3,12 @@
 The stages of :mod:`phasepose._pipeline`, and those of the code: read the cells, decode,
 mask the missing dots, refit (``docs/megarena.md``, "What decoding has to find"):
 
-1. Prepare the image, find the carriers (allowing for the 3x3 super-cell), fit a central
-   crop and check it. That fit is biased by the missing dots, but it places every cell.
-2. Tell bright dots from dark ones (:mod:`phasepose._megarena.polarity`), read the cells
+1. Prepare the image, find the carriers (allowing for the 3x3 super-cell; where the cells
+   read on them follow no code, the lattices related to them, :data:`RELATED_LATTICES`),
+   fit a central crop and check it. That fit is biased by the missing dots, but it places
+   every cell.
+2. Tell bright dots from dark ones (:mod:`phasepose._megarena.polarity`; where the 3x3
+   super-cell cannot, steps 2 and 3 run for both and the code decides), read the cells
    of the crop on the dots and refit it with its missing dots masked; refit it with the
    affine model when the field model asks for it (``field``); select the harmonics on it.
 3. Read the cells of a central square (10 periods per code bit) with that fit and decode

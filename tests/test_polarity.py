@@ -190,3 +190,51 @@ def test_measurement_records_the_polarity(tmp_path):
     for k in range(3):
         mk = phasepose.measure(frames[k], pat)
         assert abs(table["center_u_um"][k] - mk.center_um[0]) < 0.1 * mk.sigma_center_u_um
+
+
+def test_rival_share_is_the_logistic_of_the_evidence_difference():
+    # Closed form: with equal priors the rival holds B' / (B + B') = 1 / (1 + exp(E - E')),
+    # stable for differences far beyond the range of exp.
+    from phasepose._megarena.decoding import rival_share
+
+    assert rival_share(10.0, None) == 0.0
+    assert rival_share(5.0, 5.0) == 0.5
+    for d in (-30.0, -1.0, 2.0, 40.0):
+        assert rival_share(100.0, 100.0 + d) == pytest.approx(1.0 / (1.0 + math.exp(-d)), rel=1e-12)
+    assert rival_share(0.0, -2000.0) == 0.0
+    assert rival_share(0.0, 2000.0) == 1.0
+
+
+def test_the_code_tells_the_contrast_where_the_super_cell_cannot():
+    # A 2 px blur at 6 px per period: the super-cell misfits of the two readings are too
+    # close for the super-cell alone (choose_polarity refuses), but the code explains the
+    # dots' cells hundreds of nats better than no structure, and the interstices' cells (a
+    # mix of four dots each) far less well: a rival share below exp(-300). With the dots'
+    # reading as its own rival (the worst case, equal evidence), the posterior must refuse.
+    from phasepose._coded import related_carriers
+    from phasepose._megarena import code_evidence, soft_decode
+
+    pat = MegarenaPattern(period_um=9.0, code_depth=12)
+    for sign, want in ((1, "bright"), (-1, "dark")):
+        img = render(pat, (45_678.9, 23_456.7), 0.4, 0.8 * sign, shape=(270, 270), period_px=6.0, rng=0,
+                     psf_sigma_um=3.0)
+        prep = prepare_image(img, None, None)
+        found = locate_carriers(prep, period_range_px=(3, 60), false_alarm=1e-6, superlattice=3, dot_fraction=0.5)
+        dots = related_carriers(prep, found, 1 / 3, 0.0, (3, 60), 1e-6, 0.5)
+        crop = fit_crop(prep, dots.kappa, dots.theta, harmonics=True, weighting="auto")
+        check_fit(crop.fit, 5.0)
+        with pytest.raises(DecodingError, match="cannot tell bright dots from dark ones"):
+            choose_polarity(prep, crop.fit, crop.window, 0.5, "auto")
+        evidence = {}
+        for p in ("bright", "dark"):
+            fit = node_fit(crop.fit, p)
+            cells = read_cells(prep, fit, *read_window(prep.img.shape, 6.0, 12), 0.5, dark=p == "dark")
+            post, renormalised = soft_decode(cells, pat.bits, guard=False)
+            evidence[p] = code_evidence(post, renormalised)
+            if p == want:
+                right = cells
+        other = "dark" if want == "bright" else "bright"
+        assert evidence[want] > 300 and evidence[want] - evidence[other] > 300, evidence
+        assert decode_cells(right, pat.bits, 12, rival_log_evidence=evidence[other]).p_wrong <= 1e-12
+        with pytest.raises(DecodingError, match="other contrast"):
+            decode_cells(right, pat.bits, 12, rival_log_evidence=evidence[want])

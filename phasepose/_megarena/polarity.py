@@ -21,11 +21,15 @@ A coded target tells the two contrasts apart by its own structure (:func:`choose
    positive: any focused lens). They serve as a check: where both are significant they
    must agree with the code.
 
-The dots are taken as bright or dark only when the code's structure says so with a margin
-and the harmonics do not contradict it; otherwise :class:`~phasepose.DecodingError` names
-the ambiguity. This choice is the guard: the decoding's posterior assumes the cells were
-read on the dots, and the interstices' scores, read as dots, can mimic a code well enough
-to pass it (``docs/megarena.md``, "Dark dots").
+The dots are taken as bright or dark when the code's structure says so with a margin and
+the harmonics do not contradict it (:func:`choose_polarity`). This choice is the guard:
+the decoding's posterior assumes the cells were read on the dots, and the interstices'
+scores, read as dots, can mimic a code well enough to pass it (``docs/megarena.md``,
+"Dark dots"). Where the harmonics contradict the code, :class:`~phasepose.DecodingError`
+names the ambiguity. Where the two readings fit the super-cell about as well (heavy
+blur), :func:`polarity_readings` leaves both open, and the code itself decides: each
+reading is decoded with the other as a rival hypothesis in its posterior
+(:func:`~phasepose._megarena.decoding.rival_share`).
 """
 
 from __future__ import annotations
