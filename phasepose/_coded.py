@@ -276,7 +276,14 @@ def stages_from_carriers(prep: Prepared, pattern: MegarenaPattern, carriers, *, 
     # The code's structure cannot tell bright dots from dark ones (heavy blur): the code
     # itself must. Both readings are decoded, each with the other's evidence as a rival
     # hypothesis in its posterior (rival_share), so that at most one can pass.
-    tries = {p: list(_code_readings(prep, pattern, crop, p, c, **opts)) for p, c in readings}
+    tries = {}
+    for p, c in readings:
+        try:
+            tries[p] = list(_code_readings(prep, pattern, crop, p, c, **opts))
+        except PatternNotFoundError as err:  # a reading that cannot be weighed: as choose_polarity would
+            raise DecodingError(f"cannot tell bright dots from dark ones: the code reads about as well both ways, "
+                                f"and the fit for {p} dots fails ({err}); give the pattern polarity=\"bright\" or "
+                                "\"dark\" if the contrast is known") from None
     evidence = {p: max(_log_evidence(r[4], pattern.bits) for r in rs) for p, rs in tries.items()}
     if any(math.isnan(e) for e in evidence.values()):
         raise DecodingError("cannot tell bright dots from dark ones: the code reads about as well both ways, and "
