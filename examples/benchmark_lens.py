@@ -29,8 +29,13 @@ Sections:
 7. Real image: the tiles' residual beyond the fitted lens and prism, against renders of
    the same view through that lens (8 bit, and JPEG), and its structure (smooth terms,
    rows, columns).
+8. Time of the lens estimate: the default ``measure`` on the real image and on a coded
+   lens render, and ``measure`` through a calibration, over one float32 rfft2 of the
+   image (interleaved medians), and stage by stage: the lattice fit with the automatic
+   choice, the nine test tiles (and the start map fitted to them), each rigid measurement
+   of a resampled image, each pass of tiles.
 
-Run: python examples/benchmark_lens.py [--quick] [--seeds N] [--trials N] [--only 1,3]
+Run: python examples/benchmark_lens.py [--quick] [--seeds N] [--trials N] [--reps N] [--only 1,3]
 """
 
 from __future__ import annotations
@@ -493,13 +498,101 @@ def section_real_residual():
               f"takes up {100 * share:.0f} % of its variance (by chance: ~{100 / n:.0f} %)")
 
 
+class _StageClock:
+    """Times spent in the lens path's stages (wrapping the module's own functions)."""
+
+    def __init__(self):
+        self.times = {}
+        self.saved = {}
+
+    def __enter__(self):
+        for name in ("measure_stage", "_lens_call", "_measure_through", "_tile_points"):
+            fun = getattr(_lens, name)
+            self.saved[name] = fun
+
+            def timed(*a, _fun=fun, _name=name, **k):
+                t0 = time.perf_counter()
+                try:
+                    return _fun(*a, **k)
+                finally:
+                    self.times.setdefault(_name, []).append(time.perf_counter() - t0)
+
+            setattr(_lens, name, timed)
+        return self
+
+    def __exit__(self, *exc):
+        for name, fun in self.saved.items():
+            setattr(_lens, name, fun)
+
+
+def section_lens_time(reps):
+    print(f"\n== 8. Time of the lens estimate (single thread: OPENBLAS_NUM_THREADS=1 as run; medians of {reps} "
+          "interleaved repeats, over one float32 rfft2 of the image)")
+    shape = (856, 1024)
+    lc = (-60.0, -65.0)
+    k1 = lr.lens_for_corner_shift(2.0, shape, lc)
+    fld = lr.Field(center_um=(40_000.0, 30_000.0), theta=0.3, pixel_um=1.0, k1=k1, lens_center_px=lc,
+                   strain=lr.strain(0.005, 0.0, 1.0))
+    render = lr.render(CODED, fld, shape, noise=NOISE, rng=1)
+    cal = phasepose.CameraCalibration(k1=k1, center_px=lc, shape_px=shape)
+    images = [("lens render, coded, 9 px/period", render)]
+    real = _real_image()
+    if real is not None:
+        images.insert(0, ("real image, coded, 14.7 px/period", real))
+    print("| image | default measure / rfft2 | model | rigid measurements | tile passes | lattice fit, auto | "
+          "test tiles + start | each rigid measurement | each tile pass | rest |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name, img in images:
+        f32 = np.asarray(img, np.float32)
+        m = phasepose.measure(img, CODED)
+        ratios, parts = [], []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            np.fft.rfft2(f32)
+            ref = time.perf_counter() - t0
+            with _StageClock() as clock:
+                t0 = time.perf_counter()
+                phasepose.measure(img, CODED)
+                total = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            np.fft.rfft2(f32)
+            ref = min(ref, time.perf_counter() - t0)
+            ratios.append(total / ref)
+            tm = clock.times
+            # _measure_through calls measure_stage: the first measure_stage is the lattice fit
+            first = tm["measure_stage"][0]
+            through, tiles = tm.get("_measure_through", []), tm.get("_tile_points", [])
+            rest = total - first - sum(tm.get("_lens_call", [])) - sum(through) - sum(tiles)
+            parts.append([first / ref, sum(tm.get("_lens_call", [])) / ref,
+                          np.mean(through) / ref if through else math.nan,
+                          np.mean(tiles) / ref if tiles else math.nan, rest / ref, len(through), len(tiles)])
+        pm = np.median(np.array(parts), axis=0)
+        print(f"| {name} | {np.median(ratios):.1f} | {m.field.model} | {int(pm[5])} | {int(pm[6])} | {pm[0]:.1f} | "
+              f"{pm[1]:.1f} | {pm[2]:.1f} | {pm[3]:.1f} | {pm[4]:.1f} |")
+    f32 = render.astype(np.float32)
+    phasepose.measure(render, CODED, calibration=cal)  # the maps, made once per calibration
+    ratios = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        np.fft.rfft2(f32)
+        ref = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        phasepose.measure(render, CODED, calibration=cal)
+        total = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        np.fft.rfft2(f32)
+        ratios.append(total / min(ref, time.perf_counter() - t0))
+    print(f"  measure through a calibration (the lens render): {np.median(ratios):.1f} x rfft2 (one resampling and "
+          "one rigid measurement: no tiles)")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small images, few seeds and trials (a smoke test)")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--trials", type=int, default=24)
     ap.add_argument("--reps", type=int, default=5)
-    ap.add_argument("--only", default="1,2,3,4,5,6,7", help="sections to run, e.g. 1,3")
+    ap.add_argument("--only", default="1,2,3,4,5,6,7,8", help="sections to run, e.g. 1,3")
     args = ap.parse_args(argv)
     only = {int(v) for v in args.only.split(",")}
     shape = (448, 512) if args.quick else (856, 1024)
@@ -520,6 +613,8 @@ def main(argv=None):
         section_real_image()
     if 7 in only:
         section_real_residual()
+    if 8 in only:
+        section_lens_time(2 if args.quick else args.reps)
 
 
 if __name__ == "__main__":

@@ -63,10 +63,13 @@ __all__ = [
     "lens_fits",
     "lens_misfit",
     "lens_misfits",
+    "lens_start",
     "lens_test",
     "map_of_params",
     "measure_fitted",
+    "measure_stage",
     "noise_gain",
+    "nonrigid_part",
     "pooled_lens_fit",
     "remap_maps",
 ]
@@ -77,6 +80,11 @@ INTERPOLATION = cv2.INTER_LANCZOS4
 # below which it stops: 1e-4 px is a tenth of the accuracy aimed at.
 _MAX_ITER = 8
 _TOL_PX = 1e-4
+# The iteration converges linearly: each correction is at most about this share of the one
+# before, once ``T`` is within a few 0.1 px (the renders of examples/benchmark_lens.py and
+# the shared real image: 0.002-0.01; from the identity, 0.07). Without a previous one it is
+# the rate assumed to predict the next.
+_MAX_RATE = 0.03
 # Prior on the distortion centre, px: it only matters where the distortion is nil (k1 = k2
 # = 0, where the centre is undetermined), and is otherwise far wider than its sigma.
 _CENTER_PRIOR = 1.0  # in units of the normalising radius
@@ -237,7 +245,7 @@ def map_of_params(p, radius: float) -> FieldMap:
     return FieldMap(float(p[8]), float(p[9]), (float(p[6]), float(p[7])), radius, S, (float(p[10]), float(p[11])))
 
 
-def _nonrigid(T: FieldMap, T0: FieldMap, pts) -> np.ndarray:
+def nonrigid_part(T: FieldMap, T0: FieldMap, pts) -> np.ndarray:
     """``T - T0`` over ``pts`` less its best similarity (the part the rigid fit does not absorb), px."""
     d = T.forward(pts) - T0.forward(pts)
     x, y = pts[:, 0], pts[:, 1]
@@ -380,7 +388,9 @@ class Stage:
     xi: tuple
 
 
-def _measure_stage(img, pattern, mask, opts, roi, field: str = "rigid") -> Stage:
+def measure_stage(img, pattern, mask, opts, roi, field: str = "rigid") -> Stage:
+    """The measurement of ``img`` (raw or resampled) with the lattice fit's ``field`` model,
+    and what the tiles need of it (:class:`Stage`); ``opts`` as for :func:`lens_field`."""
     # rigid by default: the map T takes up the affine part, what is left of the resampled
     # image is rigid
     common = {"roi": roi, "mask": mask, "period_range_px": opts["period_range_px"], "harmonics": opts["harmonics"],
@@ -488,10 +498,10 @@ def _cached_maps(T: FieldMap, shape):
 def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts, field: str = "rigid"):
     """Resample through ``T`` (not at all for the identity) and measure: (stage, noise gain)."""
     if T.identity:
-        return _measure_stage(arr, pattern, user_mask, opts, opts["roi"], field), 1.0
+        return measure_stage(arr, pattern, user_mask, opts, opts["roi"], field), 1.0
     fixed, weights, valid = _cached_maps(T, arr.shape)
     img, roi, bad = _resample(arr32, fixed, valid, user_mask, sat_mask, opts["roi"])
-    st = _measure_stage(img, pattern, bad, opts, roi, field)
+    st = measure_stage(img, pattern, bad, opts, roi, field)
     omega, info = _information(st.fit)
     return st, noise_gain(weights, omega, info)
 
@@ -607,6 +617,12 @@ def lens_test(image, st: Stage, shape) -> tuple[float, float, float, float] | No
         (its centre and prism free) beyond their noise, px, and that to the best affine map
         alone, px; None where the field is too small for the 3 x 3 tiles.
     """
+    tp = _test_tiles(image, st)
+    return None if tp is None else _test_statistic(tp, half_diagonal(shape))
+
+
+def _test_tiles(image, st: Stage) -> TilePhases | None:
+    """The 3 x 3 test tiles of :func:`lens_test` (None where the field is too small for them)."""
     rows, cols = st.region
     H, W = rows.stop - rows.start, cols.stop - cols.start
     side = round(_LENS_TEST_PERIODS * 2 * math.pi / st.fit.kappa)
@@ -619,7 +635,11 @@ def lens_test(image, st: Stage, shape) -> tuple[float, float, float, float] | No
     tp = tile_phases(region, st.weights, st.xi, st.fit, tiles=tiles, min_valid=_LENS_TEST_MIN_VALID)
     if len(tp.centers) < _LENS_TEST_MIN_TILES:
         return None
-    radius = half_diagonal(shape)
+    return tp
+
+
+def _test_statistic(tp: TilePhases, radius: float):
+    """:func:`lens_test`'s statistic of its tiles."""
     x = tp.centers
     d = tp.positions - x  # displacements from the fit's map, px
     r2 = (x**2).sum(axis=1) / radius**2
@@ -645,6 +665,30 @@ def lens_test(image, st: Stage, shape) -> tuple[float, float, float, float] | No
     # not a radial distortion leaves them far off it
     q = _tile_quadrature(tp)
     return (z, abs(k1) * radius, *_misfits(q, _GL_WEIGHTS, tp.positions, tp.cov, radius))
+
+
+def lens_start(image, st: Stage, shape) -> tuple[tuple[float, float, float, float] | None, FieldMap | None]:
+    """:func:`lens_test`'s statistic, and the lens and affine map fitted to its nine tiles as
+    the lens path's first map ``T`` (None where it cannot be fitted).
+
+    The tiles' positions are in the coordinates ``y`` of the lattice fit ``st`` (its phases
+    ``K y + phi``), affine or rigid; the pattern is linear in the phases, so the map to
+    resample with is the lens then the symmetric unimodular part of ``K M``.
+    """
+    tp = _test_tiles(image, st)
+    if tp is None:
+        return None, None
+    stat = _test_statistic(tp, half_diagonal(shape))
+    if stat is None:
+        return None, None
+    radius = half_diagonal(shape)
+    try:
+        p, _ = fit_field_map(_tile_quadrature(tp), _GL_WEIGHTS, tp.positions, tp.cov, radius)
+    except (np.linalg.LinAlgError, ValueError):
+        return stat, None
+    p = np.array(p, float)
+    p[2:6] = (st.fit.carrier_matrix() @ p[2:6].reshape(2, 2)).ravel()
+    return stat, map_of_params(p, radius)
 
 
 def _misfits(q, wq, y, cov, radius, p=None) -> tuple[float, float]:
@@ -676,12 +720,18 @@ def lens_called_for(image, st: Stage) -> bool:
     chose the affine model (a lens strains the field too: its radial term projects onto the
     affine strains over any field but a centred square one, and rigid images, all but the
     affine test's false alarms, pay nothing for the tiles), and :func:`lens_test` finds one."""
+    return _lens_call(image, st)[0]
+
+
+def _lens_call(image, st: Stage) -> tuple[bool, FieldMap | None]:
+    """:func:`lens_called_for`, and the map fitted to the test's tiles (:func:`lens_start`)."""
     if st.measurement.field is None or st.measurement.field.model != "affine":
-        return False
+        return False, None
     arr = np.asarray(image)
-    t = lens_test(arr, st, arr.shape[:2])
-    return (t is not None and t[0] > LENS_TEST_Z and t[1] > LENS_TEST_MIN_CORNER_PX
-            and lens_fits(t[2], t[3], LENS_TEST_MAX_MISFIT_PX, LENS_TEST_MAX_MISFIT_SHARE))
+    t, start = lens_start(arr, st, arr.shape[:2])
+    called = (t is not None and t[0] > LENS_TEST_Z and t[1] > LENS_TEST_MIN_CORNER_PX
+              and lens_fits(t[2], t[3], LENS_TEST_MAX_MISFIT_PX, LENS_TEST_MAX_MISFIT_SHARE))
+    return called, start
 
 
 def measure_fitted(image, pattern, options: dict) -> Measurement:
@@ -699,12 +749,22 @@ def measure_fitted(image, pattern, options: dict) -> Measurement:
     -------
     Measurement
     """
-    st = _measure_stage(image, pattern, options["mask"], options, options["roi"], field=options["field"])
-    if options["field"] != "auto" or not lens_called_for(image, st):
+    st = measure_stage(image, pattern, options["mask"], options, options["roi"], field=options["field"])
+    if options["field"] != "auto":
+        return st.measurement
+    called, start = _lens_call(image, st)
+    if not called:
         return st.measurement
     try:
-        res = lens_field(image, pattern, None, options=options)
-    except ValueError as err:  # MeasurementError is one
+        try:
+            res = lens_field(image, pattern, None, options=options, start=start)
+        except ValueError:  # MeasurementError is one
+            if start is None:
+                raise
+            # a start from nine small tiles that folds the image over or loses the lattice:
+            # the lens path from the identity, as without one
+            res = lens_field(image, pattern, None, options=options)
+    except ValueError as err:
         # a field the radial model does not describe (its estimate folds the image over, or
         # leaves too few tiles): the affine measurement stands, as without the test
         log.warning("the field is not affine, but no lens describes it (%s): the affine model is the result", err)
@@ -752,7 +812,7 @@ def _excess_rms(r: np.ndarray, cov: np.ndarray) -> float:
 @limited_blas
 def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, options: dict,
                affine: bool = False, max_iter: int = _MAX_ITER, tol_px: float = _TOL_PX,
-               stage_field: str = "rigid") -> LensResult:
+               stage_field: str = "rigid", start: FieldMap | None = None) -> LensResult:
     """Measure an image through its lens (module docstring).
 
     Parameters
@@ -774,7 +834,12 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
         Most rigid measurements.
     tol_px : float
         The iteration stops when the correction's non-rigid part is below this over the
-        tiles, px.
+        tiles, px, or is predicted to be at the next step (the last correction times its
+        ratio to the one before: the iteration converges linearly): the image is then
+        measured once more, through the corrected map, without tiles.
+    start : FieldMap, optional
+        Without ``calibration``: the first map ``T`` (default the identity), e.g. the one
+        fitted to :func:`lens_test`'s tiles.
 
     Returns
     -------
@@ -791,7 +856,9 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
     H, W = arr.shape
     if calibration is None:
         radius, p, cov_lens, fit_lens = half_diagonal((H, W)), None, None, True
-        T = FieldMap(radius=radius)
+        T = FieldMap(radius=radius) if start is None else start
+        if start is not None and start.radius != radius:
+            raise ValueError(f"the start map's normalising radius {start.radius} px is not the frame's {radius} px")
     else:
         T = FieldMap.of_calibration(calibration)
         radius, fit_lens = T.radius, False
@@ -805,20 +872,51 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
             st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, stage_field)
             m = _raw_centre_measurement(st, T, gain, p, cov_lens, pattern, (H, W))
             return LensResult(m, T, p, cov_lens, None, None, 1, gain)
+    if p is None and start is not None:
+        p = np.array([0, 0, 1, 0, 0, 1, *start.center, start.k1, start.k2, *start.prism], float)
+    previous = math.inf
+    n_measured = 0
+    p_T = np.array([0, 0, *T.S.ravel(), *T.center, T.k1, T.k2, *T.prism], float)  # T's parameters
     for it in range(1, max_iter + 1):
         st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
+        n_measured += 1
         tiles, pts = _tile_points(st, T, arr32, user_mask, sat_mask)
         p0 = None if p is None else np.array([0, 0, 1, 0, 0, 1, *p[6:]], float)
         p, cov_p = fit_field_map(*pts, radius, p0=p0, lens=fit_lens)
         if cov_lens is not None:
             cov_p = cov_p + cov_lens
         T_new = map_of_params(p, radius)
-        change, _ = _nonrigid(T_new, T, tiles.centers)
-        if float(np.max(np.hypot(*change.T))) < tol_px:
+        nonrigid, _ = nonrigid_part(T_new, T, tiles.centers)
+        change = float(np.max(np.hypot(*nonrigid.T)))
+        log.debug("lens iteration %d: correction %.3g px", it, change)
+        if change < tol_px:
             break
         T = T_new
+        rate = change / previous if math.isfinite(previous) else _MAX_RATE
+        if (change * rate < tol_px or _negligible(rate, p, p_T, cov_p, radius, (H, W))) and it < max_iter:
+            # the next correction would be negligible: the last measurement, through T_new
+            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
+            n_measured += 1
+            break
+        previous, p_T = change, p.copy()
     m = _raw_centre_measurement(st, T, gain, p, cov_p, pattern, (H, W))
-    return LensResult(m, T, p, cov_p, tiles, pts, it, gain)
+    return LensResult(m, T, p, cov_p, tiles, pts, n_measured, gain)
+
+
+# The next correction is negligible where it would move the reported pose (centre,
+# rotation, scale) by less than this share of the field's own contribution to its standard
+# uncertainty: a real target's own errors leave its lens with a sigma of ~0.01-0.05 px at
+# the corners, and converging the map a hundred times further changes nothing measured.
+_NEGLIGIBLE_SIGMA = 0.1
+
+
+def _negligible(rate: float, p, p_T, cov_p, radius: float, shape) -> bool:
+    """Whether the correction after the one from ``p_T`` to ``p`` (``rate`` times it) moves
+    the pose at the raw centre by less than :data:`_NEGLIGIBLE_SIGMA` of the field's sigma."""
+    E = _field_error_jacobian(p, radius, shape)
+    sigma = np.sqrt(np.maximum(np.diag(E @ cov_p @ E.T), 0.0))
+    step = np.abs(E @ (np.asarray(p, float) - np.asarray(p_T, float))) * rate
+    return bool(np.all(step < _NEGLIGIBLE_SIGMA * sigma))
 
 
 def _raw_centre_measurement(st: Stage, T: FieldMap, gain: float, p, cov_p, pattern, shape) -> Measurement:
@@ -898,7 +996,7 @@ def _field_error_jacobian(p, radius, shape) -> np.ndarray:
             q[k] += sgn * steps[k]
             Tk = map_of_params(q, radius)
             d = Tk.forward(pts0) - T0.forward(pts0)
-            _res, sim = _nonrigid(Tk, T0, pts)
+            _res, sim = nonrigid_part(Tk, T0, pts)
             # the value at the centre less the similarity's there (its translation)
             centre = d[0] - sim[:2]
             Jd = Tk.jacobian(np.zeros((1, 2)))[0] - T0.jacobian(np.zeros((1, 2)))[0]

@@ -23,7 +23,7 @@ import numpy as np
 
 from ._lattice import LatticeFit
 
-__all__ = ["TilePhases", "tile_grid", "tile_phases"]
+__all__ = ["TilePhases", "normal_equations", "tile_grid", "tile_phases"]
 
 # Tiles across a side: about this many periods each, within [MIN, MAX] tiles.
 _PERIODS_PER_TILE = 12.0
@@ -31,10 +31,14 @@ _MIN_TILES, _MAX_TILES = 4, 8
 # Least share of a tile's pixels that must be valid (unmasked) for it to be fitted.
 _MIN_VALID = 0.5
 # Gauss-Newton iterations of a tile, from the fundamentals' projections without a
-# prediction, from the predicted phases with one: at least _MIN_ITER without, and until the
-# phase step is below _PHASE_TOL rad (the error left is about its square), at most _MAX_ITER.
+# prediction: at least _MIN_ITER, and until the phase step is below _PHASE_TOL rad (the
+# error left is about its square), at most _MAX_ITER. From the predicted phases of a map
+# ``T`` (the lens path's iteration): _PREDICTED_ITER steps by default; the lens path's own
+# iteration re-linearises about each new ``T``, so one step leaves an error of about the
+# square of the phase misfit, which vanishes with it.
 _MIN_ITER, _MAX_ITER = 2, 4
 _PHASE_TOL = 1e-3
+_PREDICTED_ITER = 2
 
 
 @dataclass
@@ -77,7 +81,8 @@ def tile_grid(shape, period_px: float, n_tiles=None) -> list[tuple[slice, slice]
 
 
 def tile_phases(image: np.ndarray, weights: np.ndarray | None, xi, fit: LatticeFit, field=None,
-                n_tiles=None, mapped=None, tiles=None, min_valid: float = _MIN_VALID) -> TilePhases:
+                n_tiles=None, mapped=None, tiles=None, min_valid: float = _MIN_VALID,
+                predicted_iter: int = _PREDICTED_ITER) -> TilePhases:
     """The tiles of a region against a whole-field fit seen through a map (module docstring).
 
     Parameters
@@ -101,6 +106,9 @@ def tile_phases(image: np.ndarray, weights: np.ndarray | None, xi, fit: LatticeF
         covering it).
     min_valid : float
         Least share of a tile's pixels that must be valid for it to be fitted.
+    predicted_iter : int
+        Most Gauss-Newton steps of a tile from the phases predicted through ``field`` (they
+        stop earlier once a phase step is below 1e-3 rad).
 
     Returns
     -------
@@ -137,7 +145,7 @@ def tile_phases(image: np.ndarray, weights: np.ndarray | None, xi, fit: LatticeF
             # the predicted phases' remainder beyond the plane wave, rad (h, w, 2)
             lin = yc + dx[None, :, None] * DT[:, 0] + dy[:, None, None] * DT[:, 1]
             rem = (Y[rs, cs] - lin) @ K.T
-        fitted = _fit_tile(sub, w, dx, dy, K @ yc + phi, Kt, orders, amps, rem)
+        fitted = _fit_tile(sub, w, dx, dy, K @ yc + phi, Kt, orders, amps, rem, predicted_iter)
         if fitted is None:
             continue
         delta, cov = fitted
@@ -149,7 +157,7 @@ def tile_phases(image: np.ndarray, weights: np.ndarray | None, xi, fit: LatticeF
                       np.array(covs).reshape(-1, 2, 2), np.array(bounds, float).reshape(-1, 4))
 
 
-def _fit_tile(data, w, dx, dy, psi_c, K, orders, amps, rem=None):
+def _fit_tile(data, w, dx, dy, psi_c, K, orders, amps, rem=None, predicted_iter=_MAX_ITER):
     """Gauss-Newton fit of one tile: phases at its centre, their gradients, gain, offset.
 
     Over the tile the model's phases are linear in position, so every component is a plane
@@ -170,6 +178,8 @@ def _fit_tile(data, w, dx, dy, psi_c, K, orders, amps, rem=None):
         The predicted carriers over the tile (rows), rad/px.
     rem : numpy.ndarray (h, w, 2), optional
         The predicted phases beyond the plane wave, rad (first order: a few 0.01 rad).
+    predicted_iter : int
+        With ``rem``: most steps.
 
     Returns
     -------
@@ -185,9 +195,8 @@ def _fit_tile(data, w, dx, dy, psi_c, K, orders, amps, rem=None):
         delta[k] = np.angle((row @ data @ col) * np.exp(-1j * psi_c[k]) * np.sign(amps[k]))
     G = np.zeros((2, 2))
     gain, offset = 1.0, 0.0
-    DX, DY = dx[None, :], dy[:, None]
     n_used = data.size if w is None else float(w.sum())
-    for it in range(1, _MAX_ITER + 1):
+    for it in range(1, (_MAX_ITER if rem is None else predicted_iter) + 1):
         phase0 = orders @ (psi_c + delta)  # (M,)
         omega = orders @ (K + G)  # (M, 2): each component's frequency over the tile
         cols = np.exp(1j * np.outer(dx, omega[:, 0]))  # (w, M)
@@ -195,29 +204,25 @@ def _fit_tile(data, w, dx, dy, psi_c, K, orders, amps, rem=None):
         Z = [rows @ ((c * np.exp(1j * phase0))[:, None] * cols.T) for c in coefs]
         shape_ = Z[0].real
         d1, d2 = -gain * Z[1].imag, -gain * Z[2].imag
-        cols8 = [d1, d2, d1 * DX, d1 * DY, d2 * DX, d2 * DY, np.ones_like(d1), shape_]
-        A = np.stack([c.ravel() for c in cols8], axis=1)
+        if rem is not None:  # the predicted shape, its remainder beyond the plane waves included
+            shape_ = shape_ + (d1 * rem[..., 0] + d2 * rem[..., 1]) / gain
         model = offset + gain * shape_
-        if rem is not None:
-            model = model + d1 * rem[..., 0] + d2 * rem[..., 1]
-        r = (data - model).ravel()
-        Aw = A if w is None else A * w.reshape(-1, 1)
-        if w is not None:
-            r = r * w.ravel()
-        AtA = Aw.T @ A
-        Atr = Aw.T @ r
+        AtA, Atr, rr = normal_equations(d1, d2, shape_, data - model, w, dx, dy)
         try:
             step = np.linalg.solve(AtA, Atr)
         except np.linalg.LinAlgError:
             return None
-        delta = delta + step[:2]
-        G = G + step[2:6].reshape(2, 2)
+        # the derivatives' columns are at the current gain: their coefficients are the
+        # phase steps times the new gain over it (to first order; exact in the gain)
+        ratio = gain / (gain + step[7])
+        delta = delta + ratio * step[:2]
+        G = G + ratio * step[2:6].reshape(2, 2)
         offset += step[6]
         gain += step[7]
         if np.max(np.abs(step[:2])) < _PHASE_TOL and (rem is not None or it >= _MIN_ITER):
             break
     # the residual after the last (small) step, to first order
-    rss = max(float(r @ r) - float(step @ Atr), 0.0)
+    rss = max(rr - float(step @ Atr), 0.0)
     var = rss / max(n_used - 8, 1)
     try:
         cov = var * np.linalg.inv(AtA)[:2, :2]
@@ -225,3 +230,59 @@ def _fit_tile(data, w, dx, dy, psi_c, K, orders, amps, rem=None):
         return None
     delta = (delta + math.pi) % (2 * math.pi) - math.pi
     return delta, cov
+
+
+# The columns of a tile's Gauss-Newton step: (base, exponents of (x, y)), the bases
+# (d psi1 model, d psi2 model, 1, model shape): the phases, their gradients, the offset and
+# the gain.
+_COLUMNS = [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (2, 0, 0), (3, 0, 0)]
+
+
+def normal_equations(d1, d2, shape_, r, w, dx, dy):
+    """``A^T W A``, ``A^T W r`` and ``r^T W r`` of a tile's step without forming ``A``.
+
+    The columns of ``A`` are ``d1, d2, d1 x, d1 y, d2 x, d2 y, 1, shape`` over the tile's
+    pixels (``x = dx`` along the columns, ``y = dy`` along the rows): every entry is a
+    moment ``sum w f g x^a y^b`` (``a + b <= 2``) of a product of two bases, one product
+    image and two small matrix products each.
+
+    Parameters
+    ----------
+    d1, d2, shape_, r : numpy.ndarray (h, w)
+        The model's derivatives by the two phases (rad^-1), its shape, the residual.
+    w : numpy.ndarray (h, w) or None
+        Pixel weights.
+    dx, dy : numpy.ndarray (w,), (h,)
+        Column and row coordinates from the tile centre, px.
+
+    Returns
+    -------
+    (numpy.ndarray (8, 8), numpy.ndarray (8,), float)
+    """
+    vx = np.stack([np.ones_like(dx), dx, dx * dx], axis=1)  # (w, 3)
+    vy = np.stack([np.ones_like(dy), dy, dy * dy], axis=1)  # (h, 3)
+
+    def moments(P):  # [b, a] = sum P y^b x^a
+        return vy.T @ (P @ vx)
+
+    bases = [d1, d2, None, shape_]
+    wb = [b if w is None else w * b for b in (d1, d2)] + [w, None]
+    wb[3] = shape_ if w is None else w * shape_
+    mom = {}
+    for i in range(4):
+        for j in range(i, 4):
+            if i == 2 and j == 2:
+                P = np.ones_like(d1) if w is None else w
+            elif i == 2:
+                P = wb[j]
+            else:
+                P = wb[i] * bases[j] if j != 2 else wb[i]
+            mom[i, j] = mom[j, i] = moments(P)
+    AtA = np.empty((8, 8))
+    for p, (bi, ai, ci) in enumerate(_COLUMNS):
+        for q, (bj, aj, cj) in enumerate(_COLUMNS):
+            AtA[p, q] = mom[bi, bj][ci + cj, ai + aj]
+    mr = [moments(wb[k] * r) if k != 2 else moments(r if w is None else w * r) for k in range(4)]
+    Atr = np.array([mr[b][c, a] for b, a, c in _COLUMNS])
+    rr = float(np.sum(r * r if w is None else w * r * r))
+    return AtA, Atr, rr

@@ -178,9 +178,11 @@ def test_periodic_through_lens_and_affine(lens_center, shear, aniso):
     img = lr.render(PERIODIC, fld, shape, noise=20.0, rng=1)
     rigid = phasepose.measure(img, PERIODIC, field="rigid")
     m = phasepose.measure(img, PERIODIC, field="lens")
-    # the default finds the lens by itself (the affine test, then the tiles' curvature)
+    # the default finds the lens by itself (the affine test, then the tiles' curvature); it
+    # starts from the map fitted to the test's tiles, field="lens" from the identity: both
+    # stop once the correction is below 1e-4 px (1e-4 um at 1 um/px)
     auto = phasepose.measure(img, PERIODIC)
-    assert auto.field.model == "lens" and auto.center_um == pytest.approx(m.center_um, abs=1e-9)
+    assert auto.field.model == "lens" and auto.center_um == pytest.approx(m.center_um, abs=1e-4)
     err, dth = _centre_error_px(m, fld, shape, 9.0)
     # sigma of the centre ~ 2e-4 px here; the Done-when bound is 0.003 px at most, 20 urad
     assert err < 0.002, err
@@ -229,9 +231,11 @@ def test_lens_path_recovers_a_thin_prism():
     cal = res.calibration
     assert np.all(np.abs(np.subtract(cal.prism, prism)) < 4 * np.array(cal.sigma_prism)), (cal.prism, cal.sigma_prism)
     assert abs(cal.k1 - k1) < 4 * cal.sigma_k1
+    # the default starts from the test tiles' map: the same within the iteration's 1e-4 px
+    # (the prism moves the corners by s r_n)
     auto = phasepose.measure(img, PERIODIC)
-    assert auto.field.model == "lens" and auto.center_um == pytest.approx(m.center_um, abs=1e-9)
-    assert auto.field.lens.prism == pytest.approx(cal.prism, abs=1e-12)
+    assert auto.field.model == "lens" and auto.center_um == pytest.approx(m.center_um, abs=1e-4)
+    assert auto.field.lens.prism == pytest.approx(cal.prism, abs=1e-4 / half_diagonal(shape))
 
 
 def test_decentring_is_a_shift_of_the_centre():
