@@ -82,7 +82,7 @@ _MAX_ITER = 8
 _TOL_PX = 1e-4
 # The iteration converges linearly: each correction is at most about this share of the one
 # before, once ``T`` is within a few 0.1 px (the renders of examples/benchmark_lens.py and
-# the shared real image: 0.002-0.01; from the identity, 0.07). Without a previous one it is
+# the shared real image: 0.002-0.02; from the identity, 0.07). Without a previous one it is
 # the rate assumed to predict the next.
 _MAX_RATE = 0.03
 # Prior on the distortion centre, px: it only matters where the distortion is nil (k1 = k2
