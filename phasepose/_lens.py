@@ -53,6 +53,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "INTERPOLATION",
+    "START_PASS_MAX_AFFINE_PX",
     "FieldMap",
     "LensResult",
     "Stage",
@@ -72,6 +73,7 @@ __all__ = [
     "nonrigid_part",
     "pooled_lens_fit",
     "remap_maps",
+    "start_map",
 ]
 
 #: The resampling kernel (OpenCV's): Lanczos, 8 taps (docs/method.md for the choice).
@@ -546,11 +548,13 @@ def _tile_quadrature(tiles: TilePhases) -> np.ndarray:
     return np.stack(np.broadcast_arrays(qx[:, None, :], qy[:, :, None]), axis=-1).reshape(len(x0), 9, 2)
 
 
-def _tile_points(st: Stage, T: FieldMap, arr32, user_mask, sat_mask):
-    """The tiles of the raw image against the rigid fit through ``T``, and their fit points."""
+def _tile_points(st: Stage, T, arr32, user_mask, sat_mask, raw_stage: bool = False):
+    """The tiles of the raw image against the rigid fit through ``T``, and their fit points
+    (``raw_stage``: ``st`` is a measurement of the raw image, its weights are the raw
+    pixels')."""
     rows, cols = st.region
     Y = None if T.identity else _smooth_field(T.forward, *_pixel_coords(arr32.shape))  # T at every pixel
-    w = _raw_weights(st, T, arr32.shape, Y, user_mask, sat_mask)
+    w = _raw_weights(st, FieldMap() if raw_stage else T, arr32.shape, Y, user_mask, sat_mask)
     img = arr32[rows, cols].astype(float)
     if w is not None:
         img = img * w
@@ -667,14 +671,11 @@ def _test_statistic(tp: TilePhases, radius: float):
     return (z, abs(k1) * radius, *_misfits(q, _GL_WEIGHTS, tp.positions, tp.cov, radius))
 
 
-def lens_start(image, st: Stage, shape) -> tuple[tuple[float, float, float, float] | None, FieldMap | None]:
-    """:func:`lens_test`'s statistic, and the lens and affine map fitted to its nine tiles as
-    the lens path's first map ``T`` (None where it cannot be fitted).
-
-    The tiles' positions are in the coordinates ``y`` of the lattice fit ``st`` (its phases
-    ``K y + phi``), affine or rigid; the pattern is linear in the phases, so the map to
-    resample with is the lens then the symmetric unimodular part of ``K M``.
-    """
+def lens_start(image, st: Stage, shape) -> tuple[tuple[float, float, float, float] | None, np.ndarray | None]:
+    """:func:`lens_test`'s statistic, and the parameters (:func:`fit_field_map`'s) of the lens
+    and affine map fitted to its nine tiles, in the coordinates ``y`` of the lattice fit
+    ``st`` (its phases ``K y + phi``, affine or rigid): the lens path's start (None where
+    it cannot be fitted; :func:`start_map` for the map to resample with)."""
     tp = _test_tiles(image, st)
     if tp is None:
         return None, None
@@ -686,9 +687,35 @@ def lens_start(image, st: Stage, shape) -> tuple[tuple[float, float, float, floa
         p, _ = fit_field_map(_tile_quadrature(tp), _GL_WEIGHTS, tp.positions, tp.cov, radius)
     except (np.linalg.LinAlgError, ValueError):
         return stat, None
-    p = np.array(p, float)
-    p[2:6] = (st.fit.carrier_matrix() @ p[2:6].reshape(2, 2)).ravel()
-    return stat, map_of_params(p, radius)
+    return stat, np.array(p, float)
+
+
+def start_map(p, fit: LatticeFit, radius: float) -> tuple[FieldMap, np.ndarray]:
+    """The map to resample with of the lens and affine map ``p`` fitted in the coordinates of
+    ``fit``, and its parameters: the pattern is linear in the phases ``K y + phi``, so it
+    is the lens then the symmetric unimodular part of ``K M``."""
+    q = np.array(p, float)
+    _, _, S = _polar(fit.carrier_matrix() @ q[2:6].reshape(2, 2))
+    q[:2] = 0.0
+    q[2:6] = S.ravel()
+    return map_of_params(q, radius), q
+
+
+@dataclass(frozen=True)
+class _LensAffineMap:
+    """``y = b + M L(x_d)`` of parameters ``p`` (:func:`fit_field_map`'s), px -> px."""
+
+    p: np.ndarray
+    radius: float
+    identity = False
+
+    def forward(self, x_d) -> np.ndarray:
+        p = self.p
+        return p[:2] + radial_undistort(x_d, p[8], p[9], p[6:8], self.radius, p[10:12]) @ p[2:6].reshape(2, 2).T
+
+    def jacobian(self, x_d) -> np.ndarray:
+        p = self.p
+        return p[2:6].reshape(2, 2) @ radial_jacobian(x_d, p[8], p[9], p[6:8], self.radius, p[10:12])
 
 
 def _misfits(q, wq, y, cov, radius, p=None) -> tuple[float, float]:
@@ -723,15 +750,27 @@ def lens_called_for(image, st: Stage) -> bool:
     return _lens_call(image, st)[0]
 
 
-def _lens_call(image, st: Stage) -> tuple[bool, FieldMap | None]:
-    """:func:`lens_called_for`, and the map fitted to the test's tiles (:func:`lens_start`)."""
+def _lens_call(image, st: Stage) -> tuple[bool, np.ndarray | None, bool]:
+    """:func:`lens_called_for`, the map fitted to the test's tiles (:func:`lens_start`), and
+    whether the lens path's first tiles may be measured against ``st`` through it."""
     if st.measurement.field is None or st.measurement.field.model != "affine":
-        return False, None
+        return False, None, False
     arr = np.asarray(image)
     t, start = lens_start(arr, st, arr.shape[:2])
     called = (t is not None and t[0] > LENS_TEST_Z and t[1] > LENS_TEST_MIN_CORNER_PX
               and lens_fits(t[2], t[3], LENS_TEST_MAX_MISFIT_PX, LENS_TEST_MAX_MISFIT_SHARE))
-    return called, start
+    return called, start, t is not None and t[3] <= START_PASS_MAX_AFFINE_PX
+
+
+# The lens path's first tiles are measured against the raw image's own (affine) lattice fit
+# seen through the test tiles' map, without a rigid measurement, where the nine test tiles
+# lie within this distance (rms, px) of an affine map: that fit's missing-dot masks lie
+# along its affine lattice, off the dots by the field's departure from an affine map. The
+# renders of examples/benchmark_lens.py (lenses moving the corners by 2 px) lie 0.26-0.30
+# px off, and their lens so measured is within 0.002 px of the converged one; the shared
+# real image 2.9 px, where the tiles measured so lie 0.15 px off the lens map against
+# 0.05 px through a resampled image.
+START_PASS_MAX_AFFINE_PX = 0.5
 
 
 def measure_fitted(image, pattern, options: dict) -> Measurement:
@@ -752,12 +791,13 @@ def measure_fitted(image, pattern, options: dict) -> Measurement:
     st = measure_stage(image, pattern, options["mask"], options, options["roi"], field=options["field"])
     if options["field"] != "auto":
         return st.measurement
-    called, start = _lens_call(image, st)
+    called, start, start_pass = _lens_call(image, st)
     if not called:
         return st.measurement
     try:
         try:
-            res = lens_field(image, pattern, None, options=options, start=start)
+            res = lens_field(image, pattern, None, options=options, start=None if start is None else (start, st),
+                             start_pass=start_pass)
         except ValueError:  # MeasurementError is one
             if start is None:
                 raise
@@ -812,7 +852,7 @@ def _excess_rms(r: np.ndarray, cov: np.ndarray) -> float:
 @limited_blas
 def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, options: dict,
                affine: bool = False, max_iter: int = _MAX_ITER, tol_px: float = _TOL_PX,
-               stage_field: str = "rigid", start: FieldMap | None = None) -> LensResult:
+               stage_field: str = "rigid", start: tuple | None = None, start_pass: bool = False) -> LensResult:
     """Measure an image through its lens (module docstring).
 
     Parameters
@@ -837,9 +877,15 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
         tiles, px, or is predicted to be at the next step (the last correction times its
         ratio to the one before: the iteration converges linearly): the image is then
         measured once more, through the corrected map, without tiles.
-    start : FieldMap, optional
-        Without ``calibration``: the first map ``T`` (default the identity), e.g. the one
-        fitted to :func:`lens_test`'s tiles.
+    start : (numpy.ndarray (12,), Stage), optional
+        Without ``calibration``: a lens and affine map (:func:`fit_field_map`'s parameters)
+        in the coordinates of the lattice fit of a measurement of the raw image (the
+        :class:`Stage`), e.g. :func:`lens_start`'s: the first map ``T`` (default the
+        identity).
+    start_pass : bool
+        With ``start``: measure the first pass of tiles against that fit seen through that
+        map, without a rigid measurement (where the fit's missing-dot masks lie on the
+        dots: :data:`START_PASS_MAX_AFFINE_PX`).
 
     Returns
     -------
@@ -856,9 +902,7 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
     H, W = arr.shape
     if calibration is None:
         radius, p, cov_lens, fit_lens = half_diagonal((H, W)), None, None, True
-        T = FieldMap(radius=radius) if start is None else start
-        if start is not None and start.radius != radius:
-            raise ValueError(f"the start map's normalising radius {start.radius} px is not the frame's {radius} px")
+        T = FieldMap(radius=radius)
     else:
         T = FieldMap.of_calibration(calibration)
         radius, fit_lens = T.radius, False
@@ -872,11 +916,21 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
             st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, stage_field)
             m = _raw_centre_measurement(st, T, gain, p, cov_lens, pattern, (H, W))
             return LensResult(m, T, p, cov_lens, None, None, 1, gain)
-    if p is None and start is not None:
-        p = np.array([0, 0, 1, 0, 0, 1, *start.center, start.k1, start.k2, *start.prism], float)
     previous = math.inf
     n_measured = 0
     p_T = np.array([0, 0, *T.S.ravel(), *T.center, T.k1, T.k2, *T.prism], float)  # T's parameters
+    if start is not None and calibration is None and not start_pass:
+        T, p = start_map(start[0], start[1].fit, radius)
+        p_T = p.copy()
+    elif start is not None and calibration is None:
+        T, p, cov_p, tiles, pts, previous = _start_pass(start, arr32, user_mask, sat_mask, radius)
+        p_T = np.array([0, 0, *T.S.ravel(), *T.center, T.k1, T.k2, *T.prism], float)
+        T = map_of_params(p, radius)
+        if previous * _MAX_RATE < tol_px or _negligible(_MAX_RATE, p, p_T, cov_p, radius, (H, W)):
+            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
+            m = _raw_centre_measurement(st, T, gain, p, cov_p, pattern, (H, W))
+            return LensResult(m, T, p, cov_p, tiles, pts, 1, gain)
+        p_T = p.copy()
     for it in range(1, max_iter + 1):
         st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
         n_measured += 1
@@ -901,6 +955,29 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
         previous, p_T = change, p.copy()
     m = _raw_centre_measurement(st, T, gain, p, cov_p, pattern, (H, W))
     return LensResult(m, T, p, cov_p, tiles, pts, n_measured, gain)
+
+
+def _start_pass(start, arr32, user_mask, sat_mask, radius: float):
+    """The first pass of tiles, against the raw image's own lattice fit seen through the
+    start's lens and affine map (no rigid measurement): ``(T_start, p, cov_p, tiles,
+    tile points, correction px)``, ``p`` and the tile points in the coordinates of the
+    map to resample with (``y' = A (y - b)``, ``A = (s Q)^-1 K`` of the polar
+    decomposition ``K M = s Q S``: a linear change of the data, refitted)."""
+    p_start, st0 = start
+    T0, _ = start_map(p_start, st0.fit, radius)
+    tiles, (q, wq, y, cov) = _tile_points(st0, _LensAffineMap(np.asarray(p_start, float), radius), arr32,
+                                          user_mask, sat_mask, raw_stage=True)
+    p, _ = fit_field_map(q, wq, y, cov, radius, p0=np.array([0, 0, 1, 0, 0, 1, *p_start[6:]], float))
+    K = st0.fit.carrier_matrix()
+    s, Q, _ = _polar(K @ p[2:6].reshape(2, 2))
+    A = np.linalg.inv(s * Q) @ K
+    pts = (q, wq, (y - p[:2]) @ A.T, np.einsum("ij,njk,lk->nil", A, cov, A))
+    _, p0 = start_map(p, st0.fit, radius)
+    p, cov_p = fit_field_map(*pts, radius, p0=p0)
+    nonrigid, _ = nonrigid_part(map_of_params(p, radius), T0, tiles.centers)
+    change = float(np.max(np.hypot(*nonrigid.T)))
+    log.debug("lens start: correction %.3g px", change)
+    return T0, p, cov_p, tiles, pts, change
 
 
 # The next correction is negligible where it would move the reported pose (centre,

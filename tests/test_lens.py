@@ -231,11 +231,13 @@ def test_lens_path_recovers_a_thin_prism():
     cal = res.calibration
     assert np.all(np.abs(np.subtract(cal.prism, prism)) < 4 * np.array(cal.sigma_prism)), (cal.prism, cal.sigma_prism)
     assert abs(cal.k1 - k1) < 4 * cal.sigma_k1
-    # the default starts from the test tiles' map: the same within the iteration's 1e-4 px
-    # (the prism moves the corners by s r_n)
+    # the default measures its first tiles against the raw image's own fit through the test
+    # tiles' map (another pass of tiles than field="lens" from the identity): the centre the
+    # same within the iteration's 1e-4 px (1e-4 um at 1 um/px), the prism within half its
+    # sigma (0.3 sigma here)
     auto = phasepose.measure(img, PERIODIC)
     assert auto.field.model == "lens" and auto.center_um == pytest.approx(m.center_um, abs=1e-4)
-    assert auto.field.lens.prism == pytest.approx(cal.prism, abs=1e-4 / half_diagonal(shape))
+    assert np.all(np.abs(np.subtract(auto.field.lens.prism, cal.prism)) < 0.5 * np.array(cal.sigma_prism))
 
 
 def test_decentring_is_a_shift_of_the_centre():

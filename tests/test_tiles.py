@@ -20,6 +20,7 @@ from phasepose._lens import (
     lens_start,
     measure_stage,
     nonrigid_part,
+    start_map,
 )
 from phasepose._periodic import periodic_stages
 from phasepose._tiles import normal_equations, tile_phases
@@ -95,9 +96,10 @@ def test_the_test_tiles_start_the_lens_path_near_the_true_map():
     img = _rendered(shape, fld, noise=20.0, rng=3)
     opts = lens_options(PERIODIC, {})
     st = measure_stage(img, PERIODIC, None, opts, None, field="auto")
-    stat, start = lens_start(img, st, shape)
-    assert stat is not None and start is not None
+    stat, p_start = lens_start(img, st, shape)
+    assert stat is not None and p_start is not None
     R = half_diagonal(shape)
+    start, _ = start_map(p_start, st.fit, R)
     E = np.asarray(lr.strain(0.004, 0.0, 0.4))
     w, V = np.linalg.eigh(np.eye(2) + E)
     S = V @ np.diag(w / math.sqrt(np.prod(w))) @ V.T  # the strain's unimodular part
@@ -105,8 +107,17 @@ def test_the_test_tiles_start_the_lens_path_near_the_true_map():
     g = np.stack(np.meshgrid(np.linspace(-250, 250, 11), np.linspace(-220, 220, 11)), -1).reshape(-1, 2)
     off, _ = nonrigid_part(start, truth, g)
     assert np.max(np.hypot(*off.T)) < 0.02
-    a = lens_field(img, PERIODIC, options=opts, start=start)
+    a = lens_field(img, PERIODIC, options=opts, start=(p_start, st))
     b = lens_field(img, PERIODIC, options=opts)
     assert a.iterations <= b.iterations
     diff, _ = nonrigid_part(a.field_map, b.field_map, g)
     assert np.max(np.hypot(*diff.T)) < 3e-4  # both within ~1e-4 px of their fixed point
+    # the first tiles against the raw image's own (affine) fit through the start's map: one
+    # rigid measurement, the pose within the bounds of tests/test_lens.py's lens renders
+    # (sigma of the centre ~2e-4 px; Done-when 0.003 px, 20 urad)
+    c = lens_field(img, PERIODIC, options=opts, start=(p_start, st), start_pass=True)
+    assert c.iterations == 1
+    p0, th0, s0, _ = fld.truth(shape)
+    d = np.asarray(c.measurement.center_um) - p0
+    d -= 9.0 * np.round(d / 9.0)
+    assert np.hypot(*d) / s0 < 0.002 and abs(c.measurement.theta_rad - th0) < 20e-6
