@@ -54,6 +54,7 @@ from ._validate import as_grey_image, saturation_level
 log = logging.getLogger(__name__)
 
 __all__ = [
+    "START_PASS_MAX_AFFINE_PX",
     "FieldMap",
     "LensResult",
     "Stage",
@@ -63,17 +64,26 @@ __all__ = [
     "lens_fits",
     "lens_misfit",
     "lens_misfits",
+    "lens_start",
     "lens_test",
     "map_of_params",
     "measure_fitted",
+    "measure_stage",
+    "nonrigid_part",
     "pooled_lens_fit",
     "remap_maps",
+    "start_map",
 ]
 
 # Iterations of the lens estimate, and the correction (px, non-rigid part, over the tiles)
 # below which it stops: 1e-4 px is a tenth of the accuracy aimed at.
 _MAX_ITER = 8
 _TOL_PX = 1e-4
+# The iteration converges linearly: each correction is at most about this share of the one
+# before, once ``T`` is within a few 0.1 px (the renders of examples/benchmark_lens.py and
+# the shared real image: 0.002-0.02; from the identity, 0.07). Without a previous one it is
+# the rate assumed to predict the next.
+_MAX_RATE = 0.03
 # Prior on the distortion centre, px: it only matters where the distortion is nil (k1 = k2
 # = 0, where the centre is undetermined), and is otherwise far wider than its sigma.
 _CENTER_PRIOR = 1.0  # in units of the normalising radius
@@ -232,7 +242,7 @@ def map_of_params(p, radius: float) -> FieldMap:
     return FieldMap(float(p[8]), float(p[9]), (float(p[6]), float(p[7])), radius, S, (float(p[10]), float(p[11])))
 
 
-def _nonrigid(T: FieldMap, T0: FieldMap, pts) -> np.ndarray:
+def nonrigid_part(T: FieldMap, T0: FieldMap, pts) -> np.ndarray:
     """``T - T0`` over ``pts`` less its best similarity (the part the rigid fit does not absorb), px."""
     d = T.forward(pts) - T0.forward(pts)
     x, y = pts[:, 0], pts[:, 1]
@@ -287,7 +297,9 @@ class Stage:
     xi: tuple
 
 
-def _measure_stage(img, pattern, mask, opts, roi, field: str = "rigid") -> Stage:
+def measure_stage(img, pattern, mask, opts, roi, field: str = "rigid") -> Stage:
+    """The measurement of ``img`` (raw or resampled) with the lattice fit's ``field`` model,
+    and what the tiles need of it (:class:`Stage`); ``opts`` as for :func:`lens_field`."""
     # rigid by default: the map T takes up the affine part, what is left of the resampled
     # image is rigid
     common = {"roi": roi, "mask": mask, "period_range_px": opts["period_range_px"], "harmonics": opts["harmonics"],
@@ -393,10 +405,10 @@ def _cached_resampler(T: FieldMap, shape) -> Resampler:
 def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts, field: str = "rigid"):
     """Resample through ``T`` (not at all for the identity) and measure: (stage, noise gain)."""
     if T.identity:
-        return _measure_stage(arr, pattern, user_mask, opts, opts["roi"], field), 1.0
+        return measure_stage(arr, pattern, user_mask, opts, opts["roi"], field), 1.0
     rs = _cached_resampler(T, arr.shape)
     img, roi, bad = rs.for_fit(arr32, opts["roi"], (user_mask, sat_mask))
-    st = _measure_stage(img, pattern, bad, opts, roi, field)
+    st = measure_stage(img, pattern, bad, opts, roi, field)
     omega, info = _information(st.fit)
     gain = rs.noise_gain(omega, info)
     # the tiles fit the raw image with this fit's components: give them the raw image's
@@ -445,11 +457,13 @@ def _tile_quadrature(tiles: TilePhases) -> np.ndarray:
     return np.stack(np.broadcast_arrays(qx[:, None, :], qy[:, :, None]), axis=-1).reshape(len(x0), 9, 2)
 
 
-def _tile_points(st: Stage, T: FieldMap, arr32, user_mask, sat_mask):
-    """The tiles of the raw image against the rigid fit through ``T``, and their fit points."""
+def _tile_points(st: Stage, T, arr32, user_mask, sat_mask, raw_stage: bool = False):
+    """The tiles of the raw image against the rigid fit through ``T``, and their fit points
+    (``raw_stage``: ``st`` is a measurement of the raw image, its weights are the raw
+    pixels')."""
     rows, cols = st.region
     Y = None if T.identity else _smooth_field(T.forward, *_pixel_coords(arr32.shape))  # T at every pixel
-    w = _raw_weights(st, T, arr32.shape, Y, user_mask, sat_mask)
+    w = _raw_weights(st, FieldMap() if raw_stage else T, arr32.shape, Y, user_mask, sat_mask)
     img = arr32[rows, cols].astype(float)
     if w is not None:
         img = img * w
@@ -516,6 +530,12 @@ def lens_test(image, st: Stage, shape) -> tuple[float, float, float, float] | No
         (its centre and prism free) beyond their noise, px, and that to the best affine map
         alone, px; None where the field is too small for the 3 x 3 tiles.
     """
+    tp = _test_tiles(image, st)
+    return None if tp is None else _test_statistic(tp, half_diagonal(shape))
+
+
+def _test_tiles(image, st: Stage) -> TilePhases | None:
+    """The 3 x 3 test tiles of :func:`lens_test` (None where the field is too small for them)."""
     rows, cols = st.region
     H, W = rows.stop - rows.start, cols.stop - cols.start
     side = round(_LENS_TEST_PERIODS * 2 * math.pi / st.fit.kappa)
@@ -528,7 +548,11 @@ def lens_test(image, st: Stage, shape) -> tuple[float, float, float, float] | No
     tp = tile_phases(region, st.weights, st.xi, st.fit, tiles=tiles, min_valid=_LENS_TEST_MIN_VALID)
     if len(tp.centers) < _LENS_TEST_MIN_TILES:
         return None
-    radius = half_diagonal(shape)
+    return tp
+
+
+def _test_statistic(tp: TilePhases, radius: float):
+    """:func:`lens_test`'s statistic of its tiles."""
     x = tp.centers
     d = tp.positions - x  # displacements from the fit's map, px
     r2 = (x**2).sum(axis=1) / radius**2
@@ -554,6 +578,53 @@ def lens_test(image, st: Stage, shape) -> tuple[float, float, float, float] | No
     # not a radial distortion leaves them far off it
     q = _tile_quadrature(tp)
     return (z, abs(k1) * radius, *_misfits(q, _GL_WEIGHTS, tp.positions, tp.cov, radius))
+
+
+def lens_start(image, st: Stage, shape) -> tuple[tuple[float, float, float, float] | None, np.ndarray | None]:
+    """:func:`lens_test`'s statistic, and the parameters (:func:`fit_field_map`'s) of the lens
+    and affine map fitted to its nine tiles, in the coordinates ``y`` of the lattice fit
+    ``st`` (its phases ``K y + phi``, affine or rigid): the lens path's start (None where
+    it cannot be fitted; :func:`start_map` for the map to resample with)."""
+    tp = _test_tiles(image, st)
+    if tp is None:
+        return None, None
+    stat = _test_statistic(tp, half_diagonal(shape))
+    if stat is None:
+        return None, None
+    radius = half_diagonal(shape)
+    try:
+        p, _ = fit_field_map(_tile_quadrature(tp), _GL_WEIGHTS, tp.positions, tp.cov, radius)
+    except (np.linalg.LinAlgError, ValueError):
+        return stat, None
+    return stat, np.array(p, float)
+
+
+def start_map(p, fit: LatticeFit, radius: float) -> tuple[FieldMap, np.ndarray]:
+    """The map to resample with of the lens and affine map ``p`` fitted in the coordinates of
+    ``fit``, and its parameters: the pattern is linear in the phases ``K y + phi``, so it
+    is the lens then the symmetric unimodular part of ``K M``."""
+    q = np.array(p, float)
+    _, _, S = _polar(fit.carrier_matrix() @ q[2:6].reshape(2, 2))
+    q[:2] = 0.0
+    q[2:6] = S.ravel()
+    return map_of_params(q, radius), q
+
+
+@dataclass(frozen=True)
+class _LensAffineMap:
+    """``y = b + M L(x_d)`` of parameters ``p`` (:func:`fit_field_map`'s), px -> px."""
+
+    p: np.ndarray
+    radius: float
+    identity = False
+
+    def forward(self, x_d) -> np.ndarray:
+        p = self.p
+        return p[:2] + radial_undistort(x_d, p[8], p[9], p[6:8], self.radius, p[10:12]) @ p[2:6].reshape(2, 2).T
+
+    def jacobian(self, x_d) -> np.ndarray:
+        p = self.p
+        return p[2:6].reshape(2, 2) @ radial_jacobian(x_d, p[8], p[9], p[6:8], self.radius, p[10:12])
 
 
 def _misfits(q, wq, y, cov, radius, p=None) -> tuple[float, float]:
@@ -585,12 +656,30 @@ def lens_called_for(image, st: Stage) -> bool:
     chose the affine model (a lens strains the field too: its radial term projects onto the
     affine strains over any field but a centred square one, and rigid images, all but the
     affine test's false alarms, pay nothing for the tiles), and :func:`lens_test` finds one."""
+    return _lens_call(image, st)[0]
+
+
+def _lens_call(image, st: Stage) -> tuple[bool, np.ndarray | None, bool]:
+    """:func:`lens_called_for`, the map fitted to the test's tiles (:func:`lens_start`), and
+    whether the lens path's first tiles may be measured against ``st`` through it."""
     if st.measurement.field is None or st.measurement.field.model != "affine":
-        return False
+        return False, None, False
     arr = np.asarray(image)
-    t = lens_test(arr, st, arr.shape[:2])
-    return (t is not None and t[0] > LENS_TEST_Z and t[1] > LENS_TEST_MIN_CORNER_PX
-            and lens_fits(t[2], t[3], LENS_TEST_MAX_MISFIT_PX, LENS_TEST_MAX_MISFIT_SHARE))
+    t, start = lens_start(arr, st, arr.shape[:2])
+    called = (t is not None and t[0] > LENS_TEST_Z and t[1] > LENS_TEST_MIN_CORNER_PX
+              and lens_fits(t[2], t[3], LENS_TEST_MAX_MISFIT_PX, LENS_TEST_MAX_MISFIT_SHARE))
+    return called, start, t is not None and t[3] <= START_PASS_MAX_AFFINE_PX
+
+
+# The lens path's first tiles are measured against the raw image's own (affine) lattice fit
+# seen through the test tiles' map, without a rigid measurement, where the nine test tiles
+# lie within this distance (rms, px) of an affine map: that fit's missing-dot masks lie
+# along its affine lattice, off the dots by the field's departure from an affine map. The
+# renders of examples/benchmark_lens.py (lenses moving the corners by 2 px) lie 0.26-0.30
+# px off, and their lens so measured is within 0.002 px of the converged one; the shared
+# real image 2.9 px, where the tiles measured so lie 0.15 px off the lens map against
+# 0.05 px through a resampled image.
+START_PASS_MAX_AFFINE_PX = 0.5
 
 
 def measure_fitted(image, pattern, options: dict) -> Measurement:
@@ -608,12 +697,23 @@ def measure_fitted(image, pattern, options: dict) -> Measurement:
     -------
     Measurement
     """
-    st = _measure_stage(image, pattern, options["mask"], options, options["roi"], field=options["field"])
-    if options["field"] != "auto" or not lens_called_for(image, st):
+    st = measure_stage(image, pattern, options["mask"], options, options["roi"], field=options["field"])
+    if options["field"] != "auto":
+        return st.measurement
+    called, start, start_pass = _lens_call(image, st)
+    if not called:
         return st.measurement
     try:
-        res = lens_field(image, pattern, None, options=options)
-    except ValueError as err:  # MeasurementError is one
+        try:
+            res = lens_field(image, pattern, None, options=options, start=None if start is None else (start, st),
+                             start_pass=start_pass)
+        except ValueError:  # MeasurementError is one
+            if start is None:
+                raise
+            # a start from nine small tiles that folds the image over or loses the lattice:
+            # the lens path from the identity, as without one
+            res = lens_field(image, pattern, None, options=options)
+    except ValueError as err:
         # a field the radial model does not describe (its estimate folds the image over, or
         # leaves too few tiles): the affine measurement stands, as without the test
         log.warning("the field is not affine, but no lens describes it (%s): the affine model is the result", err)
@@ -661,7 +761,7 @@ def _excess_rms(r: np.ndarray, cov: np.ndarray) -> float:
 @limited_blas
 def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, options: dict,
                affine: bool = False, max_iter: int = _MAX_ITER, tol_px: float = _TOL_PX,
-               stage_field: str = "rigid") -> LensResult:
+               stage_field: str = "rigid", start: tuple | None = None, start_pass: bool = False) -> LensResult:
     """Measure an image through its lens (module docstring).
 
     Parameters
@@ -683,7 +783,18 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
         Most rigid measurements.
     tol_px : float
         The iteration stops when the correction's non-rigid part is below this over the
-        tiles, px.
+        tiles, px, or is predicted to be at the next step (the last correction times its
+        ratio to the one before: the iteration converges linearly): the image is then
+        measured once more, through the corrected map, without tiles.
+    start : (numpy.ndarray (12,), Stage), optional
+        Without ``calibration``: a lens and affine map (:func:`fit_field_map`'s parameters)
+        in the coordinates of the lattice fit of a measurement of the raw image (the
+        :class:`Stage`), e.g. :func:`lens_start`'s: the first map ``T`` (default the
+        identity).
+    start_pass : bool
+        With ``start``: measure the first pass of tiles against that fit seen through that
+        map, without a rigid measurement (where the fit's missing-dot masks lie on the
+        dots: :data:`START_PASS_MAX_AFFINE_PX`).
 
     Returns
     -------
@@ -714,20 +825,84 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
             st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, stage_field)
             m = _raw_centre_measurement(st, T, gain, p, cov_lens, pattern, (H, W))
             return LensResult(m, T, p, cov_lens, None, None, 1, gain)
+    previous = math.inf
+    n_measured = 0
+    p_T = np.array([0, 0, *T.S.ravel(), *T.center, T.k1, T.k2, *T.prism], float)  # T's parameters
+    if start is not None and calibration is None and not start_pass:
+        T, p = start_map(start[0], start[1].fit, radius)
+        p_T = p.copy()
+    elif start is not None and calibration is None:
+        T, p, cov_p, tiles, pts, previous = _start_pass(start, arr32, user_mask, sat_mask, radius)
+        p_T = np.array([0, 0, *T.S.ravel(), *T.center, T.k1, T.k2, *T.prism], float)
+        T = map_of_params(p, radius)
+        if previous * _MAX_RATE < tol_px or _negligible(_MAX_RATE, p, p_T, cov_p, radius, (H, W)):
+            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
+            m = _raw_centre_measurement(st, T, gain, p, cov_p, pattern, (H, W))
+            return LensResult(m, T, p, cov_p, tiles, pts, 1, gain)
+        p_T = p.copy()
     for it in range(1, max_iter + 1):
         st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
+        n_measured += 1
         tiles, pts = _tile_points(st, T, arr32, user_mask, sat_mask)
         p0 = None if p is None else np.array([0, 0, 1, 0, 0, 1, *p[6:]], float)
         p, cov_p = fit_field_map(*pts, radius, p0=p0, lens=fit_lens)
         if cov_lens is not None:
             cov_p = cov_p + cov_lens
         T_new = map_of_params(p, radius)
-        change, _ = _nonrigid(T_new, T, tiles.centers)
-        if float(np.max(np.hypot(*change.T))) < tol_px:
+        nonrigid, _ = nonrigid_part(T_new, T, tiles.centers)
+        change = float(np.max(np.hypot(*nonrigid.T)))
+        log.debug("lens iteration %d: correction %.3g px", it, change)
+        if change < tol_px:
             break
         T = T_new
+        rate = change / previous if math.isfinite(previous) else _MAX_RATE
+        if (change * rate < tol_px or _negligible(rate, p, p_T, cov_p, radius, (H, W))) and it < max_iter:
+            # the next correction would be negligible: the last measurement, through T_new
+            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
+            n_measured += 1
+            break
+        previous, p_T = change, p.copy()
     m = _raw_centre_measurement(st, T, gain, p, cov_p, pattern, (H, W))
-    return LensResult(m, T, p, cov_p, tiles, pts, it, gain)
+    return LensResult(m, T, p, cov_p, tiles, pts, n_measured, gain)
+
+
+def _start_pass(start, arr32, user_mask, sat_mask, radius: float):
+    """The first pass of tiles, against the raw image's own lattice fit seen through the
+    start's lens and affine map (no rigid measurement): ``(T_start, p, cov_p, tiles,
+    tile points, correction px)``, ``p`` and the tile points in the coordinates of the
+    map to resample with (``y' = A (y - b)``, ``A = (s Q)^-1 K`` of the polar
+    decomposition ``K M = s Q S``: a linear change of the data, refitted)."""
+    p_start, st0 = start
+    T0, _ = start_map(p_start, st0.fit, radius)
+    tiles, (q, wq, y, cov) = _tile_points(st0, _LensAffineMap(np.asarray(p_start, float), radius), arr32,
+                                          user_mask, sat_mask, raw_stage=True)
+    p, _ = fit_field_map(q, wq, y, cov, radius, p0=np.array([0, 0, 1, 0, 0, 1, *p_start[6:]], float))
+    K = st0.fit.carrier_matrix()
+    s, Q, _ = _polar(K @ p[2:6].reshape(2, 2))
+    A = np.linalg.inv(s * Q) @ K
+    pts = (q, wq, (y - p[:2]) @ A.T, np.einsum("ij,njk,lk->nil", A, cov, A))
+    _, p0 = start_map(p, st0.fit, radius)
+    p, cov_p = fit_field_map(*pts, radius, p0=p0)
+    nonrigid, _ = nonrigid_part(map_of_params(p, radius), T0, tiles.centers)
+    change = float(np.max(np.hypot(*nonrigid.T)))
+    log.debug("lens start: correction %.3g px", change)
+    return T0, p, cov_p, tiles, pts, change
+
+
+# The next correction is negligible where it would move the reported pose (centre,
+# rotation, scale) by less than this share of the field's own contribution to its standard
+# uncertainty: a real target's own errors leave its lens with a sigma of ~0.01-0.05 px at
+# the corners, and converging the map a hundred times further changes nothing measured.
+_NEGLIGIBLE_SIGMA = 0.1
+
+
+def _negligible(rate: float, p, p_T, cov_p, radius: float, shape) -> bool:
+    """Whether the correction after the one from ``p_T`` to ``p`` (``rate`` times it) moves
+    the pose at the raw centre by less than :data:`_NEGLIGIBLE_SIGMA` of the field's sigma."""
+    E = _field_error_jacobian(p, radius, shape)
+    sigma = np.sqrt(np.maximum(np.diag(E @ cov_p @ E.T), 0.0))
+    step = np.abs(E @ (np.asarray(p, float) - np.asarray(p_T, float))) * rate
+    return bool(np.all(step < _NEGLIGIBLE_SIGMA * sigma))
 
 
 def _raw_centre_measurement(st: Stage, T: FieldMap, gain: float, p, cov_p, pattern, shape) -> Measurement:
@@ -807,7 +982,7 @@ def _field_error_jacobian(p, radius, shape) -> np.ndarray:
             q[k] += sgn * steps[k]
             Tk = map_of_params(q, radius)
             d = Tk.forward(pts0) - T0.forward(pts0)
-            _res, sim = _nonrigid(Tk, T0, pts)
+            _res, sim = nonrigid_part(Tk, T0, pts)
             # the value at the centre less the similarity's there (its translation)
             centre = d[0] - sim[:2]
             Jd = Tk.jacobian(np.zeros((1, 2)))[0] - T0.jacobian(np.zeros((1, 2)))[0]
