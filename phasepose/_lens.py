@@ -723,6 +723,9 @@ def measure_fitted(image, pattern, options: dict) -> Measurement:
         log.warning("the field is not affine, but a lens leaves the tiles %.3f px rms off (%.3f px off an affine "
                     "map): the affine model is the result", misfit, affine_misfit)
         return st.measurement
+    log.info("measured through a lens estimated from this image (k1 %.4g, centre (%.0f, %.0f) px): with "
+             "phasepose.calibrate made once (phasepose calibrate on the command line), calibration= measures "
+             "such frames several times faster", res.measurement.field.lens.k1, *res.measurement.field.lens.center_px)
     return res.measurement
 
 
