@@ -19,9 +19,9 @@ The method is described in ``docs/method.md``.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
-import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -46,6 +46,7 @@ from ._lattice import (
     edge_taper,
     fit_lattice,
     phase_identifiable,
+    synthesis_factors,
     wrap_frequencies,
 )
 from ._measurement import DecodingInfo, FieldModel, Measurement
@@ -72,6 +73,8 @@ __all__ = [
     "LatticeModel",
     "candidate_amplitudes",
     "select_harmonics",
+    "MASKED_CANDIDATE_ORDERS",
+    "remove_fixed_harmonics",
     "fit_field",
     "MIN_COHERENCE",
     "MIN_CROP_PERIODS",
@@ -124,6 +127,38 @@ _CANDIDATES = [(1, 1), (1, -1), (2, 0), (0, 2), (2, 1), (1, 2), (2, -1), (1, -2)
 #: The orders that :func:`select_harmonics` considers, the fundamentals first (read-only).
 CANDIDATE_ORDERS = np.array(_FUNDAMENTALS + _CANDIDATES)
 CANDIDATE_ORDERS.setflags(write=False)
+
+
+def _orders_up_to(top: int) -> np.ndarray:
+    """:data:`CANDIDATE_ORDERS`, then every other order with ``max(|n1|, |n2|) <= top`` (one of
+    each +-pair), lowest first."""
+    known = {tuple(int(v) for v in o) for o in CANDIDATE_ORDERS}
+    more = [(a, b) for a in range(top + 1) for b in range(-top, top + 1)
+            if (a > 0 or b > 0) and (a, b) not in known]
+    more.sort(key=lambda o: (max(abs(o[0]), abs(o[1])), abs(o[0]) + abs(o[1]), -o[0], -o[1]))
+    out = np.array([tuple(o) for o in CANDIDATE_ORDERS] + more)
+    out.setflags(write=False)
+    return out
+
+
+# On a masked field (the missing dots of a coded target) the components are no longer
+# orthogonal over the pixels: the mask's spectrum (the code's rows and columns of missing
+# cells) spreads every component over a band of frequencies, and a harmonic aliased within
+# that band of a fitted one biases the fit by an amount that changes with the view (rows of
+# missing cells entering and leaving the field together). The harmonics of a masked crop are
+# therefore estimated up to a higher order, by least squares, and those not fitted are taken
+# out of the field before its fit (select_harmonics, remove_fixed_harmonics).
+_MASKED_TOP_ORDER = 9
+#: The orders that :func:`select_harmonics` estimates on a masked crop (read-only):
+#: :data:`CANDIDATE_ORDERS` first, then every other order up to ``max(|n1|, |n2|) = 9``.
+MASKED_CANDIDATE_ORDERS = _orders_up_to(_MASKED_TOP_ORDER)
+# Least masked share of a crop for that (a few dusty pixels are not a mask whose spectrum
+# matters).
+_MIN_MASKED_SHARE = 0.05
+# Jacobi iterations of the amplitudes on a masked crop, and the projected amplitude (in
+# sigmas) from which a candidate is iterated (below it, its own projection is kept).
+_AMPLITUDE_ITERATIONS = 3
+_JACOBI_SNR = 3.0
 # Most components modelled (fundamentals included): beyond, the least informative (~ a^2
 # |n|^2) are dropped and the edge taper keeps them from biasing the fit. Below that, every
 # significant harmonic is kept: leaving out weak ones costs more in bias than it saves in
@@ -543,36 +578,105 @@ class LatticeModel:
         Their starting amplitudes (grey levels).
     complete : bool
         Nothing significant left out: the whole-field fit then needs no edge taper.
+    fixed_orders : numpy.ndarray of int, shape (F, 2)
+        Significant harmonics of a masked field that are not fitted: their estimate on the
+        crop is taken out of the field before its fit (:func:`remove_fixed_harmonics`).
+    fixed_amps : numpy.ndarray, shape (F,)
+        Their amplitudes at the crop fit's phases (grey levels).
     """
 
     orders: np.ndarray
     amps: np.ndarray
     complete: bool
+    fixed_orders: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2), dtype=int))
+    fixed_amps: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
 
 
-def candidate_amplitudes(crop: CropFit) -> tuple[np.ndarray, float]:
-    """The amplitudes of the :data:`CANDIDATE_ORDERS` on the crop, as :func:`select_harmonics` judges them.
+def _masked(crop: CropFit) -> bool:
+    """Whether the crop is masked enough for the masked selection (:data:`MASKED_CANDIDATE_ORDERS`)."""
+    return crop.weights is not None and 1.0 - float(np.mean(crop.weights)) >= _MIN_MASKED_SHARE
+
+
+def _apart(wrapped: np.ndarray, min_sep: float, first=()) -> list[int]:
+    """Indices of frequencies (lowest first) that are each at least ``min_sep`` from those
+    taken before them and from their conjugates; ``first`` are taken whatever they are."""
+    near = (alias_separations(wrapped) < min_sep).tolist()
+    taken = list(first)
+    for j in range(len(wrapped)):
+        if j not in taken and not any(near[j][k] for k in taken):
+            taken.append(j)
+    return taken
+
+
+def candidate_amplitudes(crop: CropFit, orders: np.ndarray = CANDIDATE_ORDERS) -> tuple[np.ndarray, float]:
+    """The amplitudes of candidate orders on the crop, as :func:`select_harmonics` judges them.
 
     Parameters
     ----------
     crop : CropFit
+    orders : numpy.ndarray of int (K, 2)
+        The orders (default :data:`CANDIDATE_ORDERS`), the fundamentals first.
 
     Returns
     -------
-    amps : numpy.ndarray (len(CANDIDATE_ORDERS),)
-        Signed amplitudes by tapered projection at the crop fit's phases (grey levels).
+    amps : numpy.ndarray (K,)
+        Signed amplitudes at the crop fit's phases (grey levels): by tapered projection,
+        and on a masked crop by least squares (below).
     sigma : float
         Their standard uncertainty under the crop fit's noise level (grey levels).
     """
-    fit, cand, xi = crop.fit, CANDIDATE_ORDERS, crop.xi
+    fit, cand, xi = crop.fit, np.asarray(orders), crop.xi
     grid = Grid(xi[0], xi[1], crop.weights, crop.taper)
     # The image is mean-subtracted (and weighted): the tapered projection is the amplitude of
     # each order. Untapered, the leakage of the strong components (~a / (pi * bins away))
     # made absent orders look significant.
-    S = component_sums(crop.image, cand @ fit.phi, component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers))
+    Phi = cand @ fit.phi
+    bases = component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers)
+    S = component_sums(crop.image, Phi, bases)
     m1, m2 = grid.moments[0, 0], grid.moments2[0, 0]  # sums of t and t^2 over the pixels
+    amps = S.real / (0.5 * m1)
     # the noise alone: a large misfit from the harmonics not yet modelled must not hide them
-    return S.real / (0.5 * m1), noise_rms(fit) * math.sqrt(2.0 * m2) / m1
+    sigma = noise_rms(fit) * math.sqrt(2.0 * m2) / m1
+    if _masked(crop):
+        amps = _masked_amplitudes(crop, grid, cand, amps, sigma)
+    return amps, sigma
+
+
+def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.ndarray, sigma: float) -> np.ndarray:
+    """Least-squares amplitudes of the candidates on a masked crop, from their projections.
+
+    Under a large mask the projections are not orthogonal: the mask's spectrum spreads each
+    component, and a strong one leaks into the projection of a weak one a few tenths of a
+    radian per pixel away by a few % of its amplitude, enough to hide a fifth-order harmonic.
+    Jacobi iterations give the least-squares amplitudes: the model of the significant
+    candidates (those within half a frequency bin of a lower one cannot be told from it and
+    are left out) is subtracted and every candidate's projection of the residual added to
+    its amplitude; the contraction is that leakage. A candidate that the leakage hid at
+    first is taken into the model once it shows.
+    """
+    fit = crop.fit
+    omega = component_frequencies(cand, fit.kappa, fit.theta) if fit.carriers is None else cand @ fit.carriers
+    wrapped = wrap_frequencies(omega)
+    min_sep = math.pi / min(crop.shape)
+    bases = component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers)
+    Phi = cand @ fit.phi
+    a_ref = float(np.max(np.abs(amps[:2])))
+    w, m1 = crop.weights, grid.moments[0, 0]
+    a0 = float(np.sum(crop.image)) / float(grid.n)
+    est = amps.copy()  # the model's amplitudes (in the model) or the residual's projection (not)
+    for _ in range(_AMPLITUDE_ITERATIONS):
+        strong = (np.abs(est) >= _JACOBI_SNR * sigma) & (np.abs(est) >= 1e-4 * a_ref)
+        strong[:2] = True
+        idx = np.flatnonzero(strong)
+        idx = idx[_apart(wrapped[idx], min_sep, first=(0, 1))]
+        a = np.zeros(len(cand))
+        a[idx] = est[idx]
+        sub = component_bases(cand[idx], fit.kappa, fit.theta, grid, fit.carriers)
+        left, right_t = synthesis_factors(a0, a[idx], Phi[idx], sub)
+        residual = crop.image - (left @ right_t) * w
+        est = a + component_sums(residual, Phi, bases).real / (0.5 * m1)
+        a0 += float(np.sum(residual)) / float(grid.n)
+    return est
 
 
 def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
@@ -583,7 +687,10 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
     identified and which do not alias onto a lower order already kept, at most
     ``_MAX_COMPONENTS`` in all (the most informative, ~ a^2 |n|^2). The model is complete
     when nothing significant is left out, and nothing significant sits at the highest
-    candidate orders, beyond which more may hide.
+    candidate orders, beyond which more may hide. On a masked crop (the missing dots of a
+    coded target) the amplitudes are least-squares ones, and the significant harmonics up
+    to order :data:`_MASKED_TOP_ORDER` that are not kept, but can be told apart from those
+    that are, are returned as fixed components (:func:`remove_fixed_harmonics`).
 
     Parameters
     ----------
@@ -598,10 +705,13 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
     fit = crop.fit
     if not harmonics:
         return LatticeModel(fit.orders[:2], fit.amps[:2], False)
-    cand = CANDIDATE_ORDERS
+    masked = _masked(crop)
+    every = MASKED_CANDIDATE_ORDERS if masked else CANDIDATE_ORDERS
     n_side = min(crop.shape)
-    omega = component_frequencies(cand, fit.kappa, fit.theta) if fit.carriers is None else cand @ fit.carriers
-    amp, sigma = candidate_amplitudes(crop)
+    omega_all = component_frequencies(every, fit.kappa, fit.theta) if fit.carriers is None else every @ fit.carriers
+    amp_all, sigma = candidate_amplitudes(crop, every)
+    K = len(CANDIDATE_ORDERS)
+    cand, omega, amp = every[:K], omega_all[:K], amp_all[:K]
     complete = True
     min_sep = 2 * np.pi * 0.5 / n_side  # half a bin: closer aliases cannot be told apart
     wrapped = wrap_frequencies(omega)
@@ -631,7 +741,58 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
     if len(chosen) < len(keep) - 2:
         complete = False
     keep = [0, 1] + sorted(np.array(keep)[chosen].tolist())
-    return LatticeModel(cand[keep], amp[keep], complete)
+    model = LatticeModel(cand[keep], amp[keep], complete)
+    if masked:
+        model.fixed_orders, model.fixed_amps = _fixed_harmonics(every, omega_all, amp_all, sigma, keep, min_sep)
+    return model
+
+
+def _fixed_harmonics(every, omega, amp, sigma: float, keep, min_sep: float):
+    """The significant identifiable candidates not in ``keep`` and apart from every kept one
+    and from each other (lowest orders first): orders and amplitudes."""
+    wrapped = wrap_frequencies(omega)
+    a_ref = float(np.max(np.abs(amp[:2])))
+    ok = (np.abs(amp) >= 4.0 * sigma) & (np.abs(amp) >= 1e-4 * a_ref) & phase_identifiable(wrapped, min_sep)
+    ok[keep] = False
+    idx = np.concatenate([np.asarray(keep, dtype=int), np.flatnonzero(ok)])
+    taken = _apart(wrapped[idx], min_sep, first=range(len(keep)))
+    fixed = idx[[t for t in taken if t >= len(keep)]]
+    return every[fixed], amp[fixed]
+
+
+def remove_fixed_harmonics(image: np.ndarray, weights: np.ndarray | None, prep: Prepared, crop: CropFit,
+                           model: LatticeModel) -> None:
+    """Subtract the model's fixed components (at the crop fit's phases) from a masked image, in place.
+
+    On a masked field the fit's components are not orthogonal to the harmonics it leaves out
+    (:func:`_masked_amplitudes`): a harmonic aliased within the band of the mask's spectrum
+    of a fitted one biases the fit, by an amount that changes from view to view with the
+    rows of missing cells in the field. Taken out at their crop estimate, they no longer do.
+
+    Parameters
+    ----------
+    image : numpy.ndarray (H, W) float32
+        The prepared image times ``weights``; changed in place.
+    weights : numpy.ndarray (H, W) or None
+        The 0/1 weights of the fit.
+    prep : Prepared
+    crop : CropFit
+        The crop whose fit's phases and carriers place the components.
+    model : LatticeModel
+    """
+    if len(model.fixed_orders) == 0:
+        return
+    fit = crop.fit
+    grid = Grid(prep.xi[0], prep.xi[1], None)
+    bases = component_bases(model.fixed_orders, fit.kappa, fit.theta, grid, fit.carriers)
+    left, right_t = synthesis_factors(0.0, model.fixed_amps, model.fixed_orders @ fit.phi, bases)
+    H = image.shape[0]
+    step = max(1, (1 << 20) // max(image.shape[1], 1))  # rows per block: a few MB at a time
+    for r0 in range(0, H, step):
+        block = left[r0:r0 + step] @ right_t
+        if weights is not None:
+            block *= weights[r0:r0 + step]
+        image[r0:r0 + step] -= block
 
 
 # 5. Fit the whole field --------------------------------------------------------------------------

@@ -23,6 +23,7 @@ from .model import (
     component_frequencies,
     edge_taper,
     phase_identifiable,
+    synthesis_factors,
     wrap_frequencies,
 )
 from .newton import newton_step, residual_curvature
@@ -45,6 +46,7 @@ __all__ = [
     "fit_lattice",
     "phase_identifiable",
     "residual_rows",
+    "synthesis_factors",
     "wrap_frequencies",
     "newton_step",
     "residual_curvature",
