@@ -130,11 +130,11 @@ CANDIDATE_ORDERS.setflags(write=False)
 
 
 def _orders_up_to(top: int) -> np.ndarray:
-    """:data:`CANDIDATE_ORDERS`, then every other order with ``max(|n1|, |n2|) <= top`` (one of
-    each +-pair), lowest first."""
+    """:data:`CANDIDATE_ORDERS`, then every other order with ``|n| <= top`` and ``|n1|, |n2| <=
+    top`` (one of each +-pair), lowest first."""
     known = {tuple(int(v) for v in o) for o in CANDIDATE_ORDERS}
     more = [(a, b) for a in range(top + 1) for b in range(-top, top + 1)
-            if (a > 0 or b > 0) and (a, b) not in known]
+            if (a > 0 or b > 0) and (a, b) not in known and a * a + b * b <= top * top + 1]
     more.sort(key=lambda o: (max(abs(o[0]), abs(o[1])), abs(o[0]) + abs(o[1]), -o[0], -o[1]))
     out = np.array([tuple(o) for o in CANDIDATE_ORDERS] + more)
     out.setflags(write=False)
@@ -150,15 +150,22 @@ def _orders_up_to(top: int) -> np.ndarray:
 # out of the field before its fit (select_harmonics, remove_fixed_harmonics).
 _MASKED_TOP_ORDER = 9
 #: The orders that :func:`select_harmonics` estimates on a masked crop (read-only):
-#: :data:`CANDIDATE_ORDERS` first, then every other order up to ``max(|n1|, |n2|) = 9``.
+#: :data:`CANDIDATE_ORDERS` first, then every other order with ``|n|^2 <= 82`` (the optics
+#: and the pixels attenuate the harmonics alike in every direction).
 MASKED_CANDIDATE_ORDERS = _orders_up_to(_MASKED_TOP_ORDER)
 # Least masked share of a crop for that (a few dusty pixels are not a mask whose spectrum
 # matters).
 _MIN_MASKED_SHARE = 0.05
 # Jacobi iterations of the amplitudes on a masked crop, and the projected amplitude (in
 # sigmas) from which a candidate is iterated (below it, its own projection is kept).
-_AMPLITUDE_ITERATIONS = 3
+_AMPLITUDE_ITERATIONS = 4
 _JACOBI_SNR = 3.0
+# Largest change of an amplitude in the last Jacobi iteration, as a share of it (plus its
+# sigma), for its estimate to be trusted as a fixed component: an estimate that still
+# oscillates by a fifth of itself takes out most of its harmonic; where the leakage is a
+# tenth of a fundamental (a lattice turned at a period close to a whole number of pixels)
+# spurious ones move by more than themselves.
+_SETTLED = 0.5
 # Most components modelled (fundamentals included): beyond, the least informative (~ a^2
 # |n|^2) are dropped and the edge taper keeps them from biasing the fit. Below that, every
 # significant harmonic is kept: leaving out weak ones costs more in bias than it saves in
@@ -621,25 +628,27 @@ def candidate_amplitudes(crop: CropFit, orders: np.ndarray = CANDIDATE_ORDERS) -
     -------
     amps : numpy.ndarray (K,)
         Signed amplitudes at the crop fit's phases (grey levels): by tapered projection,
-        and on a masked crop by least squares (below).
+        and on a masked crop by least squares (:func:`_masked_amplitudes`).
     sigma : float
         Their standard uncertainty under the crop fit's noise level (grey levels).
     """
+    amps, sigma, grid = _projections(crop, orders)
+    if _masked(crop):
+        amps = _masked_amplitudes(crop, grid, np.asarray(orders), amps, sigma)[0]
+    return amps, sigma
+
+
+def _projections(crop: CropFit, orders) -> tuple[np.ndarray, float, Grid]:
+    """The tapered projections of the crop on ``orders`` as amplitudes, their sigma, and the grid."""
     fit, cand, xi = crop.fit, np.asarray(orders), crop.xi
     grid = Grid(xi[0], xi[1], crop.weights, crop.taper)
     # The image is mean-subtracted (and weighted): the tapered projection is the amplitude of
     # each order. Untapered, the leakage of the strong components (~a / (pi * bins away))
     # made absent orders look significant.
-    Phi = cand @ fit.phi
-    bases = component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers)
-    S = component_sums(crop.image, Phi, bases)
+    S = component_sums(crop.image, cand @ fit.phi, component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers))
     m1, m2 = grid.moments[0, 0], grid.moments2[0, 0]  # sums of t and t^2 over the pixels
-    amps = S.real / (0.5 * m1)
     # the noise alone: a large misfit from the harmonics not yet modelled must not hide them
-    sigma = noise_rms(fit) * math.sqrt(2.0 * m2) / m1
-    if _masked(crop):
-        amps = _masked_amplitudes(crop, grid, cand, amps, sigma)
-    return amps, sigma
+    return S.real / (0.5 * m1), noise_rms(fit) * math.sqrt(2.0 * m2) / m1, grid
 
 
 def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.ndarray, sigma: float) -> np.ndarray:
@@ -664,7 +673,9 @@ def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.nda
     w, m1 = crop.weights, grid.moments[0, 0]
     a0 = float(np.sum(crop.image)) / float(grid.n)
     est = amps.copy()  # the model's amplitudes (in the model) or the residual's projection (not)
+    prev = est
     for _ in range(_AMPLITUDE_ITERATIONS):
+        prev = est
         strong = (np.abs(est) >= _JACOBI_SNR * sigma) & (np.abs(est) >= 1e-4 * a_ref)
         strong[:2] = True
         idx = np.flatnonzero(strong)
@@ -676,7 +687,11 @@ def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.nda
         residual = crop.image - (left @ right_t) * w
         est = a + component_sums(residual, Phi, bases).real / (0.5 * m1)
         a0 += float(np.sum(residual)) / float(grid.n)
-    return est
+    # Where the leakage is large (near-integer periods, turned lattices: up to a tenth of a
+    # fundamental's amplitude in a weak harmonic's projection) the iterations contract
+    # slowly and the last estimates are still moving: those are not trusted.
+    settled = np.abs(est - prev) <= _SETTLED * np.abs(est) + sigma
+    return est, settled
 
 
 def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
@@ -709,7 +724,9 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
     every = MASKED_CANDIDATE_ORDERS if masked else CANDIDATE_ORDERS
     n_side = min(crop.shape)
     omega_all = component_frequencies(every, fit.kappa, fit.theta) if fit.carriers is None else every @ fit.carriers
-    amp_all, sigma = candidate_amplitudes(crop, every)
+    amp_all, sigma, grid = _projections(crop, every)
+    if masked:
+        amp_all, settled = _masked_amplitudes(crop, grid, every, amp_all, sigma)
     K = len(CANDIDATE_ORDERS)
     cand, omega, amp = every[:K], omega_all[:K], amp_all[:K]
     complete = True
@@ -743,16 +760,18 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
     keep = [0, 1] + sorted(np.array(keep)[chosen].tolist())
     model = LatticeModel(cand[keep], amp[keep], complete)
     if masked:
-        model.fixed_orders, model.fixed_amps = _fixed_harmonics(every, omega_all, amp_all, sigma, keep, min_sep)
+        model.fixed_orders, model.fixed_amps = _fixed_harmonics(every, omega_all, amp_all, sigma, keep, min_sep,
+                                                                settled)
     return model
 
 
-def _fixed_harmonics(every, omega, amp, sigma: float, keep, min_sep: float):
-    """The significant identifiable candidates not in ``keep`` and apart from every kept one
-    and from each other (lowest orders first): orders and amplitudes."""
+def _fixed_harmonics(every, omega, amp, sigma: float, keep, min_sep: float, settled):
+    """The significant identifiable candidates whose estimate settled, not in ``keep`` and
+    apart from every kept one and from each other (lowest orders first): orders and
+    amplitudes."""
     wrapped = wrap_frequencies(omega)
     a_ref = float(np.max(np.abs(amp[:2])))
-    ok = (np.abs(amp) >= 4.0 * sigma) & (np.abs(amp) >= 1e-4 * a_ref) & phase_identifiable(wrapped, min_sep)
+    ok = (np.abs(amp) >= 4.0 * sigma) & (np.abs(amp) >= 1e-4 * a_ref) & phase_identifiable(wrapped, min_sep) & settled
     ok[keep] = False
     idx = np.concatenate([np.asarray(keep, dtype=int), np.flatnonzero(ok)])
     taken = _apart(wrapped[idx], min_sep, first=range(len(keep)))
