@@ -585,18 +585,20 @@ class LatticeModel:
         Their starting amplitudes (grey levels).
     complete : bool
         Nothing significant left out: the whole-field fit then needs no edge taper.
-    fixed_orders : numpy.ndarray of int, shape (F, 2)
+    fixed_orders : numpy.ndarray of int, shape (F, 2), or None
         Significant harmonics of a masked field that are not fitted: their estimate on the
         crop is taken out of the field before its fit (:func:`remove_fixed_harmonics`).
-    fixed_amps : numpy.ndarray, shape (F,)
+        None: not estimated (then :func:`remove_fixed_harmonics` estimates them on a
+        masked crop).
+    fixed_amps : numpy.ndarray, shape (F,), or None
         Their amplitudes at the crop fit's phases (grey levels).
     """
 
     orders: np.ndarray
     amps: np.ndarray
     complete: bool
-    fixed_orders: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2), dtype=int))
-    fixed_amps: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    fixed_orders: np.ndarray | None = None
+    fixed_amps: np.ndarray | None = None
 
 
 def _masked(crop: CropFit) -> bool:
@@ -765,6 +767,19 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
     return model
 
 
+def _fixed_for(crop: CropFit, orders: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The fixed components of a masked crop for a model of ``orders`` chosen elsewhere (the
+    selection of an earlier frame): as :func:`select_harmonics` finds them."""
+    fit, every = crop.fit, MASKED_CANDIDATE_ORDERS
+    omega = component_frequencies(every, fit.kappa, fit.theta) if fit.carriers is None else every @ fit.carriers
+    amps, sigma, grid = _projections(crop, every)
+    amps, settled = _masked_amplitudes(crop, grid, every, amps, sigma)
+    index = {tuple(int(v) for v in o): k for k, o in enumerate(every)}
+    keep = [index[(int(a), int(b))] if (int(a), int(b)) in index else index[(-int(a), -int(b))] for a, b in orders
+            if (int(a), int(b)) in index or (-int(a), -int(b)) in index]
+    return _fixed_harmonics(every, omega, amps, sigma, keep, math.pi / min(crop.shape), settled)
+
+
 def _fixed_harmonics(every, omega, amp, sigma: float, keep, min_sep: float, settled):
     """The significant identifiable candidates whose estimate settled, not in ``keep`` and
     apart from every kept one and from each other (lowest orders first): orders and
@@ -798,13 +813,20 @@ def remove_fixed_harmonics(image: np.ndarray, weights: np.ndarray | None, prep: 
     crop : CropFit
         The crop whose fit's phases and carriers place the components.
     model : LatticeModel
+        Its fixed components; where they were not estimated (None) and the crop is masked,
+        those of the crop for the model's orders.
     """
-    if len(model.fixed_orders) == 0:
+    orders, amps = model.fixed_orders, model.fixed_amps
+    if orders is None:
+        if not _masked(crop):
+            return
+        orders, amps = _fixed_for(crop, model.orders)
+    if len(orders) == 0:
         return
     fit = crop.fit
     grid = Grid(prep.xi[0], prep.xi[1], None)
-    bases = component_bases(model.fixed_orders, fit.kappa, fit.theta, grid, fit.carriers)
-    left, right_t = synthesis_factors(0.0, model.fixed_amps, model.fixed_orders @ fit.phi, bases)
+    bases = component_bases(orders, fit.kappa, fit.theta, grid, fit.carriers)
+    left, right_t = synthesis_factors(0.0, amps, orders @ fit.phi, bases)
     H = image.shape[0]
     step = max(1, (1 << 20) // max(image.shape[1], 1))  # rows per block: a few MB at a time
     for r0 in range(0, H, step):

@@ -70,6 +70,7 @@ from ._pipeline import (
     fit_field,
     noise_rms,
     prepare_image,
+    remove_fixed_harmonics,
     select_harmonics,
 )
 from ._threads import limited_blas
@@ -299,6 +300,7 @@ def _track_coded(image, pattern: MegarenaPattern, state: TrackState, o: dict) ->
     _check_tracked(crop.fit, start, state.fit, _half_width(prep), o["min_snr"], residual=False)
     masked = prep.img
     masked *= w  # the prepared image is not needed any more (as in the single-frame path)
+    remove_fixed_harmonics(masked, w, prep, crop, model)  # as the single-frame path does
     fit = fit_field(prep, crop, model, weighting=o["weighting"], weights=w, masked_image=masked, field=o["field"])
     _check_tracked(fit, start, state.fit, _half_width(prep), o["min_snr"])
     m = absolute_measurement(fit, pattern, decoded)

@@ -88,7 +88,7 @@ def test_unmasked_selection_has_no_fixed_components():
     car = locate_carriers(prep, period_range_px=(3.0, 60.0), false_alarm=1e-6)
     crop = fit_crop(prep, car.kappa, car.theta, harmonics=True, weighting="auto")
     model = select_harmonics(crop, harmonics=True)
-    assert len(model.fixed_orders) == 0
+    assert model.fixed_orders is None  # none estimated, none taken out
     assert np.all(np.isin(model.orders, CANDIDATE_ORDERS))
 
 
