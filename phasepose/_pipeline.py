@@ -130,8 +130,8 @@ CANDIDATE_ORDERS.setflags(write=False)
 
 
 def _orders_up_to(top: int) -> np.ndarray:
-    """:data:`CANDIDATE_ORDERS`, then every other order with ``|n| <= top`` and ``|n1|, |n2| <=
-    top`` (one of each +-pair), lowest first."""
+    """:data:`CANDIDATE_ORDERS`, then every other order with ``n1^2 + n2^2 <= top^2 + 1`` (one
+    of each +-pair), lowest first."""
     known = {tuple(int(v) for v in o) for o in CANDIDATE_ORDERS}
     more = [(a, b) for a in range(top + 1) for b in range(-top, top + 1)
             if (a > 0 or b > 0) and (a, b) not in known and a * a + b * b <= top * top + 1]
