@@ -6,8 +6,9 @@ The lattice fit is rigid. A lens (and a sheared or tilted target) is handled aro
 1. measure the image with the rigid pipeline; measure tiles of the raw image against the
    lattice of that fit seen through the current field ``T`` (the identity at first;
    :mod:`phasepose._tiles`);
-2. fit the tiles' positions with the field model ``y = b + M L(x_d)`` (``L`` the radial
-   lens of :mod:`phasepose._calibration`, ``M`` an affine map) by weighted least squares;
+2. fit the tiles' positions with the field model ``y = b + M L(x_d)`` (``L`` the lens of
+   :mod:`phasepose._calibration`, radial terms and a thin prism; ``M`` an affine map) by
+   weighted least squares;
 3. resample the raw image onto the coordinates ``T(x_d) = S L(x_d)``, where ``S`` is the
    symmetric unimodular part of ``M`` (its rotation, scale and ``b`` are the rigid fit's
    to find), and measure that image with the rigid pipeline; repeat from 1 with the new
@@ -15,8 +16,9 @@ The lattice fit is rigid. A lens (and a sheared or tilted target) is handled aro
 4. report the pose at the raw image centre: the pattern point ``p(T(0))`` and the polar
    decomposition of the full Jacobian ``J_r dT/dx_d(0)``.
 
-Resampling correlates and smooths the noise: the fit's white-noise covariance is scaled by
-the kernel's noise gain at the lattice's frequencies (:func:`noise_gain`).
+The resampling is :mod:`phasepose._resample`'s. It correlates and smooths the noise: the
+fit's white-noise covariance is scaled by the kernel's noise gain at the lattice's
+frequencies (:meth:`~phasepose._resample.Resampler.noise_gain`).
 """
 
 from __future__ import annotations
@@ -39,37 +41,35 @@ from ._calibration import (
 )
 from ._coded import absolute_measurement, decode_stages, fine_fit
 from ._errors import PatternNotFoundError
-from ._lattice import LatticeFit, component_frequencies
 from ._geometry import local_pose
+from ._lattice import LatticeFit, component_frequencies
 from ._measurement import FieldModel, Measurement
 from ._patterns import MegarenaPattern
 from ._periodic import periodic_measurement, periodic_stages
 from ._threads import limited_blas
+from ._resample import Resampler
 from ._tiles import TilePhases, tile_phases
 from ._validate import as_grey_image, saturation_level
 
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "INTERPOLATION",
     "FieldMap",
     "LensResult",
     "Stage",
     "fit_field_map",
-    "kernel_weights",
-    "lens_field",
     "lens_called_for",
-    "lens_test",
+    "lens_field",
+    "lens_fits",
     "lens_misfit",
-    "measure_fitted",
+    "lens_misfits",
+    "lens_test",
     "map_of_params",
-    "noise_gain",
+    "measure_fitted",
     "pooled_lens_fit",
     "remap_maps",
 ]
 
-#: The resampling kernel (OpenCV's): Lanczos, 8 taps (docs/method.md for the choice).
-INTERPOLATION = cv2.INTER_LANCZOS4
 # Iterations of the lens estimate, and the correction (px, non-rigid part, over the tiles)
 # below which it stops: 1e-4 px is a tenth of the accuracy aimed at.
 _MAX_ITER = 8
@@ -77,51 +77,53 @@ _TOL_PX = 1e-4
 # Prior on the distortion centre, px: it only matters where the distortion is nil (k1 = k2
 # = 0, where the centre is undetermined), and is otherwise far wider than its sigma.
 _CENTER_PRIOR = 1.0  # in units of the normalising radius
-# The noise gain is averaged over every _GAIN_STEP-th pixel of the maps.
-_GAIN_STEP = 8
 # Step of the coarse grid on which the resampling maps are computed exactly, px.
 _MAP_STEP = 8
 
 
 @dataclass(frozen=True)
 class FieldMap:
-    """``T(x_d) = S L(x_d)``: the radial lens ``L`` then a symmetric unimodular ``S`` (px -> px)."""
+    """``T(x_d) = S L(x_d)``: the lens ``L`` (radial and thin prism) then a symmetric unimodular ``S`` (px -> px)."""
 
     k1: float = 0.0
     k2: float = 0.0
     center: tuple[float, float] = (0.0, 0.0)
     radius: float = 1.0
     S: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(2))
+    prism: tuple[float, float] = (0.0, 0.0)
 
     @classmethod
     def of_calibration(cls, cal: CameraCalibration) -> FieldMap:
-        return cls(cal.k1, cal.k2, tuple(cal.center_px), cal.radius_px)
+        return cls(cal.k1, cal.k2, tuple(cal.center_px), cal.radius_px, prism=cal.prism)
 
     def forward(self, x_d) -> np.ndarray:
-        return radial_undistort(x_d, self.k1, self.k2, self.center, self.radius) @ self.S.T
+        return radial_undistort(x_d, self.k1, self.k2, self.center, self.radius, self.prism) @ self.S.T
 
     def inverse(self, x_r) -> np.ndarray:
         z = np.asarray(x_r, float) @ np.linalg.inv(self.S).T
-        return radial_distort(z, self.k1, self.k2, self.center, self.radius)
+        return radial_distort(z, self.k1, self.k2, self.center, self.radius, self.prism)
 
     def jacobian(self, x_d) -> np.ndarray:
-        return self.S @ radial_jacobian(x_d, self.k1, self.k2, self.center, self.radius)
+        return self.S @ radial_jacobian(x_d, self.k1, self.k2, self.center, self.radius, self.prism)
 
     @property
     def identity(self) -> bool:
-        return self.k1 == 0 and self.k2 == 0 and np.array_equal(self.S, np.eye(2))
+        return (self.k1 == 0 and self.k2 == 0 and self.prism[0] == 0 and self.prism[1] == 0
+                and np.array_equal(self.S, np.eye(2)))
 
 
-# The field model's parameters: p = [bx, by, M00, M01, M10, M11, cx, cy, k1, k2].
-_N_PARAMS = 10
-# Where (k1, k2, cx, cy), the order of CameraCalibration.covariance, are in p.
-_LENS_INDEX = [8, 9, 6, 7]
+# The field model's parameters: p = [bx, by, M00, M01, M10, M11, cx, cy, k1, k2, s1, s2].
+_N_PARAMS = 12
+# Where (k1, k2, cx, cy, s1, s2), the order of CameraCalibration.covariance, are in p.
+_LENS_INDEX = [8, 9, 6, 7, 10, 11]
+# The parameters of the radial lens alone (the prism held at its value).
+_RADIAL = np.arange(10)
 
 
 def _model(p, x_dq, wq, radius):
     """The field model's mean over each tile: at ``x_dq`` (n, Q, 2) with quadrature weights ``wq`` (Q,)."""
     M = p[2:6].reshape(2, 2)
-    return p[:2] + np.einsum("q,nqi->ni", wq, radial_undistort(x_dq, p[8], p[9], p[6:8], radius)) @ M.T
+    return p[:2] + np.einsum("q,nqi->ni", wq, radial_undistort(x_dq, p[8], p[9], p[6:8], radius, p[10:12])) @ M.T
 
 
 def _model_jacobian(p, x_dq, wq, radius):
@@ -132,11 +134,11 @@ def _model_jacobian(p, x_dq, wq, radius):
 
 
 def _point_jacobian(p, x_d, radius):
-    """d (b + M L(x_d)) / d p at points ``x_d`` (n, 2): (n, 2, 10)."""
+    """d (b + M L(x_d)) / d p at points ``x_d`` (n, 2): (n, 2, 12)."""
     n = len(x_d)
     M = p[2:6].reshape(2, 2)
     c = p[6:8]
-    L = radial_undistort(x_d, p[8], p[9], c, radius)
+    L = radial_undistort(x_d, p[8], p[9], c, radius, p[10:12])
     d = x_d - c
     r2 = np.sum(d * d, axis=1) / radius**2
     Jm = np.zeros((n, 2, _N_PARAMS))
@@ -144,10 +146,12 @@ def _point_jacobian(p, x_d, radius):
     Jm[:, 0, 2], Jm[:, 0, 3] = L[:, 0], L[:, 1]
     Jm[:, 1, 4], Jm[:, 1, 5] = L[:, 0], L[:, 1]
     # dL/dc = I - dL/dx_d
-    dLdc = np.eye(2) - radial_jacobian(x_d, p[8], p[9], c, radius)
+    dLdc = np.eye(2) - radial_jacobian(x_d, p[8], p[9], c, radius, p[10:12])
     Jm[:, :, 6:8] = M @ dLdc
     Jm[:, :, 8] = (d * r2[:, None]) @ M.T
     Jm[:, :, 9] = (d * (r2 * r2)[:, None]) @ M.T
+    Jm[:, :, 10] = radius * r2[:, None] * M[:, 0]
+    Jm[:, :, 11] = radius * r2[:, None] * M[:, 1]
     return Jm
 
 
@@ -157,7 +161,8 @@ def _whitened(cov):
     return np.linalg.inv(Lc)
 
 
-def fit_field_map(x_d, wq, y, cov, radius: float, *, lens: bool = True, p0=None, iterations: int = 20):
+def fit_field_map(x_d, wq, y, cov, radius: float, *, lens: bool = True, prism: bool = True, p0=None,
+                  iterations: int = 20):
     """Weighted least-squares fit of ``y = b + M L(x_d)`` (module docstring).
 
     Parameters
@@ -175,20 +180,22 @@ def fit_field_map(x_d, wq, y, cov, radius: float, *, lens: bool = True, p0=None,
         The normalising radius, px.
     lens : bool
         Fit ``k1, k2`` and the centre; False: the affine part alone.
-    p0 : numpy.ndarray (10,), optional
+    prism : bool
+        With ``lens``: fit the thin prism ``s1, s2`` too (else held at ``p0``'s).
+    p0 : numpy.ndarray (12,), optional
         Start.
 
     Returns
     -------
-    p : numpy.ndarray (10,)
-        ``[bx, by, M00, M01, M10, M11, cx, cy, k1, k2]``.
-    cov_p : numpy.ndarray (10, 10)
+    p : numpy.ndarray (12,)
+        ``[bx, by, M00, M01, M10, M11, cx, cy, k1, k2, s1, s2]``.
+    cov_p : numpy.ndarray (12, 12)
         Its covariance, scaled by the reduced chi-square when that exceeds 1 (a misfit the
         tiles' noise does not explain widens the uncertainty).
     """
     Wt = _whitened(cov)
-    p = np.array([0, 0, 1, 0, 0, 1, 0, 0, 0, 0], float) if p0 is None else np.array(p0, float)
-    free = np.arange(_N_PARAMS) if lens else np.arange(6)
+    p = np.array([0, 0, 1, 0, 0, 1, 0, 0, 0, 0, 0, 0], float) if p0 is None else np.array(p0, float)
+    free = (np.arange(_N_PARAMS) if prism else _RADIAL) if lens else np.arange(6)
     prior_w = 1.0 / (_CENTER_PRIOR * radius)
     for _ in range(iterations):
         r = np.einsum("nij,nj->ni", Wt, y - _model(p, x_d, wq, radius)).ravel()
@@ -222,7 +229,7 @@ def _polar(M):
 def map_of_params(p, radius: float) -> FieldMap:
     """The :class:`FieldMap` of the fitted parameters (the symmetric unimodular part of ``M``)."""
     _, _, S = _polar(p[2:6].reshape(2, 2))
-    return FieldMap(float(p[8]), float(p[9]), (float(p[6]), float(p[7])), radius, S)
+    return FieldMap(float(p[8]), float(p[9]), (float(p[6]), float(p[7])), radius, S, (float(p[10]), float(p[11])))
 
 
 def _nonrigid(T: FieldMap, T0: FieldMap, pts) -> np.ndarray:
@@ -262,94 +269,6 @@ def remap_maps(T: FieldMap, shape):
     # the kernel reaches three pixels below and four above the source's floor
     valid = (mx >= 3) & (mx <= W - 5) & (my >= 3) & (my <= H - 5)
     return mx.astype(np.float32), my.astype(np.float32), mx, my, valid
-
-
-def _lanczos4(t):
-    """OpenCV's Lanczos weights of the 8 taps at offsets ``t`` (..., 8), normalised to sum 1."""
-    w = np.sinc(t) * np.sinc(t / 4.0)
-    return w / np.sum(w, axis=-1, keepdims=True)
-
-
-_TAPS = np.arange(-3, 5)  # the kernel's taps from the source's floor
-
-
-def kernel_weights(mx, my):
-    """The kernel's weights along the columns and rows at source positions ``mx``, ``my``
-    ((N, 8) each), and the mean noise variance gain ``sum w^2`` of the 2-D kernel."""
-    wx = _lanczos4(_TAPS[None, :] - (np.ravel(mx) % 1.0)[:, None])
-    wy = _lanczos4(_TAPS[None, :] - (np.ravel(my) % 1.0)[:, None])
-    return wx, wy, float(np.mean(np.sum(wx**2, 1) * np.sum(wy**2, 1)))
-
-
-def noise_gain(weights, omega, info) -> float:
-    """Variance of the pose from a resampled image over the fit's white-noise variance.
-
-    Resampling at sub-pixel shift ``s`` (per axis, the Lanczos kernel ``w``) turns white
-    noise of variance ``sigma^2`` into noise of variance ``sigma^2 sum w^2`` (what the
-    fit's residual sees, taken as white) whose spectral density at the frequency ``w`` of a
-    lattice component is ``sigma^2 |H_s(w)|^2``; the signal passes with ``H_s(w)`` too. So the
-    variance of the phase of each component is ``mean |H|^2 / mean sum w^2`` times what the
-    fit reports; the pose's, the mean of those ratios weighted by each component's share of
-    the position information.
-
-    Parameters
-    ----------
-    weights : (numpy.ndarray, numpy.ndarray, float)
-        :func:`kernel_weights` at (a sample of) the output pixels.
-    omega : numpy.ndarray (M, 2)
-        Angular frequencies of the fitted components, rad/px.
-    info : numpy.ndarray (M,)
-        Their position information (``a^2 |n|^2``).
-
-    Returns
-    -------
-    float
-        The factor (1 for an identity resampling).
-    """
-    wx, wy, g = weights
-    omega = np.asarray(omega, float)
-    hx = np.abs(wx @ np.exp(1j * np.outer(_TAPS, omega[:, 0]))) ** 2  # (N, M)
-    hy = np.abs(wy @ np.exp(1j * np.outer(_TAPS, omega[:, 1]))) ** 2
-    ratios = np.mean(hx * hy, axis=0) / g
-    return float(np.sum(info * ratios) / np.sum(info))
-
-
-def _valid_window(valid, roi, max_trim: int = 16):
-    """The largest window within ``roi`` (or the image) that shrinks by at most ``max_trim`` px a
-    side to leave out the invalid pixels near the edges (the kernel's reach outside the raw
-    image): an roi costs the fit nothing, a mask makes it weighted. Returns ``(roi, still_invalid)``."""
-    H, W = valid.shape
-    r0, r1, c0, c1 = (0, H, 0, W) if roi is None else (int(v) for v in roi)
-    lim = (r0 + max_trim, r1 - max_trim, c0 + max_trim, c1 - max_trim)
-    while not valid[r0:r1, c0:c1].all():
-        edges = [(~valid[r0, c0:c1]).sum() if r0 < lim[0] else -1, (~valid[r1 - 1, c0:c1]).sum() if r1 > lim[1] else -1,
-                 (~valid[r0:r1, c0]).sum() if c0 < lim[2] else -1, (~valid[r0:r1, c1 - 1]).sum() if c1 > lim[3] else -1]
-        k = int(np.argmax(edges))
-        if edges[k] <= 0:
-            break
-        if k == 0:
-            r0 += 1
-        elif k == 1:
-            r1 -= 1
-        elif k == 2:
-            c0 += 1
-        else:
-            c1 -= 1
-    return (r0, r1, c0, c1), not valid[r0:r1, c0:c1].all()
-
-
-def _resample(arr32, maps, valid, user_mask, sat_mask, roi):
-    """The resampled image, the roi to fit and the pixels to ignore (None: none)."""
-    mx32, my32 = maps
-    out = cv2.remap(arr32, mx32, my32, INTERPOLATION, borderMode=cv2.BORDER_REPLICATE)
-    roi, invalid_left = _valid_window(valid, roi)
-    bad = ~valid if invalid_left else np.zeros(valid.shape, bool)
-    for m in (user_mask, sat_mask):
-        if m is not None:
-            # a pixel is ignored when its kernel touches an ignored raw pixel
-            touch = cv2.remap(m.astype(np.float32), mx32, my32, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            bad |= cv2.dilate((touch > 0).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
-    return out, roi, (bad if bad.any() else None)
 
 
 # Measuring one resampled image ---------------------------------------------------------------
@@ -414,7 +333,7 @@ class LensResult:
     iterations : int
         Rigid measurements made.
     noise_gain : float
-        :func:`noise_gain` of the last resampling.
+        The noise gain of the last resampling (:meth:`~phasepose._resample.Resampler.noise_gain`).
     """
 
     measurement: Measurement
@@ -430,8 +349,8 @@ class LensResult:
     def calibration(self) -> CameraCalibration:
         """The lens part as a :class:`~phasepose.CameraCalibration` (with its covariance)."""
         T = self.field_map
-        return CameraCalibration(T.k1, T.k2, T.center, T.radius,
-                                 covariance=self.cov_params[np.ix_(_LENS_INDEX, _LENS_INDEX)], frames=1)
+        return CameraCalibration(T.k1, T.k2, T.center, T.radius, covariance=self.cov_params[np.ix_(_LENS_INDEX, _LENS_INDEX)],
+                                 frames=1, s1=T.prism[0], s2=T.prism[1])
 
 
 def _prepare(image, pattern, calibration, opts):
@@ -453,20 +372,18 @@ def _prepare(image, pattern, calibration, opts):
     return arr, arr.astype(np.float32), user_mask, sat_mask
 
 
-# The maps of the last few fields (a calibrated lens is the same for every frame).
+# The resamplers of the last few fields (a calibrated lens is the same for every frame).
 _MAP_CACHE: dict = {}
 _MAP_CACHE_SIZE = 4
 
 
-def _cached_maps(T: FieldMap, shape):
-    """``(maps for cv2.remap in fixed point, kernel weights at a sample of them, valid)`` of ``T``."""
-    key = (T.k1, T.k2, T.center, T.radius, T.S.tobytes(), tuple(shape))
+def _cached_resampler(T: FieldMap, shape) -> Resampler:
+    """The :class:`~phasepose._resample.Resampler` of ``T`` (its maps and what depends on them only)."""
+    key = (T.k1, T.k2, T.center, T.radius, T.prism, T.S.tobytes(), tuple(shape))
     hit = _MAP_CACHE.get(key)
     if hit is None:
-        mx32, my32, mx, my, valid = remap_maps(T, shape)
-        # the fixed-point maps OpenCV makes of float ones anyway, made once
-        fixed = cv2.convertMaps(mx32, my32, cv2.CV_16SC2)
-        hit = (fixed, kernel_weights(mx[::_GAIN_STEP, ::_GAIN_STEP], my[::_GAIN_STEP, ::_GAIN_STEP]), valid)
+        _, _, mx, my, _ = remap_maps(T, shape)
+        hit = Resampler(mx, my)
         if len(_MAP_CACHE) >= _MAP_CACHE_SIZE:
             _MAP_CACHE.pop(next(iter(_MAP_CACHE)))
         _MAP_CACHE[key] = hit
@@ -477,11 +394,15 @@ def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts
     """Resample through ``T`` (not at all for the identity) and measure: (stage, noise gain)."""
     if T.identity:
         return _measure_stage(arr, pattern, user_mask, opts, opts["roi"], field), 1.0
-    fixed, weights, valid = _cached_maps(T, arr.shape)
-    img, roi, bad = _resample(arr32, fixed, valid, user_mask, sat_mask, opts["roi"])
+    rs = _cached_resampler(T, arr.shape)
+    img, roi, bad = rs.for_fit(arr32, opts["roi"], (user_mask, sat_mask))
     st = _measure_stage(img, pattern, bad, opts, roi, field)
     omega, info = _information(st.fit)
-    return st, noise_gain(weights, omega, info)
+    gain = rs.noise_gain(omega, info)
+    # the tiles fit the raw image with this fit's components: give them the raw image's
+    # amplitudes (the kernel flattens the harmonics by a few per cent)
+    st.fit = dataclasses.replace(st.fit, amps=np.asarray(st.fit.amps, float) / rs.transfer(omega))
+    return st, gain
 
 
 def _raw_weights(st: Stage, T: FieldMap, shape, Y, user_mask, sat_mask):
@@ -556,13 +477,18 @@ def _tile_points(st: Stage, T: FieldMap, arr32, user_mask, sat_mask):
 # the corners by 0.005 px moves the centre point by ~0.0004 px at a centre 100 px off.
 LENS_TEST_Z = 5.0
 LENS_TEST_MIN_CORNER_PX = 0.005
-# ... and the nine tiles must lie on a lens and affine map: measured against the rigid or
+# ... and the nine tiles must lie on a lens and affine map, within an absolute bound or a
+# share of their misfit to the best affine map. Absolute: measured against the rigid or
 # affine fit (a plane wave over each tile), a lens moving the corners by 2 px biases a
 # corner tile of 8 periods by ~0.006 px through its curvature, so the bound is looser than
-# that of the lens path's own, converged tiles (LENS_MAX_MISFIT_PX); a field that no lens
-# describes (a pixel size varying across the field, the shared real image's) leaves them
-# 0.2 px or more off, and is not sent down the lens path at all.
+# that of the lens path's own, converged tiles (LENS_MAX_MISFIT_PX). Relative: a real
+# target's own errors (dot placement, dust) leave small tiles a few 0.01 px off any smooth map
+# (the shared real image's nine: 0.08 px from the lens map, 2.2 px from the affine one, a
+# share of 0.04; with its missing dots, decoded: 0.4 of 2.9, 0.14); with 18 numbers for 12
+# parameters the share is loose, the lens path's own tiles decide (LENS_MAX_MISFIT_SHARE).
+# This only spares the lens path's cost where the field is plainly no lens.
 LENS_TEST_MAX_MISFIT_PX = 0.03
+LENS_TEST_MAX_MISFIT_SHARE = 0.25
 _LENS_TEST_PERIODS = 8.0
 # Tiles of the 3 x 3 that must be measured, and the least share of valid pixels in each (a
 # coded target's missing dots mask up to about half of a small tile)
@@ -570,7 +496,7 @@ _LENS_TEST_MIN_TILES = 7
 _LENS_TEST_MIN_VALID = 0.25
 
 
-def lens_test(image, st: Stage, shape) -> tuple[float, float] | None:
+def lens_test(image, st: Stage, shape) -> tuple[float, float, float, float] | None:
     """The test statistic of ``field="auto"`` for a lens (comment above).
 
     Parameters
@@ -584,15 +510,15 @@ def lens_test(image, st: Stage, shape) -> tuple[float, float] | None:
 
     Returns
     -------
-    (z, corner_px, misfit_px) or None
+    (z, corner_px, misfit_px, affine_misfit_px) or None
         The z-score of the centred radial term, its displacement at the frame's corners
-        (``|k1| r_n``, px), and the rms misfit of the tiles to the whole lens and affine map
-        (its centre free) beyond their noise, px; None where the field is too small for
-        the 3 x 3 tiles.
+        (``|k1| r_n``, px), the rms misfit of the tiles to the whole lens and affine map
+        (its centre and prism free) beyond their noise, px, and that to the best affine map
+        alone, px; None where the field is too small for the 3 x 3 tiles.
     """
     rows, cols = st.region
     H, W = rows.stop - rows.start, cols.stop - cols.start
-    side = int(round(_LENS_TEST_PERIODS * 2 * math.pi / st.fit.kappa))
+    side = round(_LENS_TEST_PERIODS * 2 * math.pi / st.fit.kappa)
     if 3 * side > min(H, W):
         return None
     r0s = np.linspace(0, H - side, 3).round().astype(int)
@@ -627,11 +553,31 @@ def lens_test(image, st: Stage, shape) -> tuple[float, float] | None:
     # the same tiles fitted with the whole lens and affine map (centre free): a field that is
     # not a radial distortion leaves them far off it
     q = _tile_quadrature(tp)
-    try:
-        p, _ = fit_field_map(q, _GL_WEIGHTS, tp.positions, tp.cov, radius, lens=True)
-    except (np.linalg.LinAlgError, ValueError):
-        return z, abs(k1) * radius, math.inf
-    return z, abs(k1) * radius, _excess_rms(_model(p, q, _GL_WEIGHTS, radius) - tp.positions, tp.cov)
+    return (z, abs(k1) * radius, *_misfits(q, _GL_WEIGHTS, tp.positions, tp.cov, radius))
+
+
+def _misfits(q, wq, y, cov, radius, p=None) -> tuple[float, float]:
+    """Excess rms misfits (px) of tile points to the lens and affine map (``p``, or fitted)
+    and to the best affine map alone (inf where a fit fails)."""
+    out = []
+    for lens in (True, False):
+        try:
+            if not lens or p is None:
+                p_fit, _ = fit_field_map(q, wq, y, cov, radius, lens=lens)
+            else:
+                p_fit = p
+            out.append(_excess_rms(_model(p_fit, q, wq, radius) - y, cov))
+        except (np.linalg.LinAlgError, ValueError):
+            out.append(math.inf)
+    return out[0], out[1]
+
+
+def lens_fits(misfit: float, affine_misfit: float, bound_px: float, share: float) -> bool:
+    """Whether tiles that lie ``misfit`` px off a lens and affine map, ``affine_misfit`` px off
+    the best affine map, are described by the lens: within ``bound_px``, or within ``share``
+    of the affine misfit (the lens takes up all but ``share**2`` of the variance of the
+    field's departure from an affine map)."""
+    return math.isfinite(misfit) and (misfit <= bound_px or misfit <= share * affine_misfit)
 
 
 def lens_called_for(image, st: Stage) -> bool:
@@ -644,7 +590,7 @@ def lens_called_for(image, st: Stage) -> bool:
     arr = np.asarray(image)
     t = lens_test(arr, st, arr.shape[:2])
     return (t is not None and t[0] > LENS_TEST_Z and t[1] > LENS_TEST_MIN_CORNER_PX
-            and t[2] <= LENS_TEST_MAX_MISFIT_PX)
+            and lens_fits(t[2], t[3], LENS_TEST_MAX_MISFIT_PX, LENS_TEST_MAX_MISFIT_SHARE))
 
 
 def measure_fitted(image, pattern, options: dict) -> Measurement:
@@ -672,27 +618,38 @@ def measure_fitted(image, pattern, options: dict) -> Measurement:
         # leaves too few tiles): the affine measurement stands, as without the test
         log.warning("the field is not affine, but no lens describes it (%s): the affine model is the result", err)
         return st.measurement
-    misfit = lens_misfit(res)
-    if misfit > LENS_MAX_MISFIT_PX:
-        log.warning("the field is not affine, but a lens leaves the tiles %.3f px rms off: the affine model is the "
-                    "result", misfit)
+    misfit, affine_misfit = lens_misfits(res)
+    if not lens_fits(misfit, affine_misfit, LENS_MAX_MISFIT_PX, LENS_MAX_MISFIT_SHARE):
+        log.warning("the field is not affine, but a lens leaves the tiles %.3f px rms off (%.3f px off an affine "
+                    "map): the affine model is the result", misfit, affine_misfit)
         return st.measurement
     return res.measurement
 
 
-# Largest rms misfit of the tiles to the lens and affine map for field="auto" to report the
-# lens: beyond it the field is not a radial distortion (a pixel size that varies over the
-# field, a warped target) and the map extrapolated to the image centre is not to be
-# trusted; the lens's own tiles on the renders of examples/benchmark_lens.py fit it to a
-# few 1e-4 px.
+# Largest rms misfit of the lens path's tiles to the lens and affine map for field="auto"
+# to report the lens, absolute or as a share of their misfit to the best affine map:
+# beyond both the field is not a lens (a pixel size that varies over the field, a warped
+# target) and the map extrapolated to the image centre is not to be trusted. The lens's
+# own tiles on the renders of examples/benchmark_lens.py fit it to a few 1e-4 px; a real
+# target's own errors (dot placement, dust; not the estimator nor JPEG: docs/lens.md) leave
+# tiles of 12 periods a few 0.01 px off any smooth map (the shared real image's: 0.05 px, against 1.5-1.65 px off the best affine
+# map, a share of 0.03-0.04). A share of 0.1 asks the lens to take up 99 % of the variance
+# of the field's departure from an affine map; a field of the two quadratic terms no lens
+# makes (x^2 - y^2, -2 x y), moving the corners by 2 px, leaves a share of 0.5.
 LENS_MAX_MISFIT_PX = 0.01
+LENS_MAX_MISFIT_SHARE = 0.1
 
 
 def lens_misfit(res: LensResult) -> float:
     """RMS distance of the tiles from the lens and affine map fitted to them, px, less the
     part their own noise explains (their covariance's trace)."""
+    return lens_misfits(res)[0]
+
+
+def lens_misfits(res: LensResult) -> tuple[float, float]:
+    """:func:`lens_misfit`, and the same for the best affine map fitted to the tiles, px."""
     q, wq, y, cov = res.tile_points
-    return _excess_rms(_model(res.params, q, wq, res.field_map.radius) - y, cov)
+    return _misfits(q, wq, y, cov, res.field_map.radius, res.params)
 
 
 def _excess_rms(r: np.ndarray, cov: np.ndarray) -> float:
@@ -750,7 +707,7 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
         cov_lens = np.zeros((_N_PARAMS, _N_PARAMS))
         if calibration.covariance is not None:
             cov_lens[np.ix_(_LENS_INDEX, _LENS_INDEX)] = calibration.covariance
-        p = np.array([0, 0, 1, 0, 0, 1, *T.center, T.k1, T.k2], float)
+        p = np.array([0, 0, 1, 0, 0, 1, *T.center, T.k1, T.k2, *T.prism], float)
         if not affine:
             # the resampled image measured with the lattice fit's own field model: a tilted
             # target is affine once the lens is taken out
@@ -819,7 +776,7 @@ def lens_field_model(J: np.ndarray, T: FieldMap, cov_p: np.ndarray) -> FieldMode
     at the raw centre (um/px), its stretch, and the lens (k1, k2, centre) with its covariance."""
     lp = local_pose(J)
     lens = CameraCalibration(T.k1, T.k2, T.center, T.radius, covariance=cov_p[np.ix_(_LENS_INDEX, _LENS_INDEX)],
-                             frames=1)
+                             frames=1, s1=T.prism[0], s2=T.prism[1])
     nan2 = ((math.nan, math.nan), (math.nan, math.nan))
     return FieldModel(model="lens", jacobian_um_per_px=tuple(map(tuple, np.asarray(J, float).tolist())),
                       sigma_jacobian_um_per_px=nan2, anisotropy=lp.anisotropy, shear=lp.shear,
@@ -827,7 +784,7 @@ def lens_field_model(J: np.ndarray, T: FieldMap, cov_p: np.ndarray) -> FieldMode
 
 
 def _field_error_jacobian(p, radius, shape) -> np.ndarray:
-    """How an error of the field's parameters moves the reported pose (4 x 10).
+    """How an error of the field's parameters moves the reported pose (4 x 12).
 
     A change ``dT`` of the map moves the reported centre by its value at the raw centre
     less the similarity that the rigid fit of the resampled image takes up (fitted over
@@ -842,7 +799,7 @@ def _field_error_jacobian(p, radius, shape) -> np.ndarray:
     T0 = map_of_params(p, radius)
     E = np.zeros((4, _N_PARAMS))
     h = 1e-3
-    steps = np.array([h, h, h * 1e-3, h * 1e-3, h * 1e-3, h * 1e-3, 1e-2, 1e-2, 1e-6, 1e-6])
+    steps = np.array([h, h, h * 1e-3, h * 1e-3, h * 1e-3, h * 1e-3, 1e-2, 1e-2, 1e-6, 1e-6, 1e-6, 1e-6])
     for k in range(_N_PARAMS):
         cols = []
         for sgn in (1, -1):
@@ -862,7 +819,7 @@ def _field_error_jacobian(p, radius, shape) -> np.ndarray:
 
 @limited_blas
 def pooled_lens_fit(points, radius: float, iterations: int = 30):
-    """One lens (k1, k2, centre) over several frames, each with its own affine part.
+    """One lens (k1, k2, centre, thin prism) over several frames, each with its own affine part.
 
     Parameters
     ----------
@@ -873,29 +830,32 @@ def pooled_lens_fit(points, radius: float, iterations: int = 30):
 
     Returns
     -------
-    lens : numpy.ndarray (4,)
-        ``(k1, k2, cx, cy)``.
-    cov : numpy.ndarray (4, 4)
+    lens : numpy.ndarray (6,)
+        ``(k1, k2, cx, cy, s1, s2)``.
+    cov : numpy.ndarray (6, 6)
         Its covariance (scaled by the reduced chi-square when above 1).
     """
     F = len(points)
-    n = 4 + 6 * F
+    nl = len(_LENS_INDEX)
+    n = nl + 6 * F
     p = np.zeros(n)
     for f in range(F):
-        p[4 + 6 * f: 10 + 6 * f] = [0, 0, 1, 0, 0, 1]
+        p[nl + 6 * f: nl + 6 + 6 * f] = [0, 0, 1, 0, 0, 1]
     whit = [_whitened(pt[3]) for pt in points]
     prior_w = 1.0 / (_CENTER_PRIOR * radius)
+    lens_at = np.array(_LENS_INDEX)  # where each lens parameter sits in one frame's p
 
     def system(p):
         rows, rs = [], []
         for f, (x_d, wq, y, _) in enumerate(points):
-            q = np.concatenate([p[4 + 6 * f: 10 + 6 * f], p[2:4], p[0:2]])
+            q = np.zeros(_N_PARAMS)
+            q[:6] = p[nl + 6 * f: nl + 6 + 6 * f]
+            q[lens_at] = p[:nl]
             r = np.einsum("nij,nj->ni", whit[f], y - _model(q, x_d, wq, radius)).ravel()
             Jq = np.einsum("nij,njk->nik", whit[f], _model_jacobian(q, x_d, wq, radius)).reshape(-1, _N_PARAMS)
             A = np.zeros((len(r), n))
-            A[:, 4 + 6 * f: 10 + 6 * f] = Jq[:, :6]
-            A[:, 2:4] = Jq[:, 6:8]
-            A[:, 0:2] = Jq[:, 8:10]
+            A[:, nl + 6 * f: nl + 6 + 6 * f] = Jq[:, :6]
+            A[:, :nl] = Jq[:, lens_at]
             rows.append(A)
             rs.append(r)
         prior = np.zeros((2, n))
@@ -908,10 +868,10 @@ def pooled_lens_fit(points, radius: float, iterations: int = 30):
         A, r = system(p)
         step, *_ = np.linalg.lstsq(A, r, rcond=None)
         p += step
-        if np.max(np.abs(step[2:4])) < 1e-9 and np.max(np.abs(step[:2])) < 1e-12:
+        if np.max(np.abs(step[2:4])) < 1e-9 and np.max(np.abs(step[[0, 1, 4, 5]])) < 1e-12:
             break
     A, r = system(p)
     dof = max(len(r) - 2 - n, 1)
     chi2 = float(r[:-2] @ r[:-2]) / dof
     cov = np.linalg.inv(A.T @ A) * max(chi2, 1.0)
-    return p[[0, 1, 2, 3]], cov[:4, :4]
+    return p[:nl], cov[:nl, :nl]

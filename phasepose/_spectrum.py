@@ -28,9 +28,20 @@ from scipy.special import gammaln
 from ._errors import PatternNotFoundError
 from ._geometry import reduce_quarter_turn
 
-__all__ = ["CarrierEstimate", "find_carriers", "hann_window", "peak_threshold", "DEFAULT_FALSE_ALARM", "DEFAULT_PERIOD_RANGE",
-           "FIRST_CROP_PERIOD_PX", "WIDE_SEARCH_PERIODS", "FEW_PERIODS",
-           "WIDE_SEARCH_SHARE", "FFT_WORKERS", "set_fft_workers"]
+__all__ = [
+    "DEFAULT_FALSE_ALARM",
+    "DEFAULT_PERIOD_RANGE",
+    "FEW_PERIODS",
+    "FFT_WORKERS",
+    "FIRST_CROP_PERIOD_PX",
+    "WIDE_SEARCH_PERIODS",
+    "WIDE_SEARCH_SHARE",
+    "CarrierEstimate",
+    "find_carriers",
+    "hann_window",
+    "peak_threshold",
+    "set_fft_workers",
+]
 
 #: Threads of the carrier-search FFT (-1: all cores). One: the crops searched (at most
 #: 512 px) are too small for a second thread to repay its start-up.
@@ -388,10 +399,34 @@ def _search(image, weights, need: int, period_range_px, min_periods: float, fals
     # the strongest of the band's bins must stand out of the noise of its ring
     thr1 = peak_threshold(int(np.count_nonzero(band)), n_ring, false_alarm)
     snr1 = power[r, c] / noise
+    def power_at(fxx: float, fyy: float) -> tuple[float, int, int]:
+        # rfft half plane: use the conjugate for negative x frequencies
+        if fxx < 0:
+            fxx, fyy = -fxx, -fyy
+        cc_ = int(round(fxx * cw))
+        rr_ = int(round(fyy * ch)) % ch
+        best, br, bc = 0.0, rr_, cc_
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                r_, c_ = (rr_ + dr) % ch, cc_ + dc
+                if 0 <= c_ < power.shape[1] and power[r_, c_] > best:
+                    best, br, bc = power[r_, c_], r_, c_
+        return best, br, bc
+
+    def pair_power(rr: int, cc: int) -> float:
+        # the weaker of a bin's power and its 90-degree partner's: a square lattice has both
+        fxx, fyy = lattice_from(rr, cc)
+        return min(float(power[rr, cc]), power_at(-fyy, fxx)[0])
+
     if coarse is not None and coarse.any():
         pc = np.where(coarse, power, 0.0)
         rc, cc2 = np.unravel_index(int(np.argmax(pc)), pc.shape)
-        if pc[rc, cc2] / local_noise(fr[rc, cc2])[0] > thr1 and pc[rc, cc2] > power[r, c]:
+        # A lattice too coarse for the view outweighs its own harmonics in the band, in both
+        # of its fundamentals. On a coded target a single coarse bin can outweigh the
+        # band's strongest (the code's line structure, under heavy blur) without a partner
+        # at 90 degrees: that is no lattice, and the band's lattice is searched as usual.
+        if (pc[rc, cc2] / local_noise(fr[rc, cc2])[0] > thr1 and pc[rc, cc2] > power[r, c]
+                and pair_power(rc, cc2) > pair_power(r, c)):
             period = 1.0 / fr[rc, cc2]
             raise PatternNotFoundError(
                 f"a lattice of period ~{period:.1f} px has fewer than {min_periods} periods across "
@@ -409,20 +444,6 @@ def _search(image, weights, need: int, period_range_px, min_periods: float, fals
             f"has power ratio {snr1:.1f}, threshold {thr1:.1f}){cut}; check focus, contrast and "
             f"period_range_px={tuple(period_range_px)}"
         )
-
-    def power_at(fxx: float, fyy: float) -> tuple[float, int, int]:
-        # rfft half plane: use the conjugate for negative x frequencies
-        if fxx < 0:
-            fxx, fyy = -fxx, -fyy
-        cc_ = int(round(fxx * cw))
-        rr_ = int(round(fyy * ch)) % ch
-        best, br, bc = 0.0, rr_, cc_
-        for dr in (-1, 0, 1):
-            for dc in (-1, 0, 1):
-                r_, c_ = (rr_ + dr) % ch, cc_ + dc
-                if 0 <= c_ < power.shape[1] and power[r_, c_] > best:
-                    best, br, bc = power[r_, c_], r_, c_
-        return best, br, bc
 
     thr2 = math.log(9 / false_alarm)
     # The strongest peak is a fundamental: for square (or round) dots the harmonic
@@ -486,6 +507,6 @@ def _search(image, weights, need: int, period_range_px, min_periods: float, fals
     # (a lattice at the range's very end): a relative frequency error of 0.5 period / side.
     slack = 0.5 * period / min(ch, cw)
     if not (pmin * (1.0 - slack) <= period <= pmax * (1.0 + slack)):
-        raise PatternNotFoundError(f"lattice period {period:.2f} px is outside period_range_px={tuple(period_range_px)}")
+        raise _NoLattice(f"lattice period {period:.2f} px is outside period_range_px={tuple(period_range_px)}")
     return _Found(CarrierEstimate(kappa=kappa, theta=theta, peak_snr=float(min(snr1, snr2)), threshold=thr1),
                   min(ch, cw) / period)

@@ -15,7 +15,7 @@ The measurement stages use only the names listed here.
 
 from .affine import AffineCarrierFit, fit_affine_carriers
 from .binned import aliases_apart, binned_start
-from .fit import WEIGHTINGS, LatticeFit, carrier_snr, fit_lattice
+from .fit import WEIGHTINGS, LatticeFit, carrier_snr, fit_lattice, sample_start
 from .model import (
     Grid,
     alias_separations,
@@ -30,24 +30,25 @@ from .newton import newton_step, residual_curvature
 from .passes import component_sums, residual_rows
 
 __all__ = [
+    "WEIGHTINGS",
     "AffineCarrierFit",
-    "fit_affine_carriers",
-    "aliases_apart",
-    "binned_start",
     "Grid",
     "LatticeFit",
-    "WEIGHTINGS",
     "alias_separations",
+    "aliases_apart",
+    "binned_start",
     "carrier_snr",
     "component_bases",
     "component_frequencies",
     "component_sums",
     "edge_taper",
+    "fit_affine_carriers",
     "fit_lattice",
+    "newton_step",
     "phase_identifiable",
+    "residual_curvature",
     "residual_rows",
+    "sample_start",
     "synthesis_factors",
     "wrap_frequencies",
-    "newton_step",
-    "residual_curvature",
 ]
