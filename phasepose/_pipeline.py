@@ -51,6 +51,7 @@ from ._lattice import (
 )
 from ._measurement import DecodingInfo, FieldModel, Measurement
 from ._spectrum import CarrierEstimate, find_carriers
+from ._threads import split_rows
 from ._validate import as_grey_image, region_weights, saturation_level
 
 __all__ = [
@@ -172,6 +173,8 @@ _SETTLED = 0.5
 # time.
 _MAX_COMPONENTS = 20
 _MIN_INFO_SHARE = 0.0
+# Bytes of a block of fixed harmonics synthesised at a time (a few hundred kB: in cache).
+_FIXED_BLOCK_BYTES = 256 * 1024
 # Largest share of saturated pixels accepted.
 _MAX_SATURATED = 0.25
 # Fields of at least this many pixels start their fit on a 2 x 2 binned copy
@@ -634,27 +637,44 @@ def candidate_amplitudes(crop: CropFit, orders: np.ndarray = CANDIDATE_ORDERS) -
     sigma : float
         Their standard uncertainty under the crop fit's noise level (grey levels).
     """
-    amps, sigma, grid = _projections(crop, orders)
     if _masked(crop):
-        amps = _masked_amplitudes(crop, grid, np.asarray(orders), amps, sigma)[0]
+        amps, _, sigma = _masked_projections(crop, orders)
+        return amps, sigma
+    amps, sigma, _ = _projections(crop, orders)
     return amps, sigma
 
 
-def _projections(crop: CropFit, orders) -> tuple[np.ndarray, float, Grid]:
-    """The tapered projections of the crop on ``orders`` as amplitudes, their sigma, and the grid."""
+def _projections(crop: CropFit, orders, bases=None) -> tuple[np.ndarray, float, Grid]:
+    """The tapered projections of the crop on ``orders`` as amplitudes, their sigma, and the
+    grid (``bases``: the orders' factors over it, if already made)."""
     fit, cand, xi = crop.fit, np.asarray(orders), crop.xi
-    grid = Grid(xi[0], xi[1], crop.weights, crop.taper)
+    grid = Grid(xi[0], xi[1], crop.weights, crop.taper) if bases is None else bases.grid
+    if bases is None:
+        bases = component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers)
     # The image is mean-subtracted (and weighted): the tapered projection is the amplitude of
     # each order. Untapered, the leakage of the strong components (~a / (pi * bins away))
     # made absent orders look significant.
-    S = component_sums(crop.image, cand @ fit.phi, component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers))
+    S = component_sums(crop.image, cand @ fit.phi, bases)
     m1, m2 = grid.moments[0, 0], grid.moments2[0, 0]  # sums of t and t^2 over the pixels
     # the noise alone: a large misfit from the harmonics not yet modelled must not hide them
     return S.real / (0.5 * m1), noise_rms(fit) * math.sqrt(2.0 * m2) / m1, grid
 
 
-def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.ndarray, sigma: float) -> np.ndarray:
-    """Least-squares amplitudes of the candidates on a masked crop, from their projections.
+def _masked_projections(crop: CropFit, orders) -> tuple[np.ndarray, np.ndarray, float]:
+    """The least-squares amplitudes of ``orders`` on a masked crop (:func:`_masked_amplitudes`),
+    whether each settled, and their sigma."""
+    fit, cand = crop.fit, np.asarray(orders)
+    grid = Grid(crop.xi[0], crop.xi[1], crop.weights, crop.taper)
+    bases = component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers)
+    amps, sigma, _ = _projections(crop, cand, bases)
+    amps, settled = _masked_amplitudes(crop, grid, cand, amps, sigma, bases)
+    return amps, settled, sigma
+
+
+def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.ndarray, sigma: float,
+                       bases=None) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares amplitudes of the candidates on a masked crop, from their projections
+    (``bases``: the candidates' factors over ``grid``, if already made).
 
     Under a large mask the projections are not orthogonal: the mask's spectrum spreads each
     component, and a strong one leaks into the projection of a weak one a few tenths of a
@@ -669,25 +689,36 @@ def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.nda
     omega = component_frequencies(cand, fit.kappa, fit.theta) if fit.carriers is None else cand @ fit.carriers
     wrapped = wrap_frequencies(omega)
     min_sep = math.pi / min(crop.shape)
-    bases = component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers)
+    if bases is None:
+        bases = component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers)
+    M = bases.M
+    # The factors with the taper applied once (component_sums applies a grid's taper on
+    # every call), and the model's factors taken from them: the same numbers.
+    plain = Grid(grid.xi_x, grid.xi_y, None)
+    tapered = type(bases)(bases.col_cs * grid.tx[:, None], bases.row_cs * grid.ty[:, None], plain)
     Phi = cand @ fit.phi
     a_ref = float(np.max(np.abs(amps[:2])))
     w, m1 = crop.weights, grid.moments[0, 0]
     a0 = float(np.sum(crop.image)) / float(grid.n)
     est = amps.copy()  # the model's amplitudes (in the model) or the residual's projection (not)
     prev = est
+    chosen: dict[bytes, np.ndarray] = {}  # the strong set is mostly the same from one iteration to the next
     for _ in range(_AMPLITUDE_ITERATIONS):
         prev = est
         strong = (np.abs(est) >= _JACOBI_SNR * sigma) & (np.abs(est) >= 1e-4 * a_ref)
         strong[:2] = True
         idx = np.flatnonzero(strong)
-        idx = idx[_apart(wrapped[idx], min_sep, first=(0, 1))]
+        key = idx.tobytes()
+        if key not in chosen:
+            chosen[key] = idx[_apart(wrapped[idx], min_sep, first=(0, 1))]
+        idx = chosen[key]
         a = np.zeros(len(cand))
         a[idx] = est[idx]
-        sub = component_bases(cand[idx], fit.kappa, fit.theta, grid, fit.carriers)
+        cs = np.concatenate([idx, M + idx])
+        sub = type(bases)(bases.col_cs[:, cs], bases.row_cs[:, cs], grid)
         left, right_t = synthesis_factors(a0, a[idx], Phi[idx], sub)
         residual = crop.image - (left @ right_t) * w
-        est = a + component_sums(residual, Phi, bases).real / (0.5 * m1)
+        est = a + component_sums(residual, Phi, tapered).real / (0.5 * m1)
         a0 += float(np.sum(residual)) / float(grid.n)
     # Where the leakage is large (near-integer periods, turned lattices: up to a tenth of a
     # fundamental's amplitude in a weak harmonic's projection) the iterations contract
@@ -726,9 +757,10 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
     every = MASKED_CANDIDATE_ORDERS if masked else CANDIDATE_ORDERS
     n_side = min(crop.shape)
     omega_all = component_frequencies(every, fit.kappa, fit.theta) if fit.carriers is None else every @ fit.carriers
-    amp_all, sigma, grid = _projections(crop, every)
     if masked:
-        amp_all, settled = _masked_amplitudes(crop, grid, every, amp_all, sigma)
+        amp_all, settled, sigma = _masked_projections(crop, every)
+    else:
+        amp_all, sigma, _ = _projections(crop, every)
     K = len(CANDIDATE_ORDERS)
     cand, omega, amp = every[:K], omega_all[:K], amp_all[:K]
     complete = True
@@ -772,8 +804,7 @@ def _fixed_for(crop: CropFit, orders: np.ndarray) -> tuple[np.ndarray, np.ndarra
     selection of an earlier frame): as :func:`select_harmonics` finds them."""
     fit, every = crop.fit, MASKED_CANDIDATE_ORDERS
     omega = component_frequencies(every, fit.kappa, fit.theta) if fit.carriers is None else every @ fit.carriers
-    amps, sigma, grid = _projections(crop, every)
-    amps, settled = _masked_amplitudes(crop, grid, every, amps, sigma)
+    amps, settled, sigma = _masked_projections(crop, every)
     index = {tuple(int(v) for v in o): k for k, o in enumerate(every)}
     keep = [index[(int(a), int(b))] if (int(a), int(b)) in index else index[(-int(a), -int(b))] for a, b in orders
             if (int(a), int(b)) in index or (-int(a), -int(b)) in index]
@@ -796,7 +827,8 @@ def _fixed_harmonics(every, omega, amp, sigma: float, keep, min_sep: float, sett
 
 def remove_fixed_harmonics(image: np.ndarray, weights: np.ndarray | None, prep: Prepared, crop: CropFit,
                            model: LatticeModel) -> None:
-    """Subtract the model's fixed components (at the crop fit's phases) from a masked image, in place.
+    """Subtract the model's fixed components (at the crop fit's phases) from an image and mask
+    it: ``image = (image - fixed) * weights``, in place (one pass over the pixels).
 
     On a masked field the fit's components are not orthogonal to the harmonics it leaves out
     (:func:`_masked_amplitudes`): a harmonic aliased within the band of the mask's spectrum
@@ -806,9 +838,9 @@ def remove_fixed_harmonics(image: np.ndarray, weights: np.ndarray | None, prep: 
     Parameters
     ----------
     image : numpy.ndarray (H, W) float32
-        The prepared image times ``weights``; changed in place.
+        The prepared image (or it times ``weights``: the same result); changed in place.
     weights : numpy.ndarray (H, W) or None
-        The 0/1 weights of the fit.
+        The 0/1 weights of the fit (None: none).
     prep : Prepared
     crop : CropFit
         The crop whose fit's phases and carriers place the components.
@@ -817,23 +849,31 @@ def remove_fixed_harmonics(image: np.ndarray, weights: np.ndarray | None, prep: 
         those of the crop for the model's orders.
     """
     orders, amps = model.fixed_orders, model.fixed_amps
-    if orders is None:
-        if not _masked(crop):
-            return
+    if orders is None and _masked(crop):
         orders, amps = _fixed_for(crop, model.orders)
-    if len(orders) == 0:
+    if orders is None or len(orders) == 0:
+        if weights is not None:
+            image *= weights
         return
     fit = crop.fit
     grid = Grid(prep.xi[0], prep.xi[1], None)
     bases = component_bases(orders, fit.kappa, fit.theta, grid, fit.carriers)
     left, right_t = synthesis_factors(0.0, amps, orders @ fit.phi, bases)
-    H = image.shape[0]
-    step = max(1, (1 << 20) // max(image.shape[1], 1))  # rows per block: a few MB at a time
-    for r0 in range(0, H, step):
-        block = left[r0:r0 + step] @ right_t
-        if weights is not None:
-            block *= weights[r0:r0 + step]
-        image[r0:r0 + step] -= block
+    left, right_t = left[:, :-1], right_t[:-1]  # (the mean level's term: nil)
+    W = image.shape[1]
+    rows = max(8, _FIXED_BLOCK_BYTES // (4 * max(W, 1)))  # a block of the model stays in cache
+
+    def work(r_start, r_stop):  # the rows of one thread, by blocks, with its own buffer
+        buf = np.empty((min(rows, r_stop - r_start), W), dtype=np.float32)
+        for r0 in range(r_start, r_stop, rows):
+            r1 = min(r_stop, r0 + rows)
+            block, part = buf[:r1 - r0], image[r0:r1]
+            np.matmul(left[r0:r1], right_t, out=block)
+            part -= block
+            if weights is not None:
+                part *= weights[r0:r1]
+
+    split_rows(work, image.shape[0], W, align=rows)
 
 
 # 5. Fit the whole field --------------------------------------------------------------------------

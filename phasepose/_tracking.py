@@ -400,9 +400,8 @@ def _track_coded(image, pattern: MegarenaPattern, state: TrackState, o: dict) ->
     crop = _fit_tracked_crop(prep, start, state, o, crop_weights=w_crop, window=window)
     _check_tracked(crop.fit, start, state.fit, _half_width(prep), o["min_snr"], residual=False)
     model, kept = _harmonics(crop, state, o["harmonics"])
-    masked = prep.img
-    masked *= w  # the prepared image is not needed any more (as in the single-frame path)
-    remove_fixed_harmonics(masked, w, prep, crop, model)  # as the single-frame path does
+    masked = prep.img  # the prepared image is not needed any more (as in the single-frame path)
+    remove_fixed_harmonics(masked, w, prep, crop, model)  # masked, the fixed harmonics out, as single frames
     fit = fit_field(prep, crop, model, weighting=o["weighting"], weights=w, masked_image=masked, field=o["field"])
     _check_tracked(fit, start, state.fit, _half_width(prep), o["min_snr"])
     m = absolute_measurement(fit, pattern, decoded)
