@@ -612,11 +612,14 @@ def _masked(crop: CropFit) -> bool:
 def _apart(wrapped: np.ndarray, min_sep: float, first=()) -> list[int]:
     """Indices of frequencies (lowest first) that are each at least ``min_sep`` from those
     taken before them and from their conjugates; ``first`` are taken whatever they are."""
-    near = (alias_separations(wrapped) < min_sep).tolist()
+    near = alias_separations(wrapped) < min_sep
     taken = list(first)
+    blocked = near[taken].any(axis=0) if taken else np.zeros(len(wrapped), dtype=bool)
+    blocked[taken] = True
     for j in range(len(wrapped)):
-        if j not in taken and not any(near[j][k] for k in taken):
+        if not blocked[j]:
             taken.append(j)
+            blocked |= near[j]
     return taken
 
 
