@@ -161,6 +161,11 @@ _MIN_MASKED_SHARE = 0.05
 # sigmas) from which a candidate is iterated (below it, its own projection is kept).
 _AMPLITUDE_ITERATIONS = 4
 _JACOBI_SNR = 3.0
+# Largest change of every amplitude in an iteration (in sigmas) after which the iterations
+# stop early: the next one changes them by that times the contraction (the leakage, a few %),
+# nothing beside the significance threshold of 4 sigma. (Noise-free frames, whose sigma is
+# the rounding floor, take every iteration.)
+_CONVERGED = 0.01
 # Largest change of an amplitude in the last Jacobi iteration, as a share of it (plus its
 # sigma), for its estimate to be trusted as a fixed component: an estimate that still
 # oscillates by a fifth of itself takes out most of its harmonic; where the leakage is a
@@ -704,10 +709,9 @@ def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.nda
     w, m1 = crop.weights, grid.moments[0, 0]
     a0 = float(np.sum(crop.image)) / float(grid.n)
     est = amps.copy()  # the model's amplitudes (in the model) or the residual's projection (not)
-    prev = est
+    prev, last = est, None
     chosen: dict[bytes, np.ndarray] = {}  # the strong set is mostly the same from one iteration to the next
     for _ in range(_AMPLITUDE_ITERATIONS):
-        prev = est
         strong = (np.abs(est) >= _JACOBI_SNR * sigma) & (np.abs(est) >= 1e-4 * a_ref)
         strong[:2] = True
         idx = np.flatnonzero(strong)
@@ -715,6 +719,9 @@ def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.nda
         if key not in chosen:
             chosen[key] = idx[_apart(wrapped[idx], min_sep, first=(0, 1))]
         idx = chosen[key]
+        if last is not None and np.array_equal(idx, last) and np.max(np.abs(est - prev)) <= _CONVERGED * sigma:
+            break  # the same model, and the next iteration would move no estimate by more
+        prev, last = est, idx
         a = np.zeros(len(cand))
         a[idx] = est[idx]
         cs = np.concatenate([idx, M + idx])
