@@ -111,3 +111,26 @@ def test_fixed_harmonics_are_removed_exactly():
     # float32 synthesis of values up to 4.75 grey levels: ~1e-6 relative
     assert np.max(np.abs(image)) < 1e-4
     assert np.all(image[w == 0] == 0)
+
+
+def test_amplitude_iterations_stop_early_only_where_converged(monkeypatch):
+    # On a noisy crop the iterations stop once one moves no amplitude by _CONVERGED sigma
+    # (0.01): what the skipped ones would add is that times the contraction (a few %), so
+    # the early estimates equal the full iterations' within 0.01 sigma, and decide alike.
+    from phasepose import _pipeline
+
+    # 8 px per period, turned by 0.9 rad (the speed benchmark's view): its crop's iterations
+    # converge in three (the 6.43 px views above take all four)
+    cam = synth.Camera(shape=(512, 512), pixel_size_um=P / 8)
+    img = synth.render(PATTERN, pose_looking_at(0.42 * PATTERN.size_um, 0.58 * PATTERN.size_um, 0.9), cam, rng=5)
+    crop = decode_stages(img, PATTERN, **OPTIONS).crop
+    calls = []
+    sums = _pipeline.component_sums
+    monkeypatch.setattr(_pipeline, "component_sums", lambda *a: calls.append(1) or sums(*a))
+    early, settled, sigma = _pipeline._masked_projections(crop, MASKED_CANDIDATE_ORDERS)
+    n_early = len(calls)
+    monkeypatch.setattr(_pipeline, "_CONVERGED", 0.0)
+    full, settled_full, _ = _pipeline._masked_projections(crop, MASKED_CANDIDATE_ORDERS)
+    assert n_early < len(calls) - n_early  # it stopped early
+    assert np.max(np.abs(early - full)) <= 0.01 * sigma
+    assert np.array_equal(settled, settled_full)
