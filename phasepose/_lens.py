@@ -271,12 +271,13 @@ def _pixel_coords(shape):
 
 
 def remap_maps(T: FieldMap, shape):
-    """Source positions (columns, rows, float32) of every output pixel of ``T``, and the valid pixels."""
+    """Source positions of every output pixel of ``T`` (columns, rows; float32, then float64) and the
+    pixels whose source lies at least 3 px inside the frame below and 4 px above (a Lanczos-4
+    reach; :class:`~phasepose._resample.Resampler` finds its own window from the positions)."""
     H, W = shape
     src = _smooth_field(T.inverse, *_pixel_coords(shape))
     mx = src[..., 0] + (W - 1) / 2.0
     my = src[..., 1] + (H - 1) / 2.0
-    # the kernel reaches three pixels below and four above the source's floor
     valid = (mx >= 3) & (mx <= W - 5) & (my >= 3) & (my <= H - 5)
     return mx.astype(np.float32), my.astype(np.float32), mx, my, valid
 
