@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from scipy.interpolate import RectBivariateSpline
+from scipy.stats import norm
 
 from ._calibration import (
     CameraCalibration,
@@ -48,6 +49,7 @@ from ._patterns import MegarenaPattern
 from ._periodic import periodic_measurement, periodic_stages
 from ._threads import limited_blas
 from ._resample import Resampler
+from ._rigidity import RIGIDITY_MAX_CHI2, crop_disagreement
 from ._tiles import TilePhases, tile_phases
 from ._validate import as_grey_image, saturation_level
 
@@ -72,6 +74,7 @@ __all__ = [
     "nonrigid_part",
     "pooled_lens_fit",
     "remap_maps",
+    "rigid_fit_disputed",
     "start_map",
 ]
 
@@ -296,6 +299,7 @@ class Stage:
     weights: np.ndarray | None  # over the region, in the resampled image
     region: tuple  # (rows, cols) of the region fitted
     xi: tuple
+    crop: LatticeFit | None = None  # the central crop's fit, for the rigidity test (phasepose._rigidity)
 
 
 def measure_stage(img, pattern, mask, opts, roi, field: str = "rigid") -> Stage:
@@ -311,9 +315,10 @@ def measure_stage(img, pattern, mask, opts, roi, field: str = "rigid") -> Stage:
                           max_bit_errors=opts["max_bit_errors"], **common)
         fine = fine_fit(s, weighting=opts["weighting"], min_snr=opts["min_snr"], field=field)
         m = absolute_measurement(fine, pattern, s.decoded)
-        return Stage(m, fine, s.weights, (s.prep.rows, s.prep.cols), s.prep.xi)
-    prep, _, _, fit = periodic_stages(img, **common)
-    return Stage(periodic_measurement(fit, pattern.period_um, pattern.polarity), fit, prep.weights, (prep.rows, prep.cols), prep.xi)
+        return Stage(m, fine, s.weights, (s.prep.rows, s.prep.cols), s.prep.xi, s.crop.fit)
+    prep, crop, _, fit = periodic_stages(img, **common)
+    return Stage(periodic_measurement(fit, pattern.period_um, pattern.polarity), fit, prep.weights, (prep.rows, prep.cols),
+                 prep.xi, crop.fit)
 
 
 def _information(fit: LatticeFit):
@@ -575,10 +580,26 @@ def _test_statistic(tp: TilePhases, radius: float):
     k1 = float((cov @ (A.T @ Winv @ d.ravel()))[6])
     sigma = math.sqrt(max(float(cov[6, 6]), 0.0))
     z = abs(k1) / sigma if sigma > 0 else math.inf
+    corner = abs(k1) * radius
+    # A thin prism, r_n r^2 (s1, s2), fitted with them: an even field, which the radial term
+    # does not take up. Its chi-squared of 2 degrees of freedom is reported as the z-score
+    # of the same false-alarm rate, where it exceeds the radial one.
+    Ap = np.concatenate([A, np.zeros((2 * n, 2))], axis=1)
+    Ap[0::2, 7], Ap[1::2, 8] = radius * r2, radius * r2
+    try:
+        cov_p = np.linalg.inv(Ap.T @ Winv @ Ap)
+        s = (cov_p @ (Ap.T @ Winv @ d.ravel()))[7:]
+        chi2 = float(s @ np.linalg.solve(cov_p[7:, 7:], s))
+    except np.linalg.LinAlgError:
+        chi2 = math.nan
+    if chi2 > 0:
+        z_prism = float(norm.isf(0.5 * math.exp(-0.5 * chi2))) if chi2 < 1400 else math.sqrt(chi2)
+        if z_prism > z:
+            z, corner = z_prism, float(np.hypot(*s)) * radius
     # the same tiles fitted with the whole lens and affine map (centre free): a field that is
     # not a radial distortion leaves them far off it
     q = _tile_quadrature(tp)
-    return (z, abs(k1) * radius, *_misfits(q, _GL_WEIGHTS, tp.positions, tp.cov, radius))
+    return (z, corner, *_misfits(q, _GL_WEIGHTS, tp.positions, tp.cov, radius))
 
 
 def lens_start(image, st: Stage, shape) -> tuple[tuple[float, float, float, float] | None, np.ndarray | None]:
@@ -655,15 +676,28 @@ def lens_fits(misfit: float, affine_misfit: float, bound_px: float, share: float
 def lens_called_for(image, st: Stage) -> bool:
     """Whether ``field="auto"`` measures ``image`` through a lens: only where the lattice fit
     chose the affine model (a lens strains the field too: its radial term projects onto the
-    affine strains over any field but a centred square one, and rigid images, all but the
-    affine test's false alarms, pay nothing for the tiles), and :func:`lens_test` finds one."""
+    affine strains over most fields) or where its rigid fit does not hold over the field
+    (its central crop measures another lattice: :mod:`phasepose._rigidity`, which sees the
+    fields without an affine strain, such as a lens centred on a square frame or a thin
+    prism), so that rigid images, all but the two tests' false alarms, pay nothing for the
+    tiles; and :func:`lens_test` finds one."""
     return _lens_call(image, st)[0]
+
+
+def rigid_fit_disputed(st: Stage) -> bool:
+    """Whether ``st``'s rigid whole-field fit is contradicted by its central crop's
+    (:func:`phasepose._rigidity.crop_disagreement` above :data:`RIGIDITY_MAX_CHI2`)."""
+    if st.crop is None or st.crop is st.fit:
+        return False
+    return crop_disagreement(st.crop, st.fit) > RIGIDITY_MAX_CHI2
 
 
 def _lens_call(image, st: Stage) -> tuple[bool, np.ndarray | None, bool]:
     """:func:`lens_called_for`, the map fitted to the test's tiles (:func:`lens_start`), and
     whether the lens path's first tiles may be measured against ``st`` through it."""
-    if st.measurement.field is None or st.measurement.field.model != "affine":
+    fld = st.measurement.field
+    affine = fld is not None and fld.model == "affine"
+    if not affine and not (fld is not None and fld.model == "rigid" and rigid_fit_disputed(st)):
         return False, None, False
     arr = np.asarray(image)
     t, start = lens_start(arr, st, arr.shape[:2])

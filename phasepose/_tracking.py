@@ -424,13 +424,13 @@ def _full_path(image, pattern, o: dict) -> tuple[Measurement, TrackState]:
                           max_bit_errors=o["max_bit_errors"], **stage_opts)
         fit = fine_fit(s, weighting=o["weighting"], min_snr=o["min_snr"], field=o["field"])
         m = absolute_measurement(fit, pattern, s.decoded)
-        if o["field"] == "auto" and _through_lens(image, m, fit, s.weights, s.prep):
+        if o["field"] == "auto" and _through_lens(image, m, fit, s.weights, s.prep, s.crop.fit):
             raise _ThroughLens
         sel = _selection(s.crop, s.model, fit, o["harmonics"])
         return m, _next_state(fit, s.prep, s.decoded, s.crop, None, sel)
     prep, crop, model, fit = periodic_stages(image, **stage_opts)
     m = periodic_measurement(fit, pattern.period_um, pattern.polarity)
-    if o["field"] == "auto" and _through_lens(image, m, fit, prep.weights, prep):
+    if o["field"] == "auto" and _through_lens(image, m, fit, prep.weights, prep, crop.fit):
         raise _ThroughLens
     sel = _selection(crop, model, fit, o["harmonics"])
     return m, _next_state(fit, prep, None, crop, None, sel)
@@ -440,9 +440,9 @@ class _ThroughLens(Exception):
     """The frame is measured through a lens (``field="auto"`` found one): frame by frame."""
 
 
-def _through_lens(image, m: Measurement, fit: LatticeFit, weights, prep: Prepared) -> bool:
+def _through_lens(image, m: Measurement, fit: LatticeFit, weights, prep: Prepared, crop: LatticeFit) -> bool:
     """Whether single-frame ``measure`` would take the lens path for this frame (its test)."""
-    return lens_called_for(image, Stage(m, fit, weights, (prep.rows, prep.cols), prep.xi))
+    return lens_called_for(image, Stage(m, fit, weights, (prep.rows, prep.cols), prep.xi, crop))
 
 
 @limited_blas
