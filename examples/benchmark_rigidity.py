@@ -98,7 +98,7 @@ def section_fields(seeds):
 def section_ideal(n):
     print(f"\n== The statistic on rigid renders ({n} per row; threshold sqrt({RIGIDITY_MAX_CHI2:.0f}) = "
           f"{math.sqrt(RIGIDITY_MAX_CHI2):.2f})")
-    print("| target | frame | px per period | median | max | above the threshold |")
+    print("| target | frame | px per period | median | max | above the threshold, of those compared |")
     print("|---|---|---|---|---|---|")
     rng = np.random.default_rng(11)
     for name, pattern in (("periodic", PERIODIC), ("coded", CODED)):
@@ -108,8 +108,9 @@ def section_ideal(n):
             cam = synth.Camera(shape=shape, pixel_size_um=PERIOD_UM / ppp)
             z = np.array([disagreement(synth.render(pattern, pose_for(pattern, rng), cam, rng=s), pattern)
                           for s in range(n)])
-            print(f"| {name} | {shape[0]} x {shape[1]} | {ppp} | {np.median(z):.2f} | {z.max():.2f} | "
-                  f"{int(np.sum(z**2 > RIGIDITY_MAX_CHI2))} of {n} |")
+            # (NaN: not compared, where the crop's fit is affine)
+            print(f"| {name} | {shape[0]} x {shape[1]} | {ppp} | {np.nanmedian(z):.2f} | {np.nanmax(z):.2f} | "
+                  f"{int(np.sum(z**2 > RIGIDITY_MAX_CHI2))} of {int(np.sum(np.isfinite(z)))} |")
 
 
 def main():

@@ -570,12 +570,11 @@ def _test_statistic(tp: TilePhases, radius: float):
     A[1::2, 4], A[1::2, 5] = x[:, 0], x[:, 1]
     A[0::2, 6], A[1::2, 6] = x[:, 0] * r2, x[:, 1] * r2
     Winv = np.zeros((2 * n, 2 * n))
-    for i, c in enumerate(tp.cov):
-        Winv[2 * i:2 * i + 2, 2 * i:2 * i + 2] = np.linalg.inv(c)
-    F = A.T @ Winv @ A
     try:
-        cov = np.linalg.inv(F)
-    except np.linalg.LinAlgError:
+        for i, c in enumerate(tp.cov):
+            Winv[2 * i:2 * i + 2, 2 * i:2 * i + 2] = np.linalg.inv(c)
+        cov = np.linalg.inv(A.T @ Winv @ A)
+    except np.linalg.LinAlgError:  # (a tile without noise, as on a noise-free render: no test)
         return None
     k1 = float((cov @ (A.T @ Winv @ d.ravel()))[6])
     sigma = math.sqrt(max(float(cov[6, 6]), 0.0))

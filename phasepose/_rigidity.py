@@ -14,11 +14,15 @@ noise, and such fields do not.
 The statistic is the squared Mahalanobis distance of the crop's ``(phi1, phi2, theta,
 kappa)`` from the whole field's, in the crop fit's covariance (the whole field's own,
 about a tenth of it, is left out: the test is a little conservative). On a rigid lattice
-it is a chi-squared of 4 degrees of freedom; measured on synth renders (periodic and
-coded, 512 x 512 to 1024 x 1024, 6.4 to 14 px per period) its square root is 1.1-3.3.
-Fields that bias the centre point by 0.001 px or the pixel size by 1e-4 give square roots
-of 30 and more (a lens moving the corners of a square frame by 0.2 px: 34; a prism of
-1e-4: 84; 2 px: about 500).
+it is a chi-squared of 4 degrees of freedom; measured on periodic synth renders (512 x 512
+to 3088 x 2076, 6.5 to 37.5 px per period) its square root is 0.9-3.6. A coded target's
+crop is masked by its missing dots and fitted with fewer harmonics than the field, which
+biases it a little: up to 4.4 on coded renders of 856 x 1024 to 2048 x 2048 at 6.5 to 14.7
+px per period (7.4 once in 25 at 2048 x 2048), and 8-10 on the robot camera's 3088 x 2076
+frame at 37.5 px per period, where the crop holds 24 periods. Fields that bias the centre
+point by 0.001 px or the pixel size by 1e-4 give square roots of 30 and more (a lens moving
+the corners of a square frame by 0.2 px: 34; a prism of 1e-4: 84; 2 px: about 500).
+``python examples/benchmark_rigidity.py`` prints both.
 """
 
 from __future__ import annotations
@@ -32,10 +36,10 @@ from ._lattice import LatticeFit
 __all__ = ["RIGIDITY_MAX_CHI2", "crop_disagreement"]
 
 #: The crop's disagreement (chi-squared, 4 degrees of freedom) above which the rigid fit is
-#: not taken to hold over the field: a false alarm on a rigid lattice costs only the lens
-#: test's tiles (at this level 1e-9 of the frames for a true chi-squared; the coded
-#: renders' crops, a little biased by their missing dots, reach 11).
-RIGIDITY_MAX_CHI2 = 50.0
+#: not taken to hold over the field: its square root 15, half the smallest of the fields
+#: above and 1.5 times the largest of the coded renders' crops (a false alarm costs only
+#: the lens test's tiles).
+RIGIDITY_MAX_CHI2 = 225.0
 
 
 def crop_disagreement(crop: LatticeFit, fit: LatticeFit) -> float:
