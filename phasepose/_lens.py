@@ -87,9 +87,13 @@ _TOL_PX = 1e-4
 # the shared real image: 0.002-0.02; from the identity, 0.07). Without a previous one it is
 # the rate assumed to predict the next.
 _MAX_RATE = 0.03
-# Prior on the distortion centre, px: it only matters where the distortion is nil (k1 = k2
-# = 0, where the centre is undetermined), and is otherwise far wider than its sigma.
-_CENTER_PRIOR = 1.0  # in units of the normalising radius
+# Prior on the distortion centre (about the image centre, in units of the normalising
+# radius): it matters only where the radial terms are nil or nearly so (a thin prism alone),
+# where the centre is undetermined (a prism about another centre is the same prism plus an
+# affine map) and a wider prior lets the iteration wander off by hundreds of px and fail.
+# Elsewhere it is far wider than the centre's sigma (the shared real image: 1.2 px, its
+# centre 0.15 r_n off, pulled by 0.03 px).
+_CENTER_PRIOR = 0.1
 # Step of the coarse grid on which the resampling maps are computed exactly, px.
 _MAP_STEP = 8
 
