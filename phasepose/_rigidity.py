@@ -17,9 +17,10 @@ about a tenth of it, is left out: the test is a little conservative). On a rigid
 it is a chi-squared of 4 degrees of freedom; measured on periodic synth renders (512 x 512
 to 3088 x 2076, 6.5 to 37.5 px per period) its square root is 0.9-3.6. A coded target's
 crop is masked by its missing dots and fitted with fewer harmonics than the field, which
-biases it a little: up to 4.4 on coded renders of 856 x 1024 to 2048 x 2048 at 6.5 to 14.7
-px per period (7.4 once in 25 at 2048 x 2048), and 8-10 on the robot camera's 3088 x 2076
-frame at 37.5 px per period, where the crop holds 24 periods. Fields that bias the centre
+biases it a little: mostly up to 4.4 on coded renders of 512 x 512 to 2048 x 2048 at 6.5
+to 14.7 px per period, with rare outliers (8.5 once in 37 at 856 x 1024, 7.4 once in 25 at
+2048 x 2048), and 8-10 on the robot camera's 3088 x 2076 frame at 37.5 px per period,
+where the crop holds 24 periods. Fields that bias the centre
 point by 0.001 px or the pixel size by 1e-4 give square roots of 30 and more (a lens moving
 the corners of a square frame by 0.2 px: 34; a prism of 1e-4: 84; 2 px: about 500).
 ``python examples/benchmark_rigidity.py`` prints both.
