@@ -39,15 +39,30 @@ from ._calibration import (
     radial_jacobian,
     radial_undistort,
 )
-from ._coded import absolute_measurement, decode_stages, fine_fit
-from ._errors import PatternNotFoundError
+from ._coded import (
+    CodedStages,
+    absolute_measurement,
+    decode_stages,
+    fine_fit,
+    phase_change,
+)
+from ._errors import DecodingError, PatternNotFoundError
 from ._geometry import local_pose
 from ._lattice import LatticeFit, component_frequencies
 from ._measurement import FieldModel, Measurement
+from ._megarena import (
+    Decoded,
+    cell_indices,
+    missing_dot_weights,
+    node_fit,
+    read_cells,
+    read_window,
+)
 from ._patterns import MegarenaPattern
 from ._periodic import periodic_measurement, periodic_stages
-from ._threads import limited_blas
+from ._pipeline import check_fit, crop_window, fit_crop, prepare_image, select_harmonics
 from ._resample import Resampler
+from ._threads import limited_blas
 from ._tiles import TilePhases, tile_phases
 from ._validate import as_grey_image, saturation_level
 
@@ -296,11 +311,115 @@ class Stage:
     weights: np.ndarray | None  # over the region, in the resampled image
     region: tuple  # (rows, cols) of the region fitted
     xi: tuple
+    decoded: Decoded | None = None  # a coded target's decoded indices, to which fit's phases refer
 
 
-def measure_stage(img, pattern, mask, opts, roi, field: str = "rigid") -> Stage:
+@dataclass(frozen=True)
+class Known:
+    """What a measurement of a resampled image starts from: the lattice ``fit`` of an earlier
+    measurement (phases ``K y + phi`` over its coordinates ``y``), the map ``y = A x + b`` from
+    the coordinates ``x`` of the image to measure to those, and the decoded indices the
+    fit's phases refer to."""
+
+    fit: LatticeFit
+    decoded: Decoded
+    A: np.ndarray
+    b: np.ndarray
+
+    def predicted(self) -> LatticeFit:
+        """The rigid lattice nearest to ``fit`` seen through the map (phases continuous with
+        ``fit``'s, so that the decoded indices still refer to them)."""
+        K = self.fit.carrier_matrix() @ self.A
+        theta = math.atan2(K[0, 1] - K[1, 0], K[0, 0] + K[1, 1])
+        kappa = math.sqrt(max(float(np.linalg.det(K)), 0.0))
+        phi = np.asarray(self.fit.phi, float) + self.fit.carrier_matrix() @ self.b
+        return dataclasses.replace(self.fit, kappa=kappa, theta=theta, phi=phi, carriers=None)
+
+
+def known_of(st: Stage, p, T: FieldMap, frame=None) -> Known | None:
+    """How the lattice of ``st`` is seen in an image resampled through ``T``, where ``p``
+    (:func:`fit_field_map`'s parameters) is the map ``y = b + M L(x_d)`` from raw pixels to
+    the coordinates of ``st``'s fit and ``T = S L`` shares its lens: ``y = b + M S^-1 T(x_d)``.
+    ``frame`` ``(A0, b0)``: ``p`` maps to ``y' `` with ``y = A0 y' + b0``. None without a
+    decoded stage."""
+    if st.decoded is None:
+        return None
+    A = np.asarray(p[2:6], float).reshape(2, 2) @ np.linalg.inv(T.S)
+    b = np.asarray(p[:2], float)
+    if frame is not None:
+        A0, b0 = frame
+        A, b = A0 @ A, A0 @ b + b0
+    return Known(st.fit, st.decoded, A, b)
+
+
+# Largest share of the cells read whose presence may disagree with the decoded indices
+# carried from an earlier measurement (as a tracked frame's: a lattice placed one period off
+# disagrees on most missing dots, noise on far fewer than 1 %).
+_MAX_CELL_MISMATCH = 0.01
+
+
+def measure_known(img, pattern: MegarenaPattern, mask, opts, roi, known: Known) -> Stage | None:
+    """The rigid measurement of a resampled coded image whose lattice and decoded indices are
+    known from an earlier measurement (:class:`Known`), without the carrier search, the first
+    crop fit and the decoding; None where the cells read at the predicted places do not show
+    the dots the decoded indices predict, or the fit leaves its start: the full measurement
+    (:func:`measure_stage`) is then needed.
+
+    As a tracked frame (:mod:`phasepose._tracking`): the central crop's cells are read on the
+    predicted lattice (the code window's where the crop spans fewer than twice the code
+    depth) and must show the predicted dots; the crop is fitted from the prediction with its
+    missing dots masked, the harmonics selected on it, the whole field fitted with the
+    missing dots masked as the single-frame path does (:func:`phasepose._coded.fine_fit`).
+    """
+    start = known.predicted()
+    decoded = known.decoded
+    prep = prepare_image(img, roi, mask)
+    frac = pattern.dot_size_um / pattern.period_um
+    period = 2 * math.pi / start.kappa
+    dark = decoded.polarity == "dark"
+    nodes = node_fit(start, decoded.polarity)
+    window = crop_window(prep, period)
+    crop_cells = read_cells(prep, nodes, *window, frac, dark=dark)
+    cells = crop_cells
+    if min(r.stop - r.start for r in window) < 2 * pattern.code_depth * period:
+        cells = read_cells(prep, nodes, *read_window(prep.img.shape, period, pattern.code_depth), frac, dark=dark)
+    read = np.isfinite(cells.score)
+    expected = pattern.dot_present(*decoded.dot_indices(cells.m1, cells.m2))
+    mismatch = int(np.count_nonzero(read & ((cells.score >= 0.5) != expected)))
+    if not read.any() or mismatch > _MAX_CELL_MISMATCH * int(read.sum()):
+        log.debug("the cells read on the predicted lattice disagree with the decoding (%d of %d)", mismatch,
+                  int(read.sum()))
+        return None
+    harmonics, weighting, min_snr = opts["harmonics"], opts["weighting"], opts["min_snr"]
+    w_crop = missing_dot_weights(prep, nodes, crop_cells.m1, crop_cells.m2, crop_cells.score >= 0.5, window=window)
+    try:
+        crop = fit_crop(prep, start.kappa, start.theta, harmonics=harmonics, weighting=weighting, phi=start.phi,
+                        crop_weights=w_crop, window=window)
+        check_fit(crop.fit, min_snr)
+        crop.fit.phi = start.phi + phase_change(crop.fit.phi, start.phi, "the crop fit")
+        model = select_harmonics(crop, harmonics=harmonics)
+        nodes = node_fit(crop.fit, decoded.polarity)
+        H, W = prep.img.shape
+        m1, m2 = cell_indices(prep, nodes, slice(0, H), slice(0, W))
+        w = missing_dot_weights(prep, nodes, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
+        fine = fine_fit(CodedStages(prep, crop, model, crop.fit, decoded, w), weighting=weighting, min_snr=min_snr,
+                        field="rigid")
+    except (PatternNotFoundError, DecodingError) as err:
+        log.debug("the measurement from the predicted lattice failed (%s)", err)
+        return None
+    m = absolute_measurement(fine, pattern, decoded)
+    return Stage(m, fine, w, (prep.rows, prep.cols), prep.xi, decoded)
+
+
+def measure_stage(img, pattern, mask, opts, roi, field: str = "rigid", known: Known | None = None) -> Stage:
     """The measurement of ``img`` (raw or resampled) with the lattice fit's ``field`` model,
-    and what the tiles need of it (:class:`Stage`); ``opts`` as for :func:`lens_field`."""
+    and what the tiles need of it (:class:`Stage`); ``opts`` as for :func:`lens_field`.
+    ``known``: a rigid measurement of a coded target from a known lattice and decoding
+    (:func:`measure_known`), the full one where that fails."""
+    if known is not None and field == "rigid" and isinstance(pattern, MegarenaPattern):
+        st = measure_known(img, pattern, mask, opts, roi, known)
+        if st is not None:
+            return st
     # rigid by default: the map T takes up the affine part, what is left of the resampled
     # image is rigid
     common = {"roi": roi, "mask": mask, "period_range_px": opts["period_range_px"], "harmonics": opts["harmonics"],
@@ -311,7 +430,7 @@ def measure_stage(img, pattern, mask, opts, roi, field: str = "rigid") -> Stage:
                           max_bit_errors=opts["max_bit_errors"], **common)
         fine = fine_fit(s, weighting=opts["weighting"], min_snr=opts["min_snr"], field=field)
         m = absolute_measurement(fine, pattern, s.decoded)
-        return Stage(m, fine, s.weights, (s.prep.rows, s.prep.cols), s.prep.xi)
+        return Stage(m, fine, s.weights, (s.prep.rows, s.prep.cols), s.prep.xi, s.decoded)
     prep, _, _, fit = periodic_stages(img, **common)
     return Stage(periodic_measurement(fit, pattern.period_um, pattern.polarity), fit, prep.weights, (prep.rows, prep.cols), prep.xi)
 
@@ -385,31 +504,48 @@ def _prepare(image, pattern, calibration, opts):
     return arr, arr.astype(np.float32), user_mask, sat_mask
 
 
+class _Recent:
+    """The values of the last few keys (oldest dropped first): what depends only on a map
+    and the frame's shape is the same for every frame through one calibration."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self.items: dict = {}
+
+    def get(self, key, make):
+        hit = self.items.get(key)
+        if hit is None:
+            hit = make()
+            if len(self.items) >= self.size:
+                self.items.pop(next(iter(self.items)))
+            self.items[key] = hit
+        return hit
+
+
 # The resamplers of the last few fields (a calibrated lens is the same for every frame).
-_MAP_CACHE: dict = {}
-_MAP_CACHE_SIZE = 4
+_MAP_CACHE = _Recent(4)
 
 
 def _cached_resampler(T: FieldMap, shape) -> Resampler:
     """The :class:`~phasepose._resample.Resampler` of ``T`` (its maps and what depends on them only)."""
     key = (T.k1, T.k2, T.center, T.radius, T.prism, T.S.tobytes(), tuple(shape))
-    hit = _MAP_CACHE.get(key)
-    if hit is None:
+
+    def make():
         _, _, mx, my, _ = remap_maps(T, shape)
-        hit = Resampler(mx, my)
-        if len(_MAP_CACHE) >= _MAP_CACHE_SIZE:
-            _MAP_CACHE.pop(next(iter(_MAP_CACHE)))
-        _MAP_CACHE[key] = hit
-    return hit
+        return Resampler(mx, my)
+
+    return _MAP_CACHE.get(key, make)
 
 
-def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts, field: str = "rigid"):
-    """Resample through ``T`` (not at all for the identity) and measure: (stage, noise gain)."""
+def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts, field: str = "rigid",
+                     known: Known | None = None):
+    """Resample through ``T`` (not at all for the identity) and measure (from ``known``, where
+    given: :func:`measure_stage`): (stage, noise gain)."""
     if T.identity:
         return measure_stage(arr, pattern, user_mask, opts, opts["roi"], field), 1.0
     rs = _cached_resampler(T, arr.shape)
     img, roi, bad = rs.for_fit(arr32, opts["roi"], (user_mask, sat_mask))
-    st = measure_stage(img, pattern, bad, opts, roi, field)
+    st = measure_stage(img, pattern, bad, opts, roi, field, known)
     omega, info = _information(st.fit)
     gain = rs.noise_gain(omega, info)
     # the tiles fit the raw image with this fit's components: give them the raw image's
@@ -831,21 +967,24 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
             return LensResult(m, T, p, cov_lens, None, None, 1, gain)
     previous = math.inf
     n_measured = 0
+    known = None  # what the next rigid measurement starts from (none: the full one)
     p_T = np.array([0, 0, *T.S.ravel(), *T.center, T.k1, T.k2, *T.prism], float)  # T's parameters
     if start is not None and calibration is None and not start_pass:
         T, p = start_map(start[0], start[1].fit, radius)
+        known = known_of(start[1], start[0], T)
         p_T = p.copy()
     elif start is not None and calibration is None:
-        T, p, cov_p, tiles, pts, previous = _start_pass(start, arr32, user_mask, sat_mask, radius)
+        T, p, cov_p, tiles, pts, previous, frame = _start_pass(start, arr32, user_mask, sat_mask, radius)
         p_T = np.array([0, 0, *T.S.ravel(), *T.center, T.k1, T.k2, *T.prism], float)
         T = map_of_params(p, radius)
+        known = known_of(start[1], p, T, frame)
         if previous * _MAX_RATE < tol_px or _negligible(_MAX_RATE, p, p_T, cov_p, radius, (H, W)):
-            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
+            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, known=known)
             m = _raw_centre_measurement(st, T, gain, p, cov_p, pattern, (H, W))
             return LensResult(m, T, p, cov_p, tiles, pts, 1, gain)
         p_T = p.copy()
     for it in range(1, max_iter + 1):
-        st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
+        st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, known=known)
         n_measured += 1
         tiles, pts = _tile_points(st, T, arr32, user_mask, sat_mask)
         p0 = None if p is None else np.array([0, 0, 1, 0, 0, 1, *p[6:]], float)
@@ -859,10 +998,11 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
         if change < tol_px:
             break
         T = T_new
+        known = known_of(st, p, T)
         rate = change / previous if math.isfinite(previous) else _MAX_RATE
         if (change * rate < tol_px or _negligible(rate, p, p_T, cov_p, radius, (H, W))) and it < max_iter:
             # the next correction would be negligible: the last measurement, through T_new
-            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
+            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, known=known)
             n_measured += 1
             break
         previous, p_T = change, p.copy()
@@ -873,8 +1013,8 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
 def _start_pass(start, arr32, user_mask, sat_mask, radius: float):
     """The first pass of tiles, against the raw image's own lattice fit seen through the
     start's lens and affine map (no rigid measurement): ``(T_start, p, cov_p, tiles,
-    tile points, correction px)``, ``p`` and the tile points in the coordinates of the
-    map to resample with (``y' = A (y - b)``, ``A = (s Q)^-1 K`` of the polar
+    tile points, correction px, (A^-1, b))``, ``p`` and the tile points in the coordinates of
+    the map to resample with (``y' = A (y - b)``, ``A = (s Q)^-1 K`` of the polar
     decomposition ``K M = s Q S``: a linear change of the data, refitted)."""
     p_start, st0 = start
     T0, _ = start_map(p_start, st0.fit, radius)
@@ -884,13 +1024,14 @@ def _start_pass(start, arr32, user_mask, sat_mask, radius: float):
     K = st0.fit.carrier_matrix()
     s, Q, _ = _polar(K @ p[2:6].reshape(2, 2))
     A = np.linalg.inv(s * Q) @ K
-    pts = (q, wq, (y - p[:2]) @ A.T, np.einsum("ij,njk,lk->nil", A, cov, A))
+    b = p[:2].copy()
+    pts = (q, wq, (y - b) @ A.T, np.einsum("ij,njk,lk->nil", A, cov, A))
     _, p0 = start_map(p, st0.fit, radius)
     p, cov_p = fit_field_map(*pts, radius, p0=p0)
     nonrigid, _ = nonrigid_part(map_of_params(p, radius), T0, tiles.centers)
     change = float(np.max(np.hypot(*nonrigid.T)))
     log.debug("lens start: correction %.3g px", change)
-    return T0, p, cov_p, tiles, pts, change
+    return T0, p, cov_p, tiles, pts, change, (np.linalg.inv(A), b)
 
 
 # The next correction is negligible where it would move the reported pose (centre,
@@ -962,7 +1103,23 @@ def lens_field_model(J: np.ndarray, T: FieldMap, cov_p: np.ndarray) -> FieldMode
                       tilt_rad=lp.tilt, tilt_direction_rad=lp.tilt_direction, lens=lens)
 
 
+# The error Jacobians of the last few fields (a calibration's is the same for every frame).
+_ERROR_JACOBIANS = _Recent(8)
+
+
 def _field_error_jacobian(p, radius, shape) -> np.ndarray:
+    """:func:`_error_jacobian` of the field ``p``, made once per field and frame shape (read-only)."""
+    p = np.asarray(p, float)
+
+    def make():
+        E = _error_jacobian(p, radius, shape)
+        E.flags.writeable = False
+        return E
+
+    return _ERROR_JACOBIANS.get((p.tobytes(), float(radius), tuple(shape)), make)
+
+
+def _error_jacobian(p, radius, shape) -> np.ndarray:
     """How an error of the field's parameters moves the reported pose (4 x 12).
 
     A change ``dT`` of the map moves the reported centre by its value at the raw centre
