@@ -17,6 +17,7 @@ import pytest
 from conftest import sample_data_dir
 
 import phasepose
+from phasepose import _lens
 from phasepose._calibrate import lens_options
 from phasepose._calibration import (
     half_diagonal,
@@ -162,13 +163,17 @@ def test_periodic_through_lens_and_affine(lens_center, shear, aniso):
     assert -math.pi / 4 < m.theta_rad <= math.pi / 4 and not m.absolute
 
 
-def test_coded_through_lens_decodes_and_measures():
+def _coded_lens_render():
     shape = (448, 512)
     lc = (-90.0, 40.0)
     k1 = lr.lens_for_corner_shift(2.0, shape, lc)
     fld = lr.Field(center_um=(40_123.4, 35_678.9), theta=1.9, pixel_um=1.0, strain=lr.strain(0.004, -0.002, 1.0),
                    k1=k1, lens_center_px=lc)
-    img = lr.render(CODED, fld, shape, noise=20.0, rng=2)
+    return lr.render(CODED, fld, shape, noise=20.0, rng=2), fld, shape, k1, lc
+
+
+def test_coded_through_lens_decodes_and_measures():
+    img, fld, shape, k1, lc = _coded_lens_render()
     res = lens_field(img, CODED, options=lens_options(CODED, {}))
     m = res.measurement
     err, dth = _centre_error_px(m, fld, shape)
@@ -346,3 +351,89 @@ def test_default_finds_the_lens_of_synth_renders_and_stacks_follow_it():
         assert np.hypot(*d) < 0.003 and abs(m.theta_rad - truth.theta_rad) < 20e-6
         assert abs(m.field.lens_k1 - lens.k1) < 5 * math.sqrt(m.field.lens.covariance[0, 0])
         assert res.table["field_model"][i] == "lens" and res.table["x_um"][i] == m.x_um
+
+
+def test_a_calibration_makes_its_error_jacobian_once_and_frames_stay_the_same(monkeypatch):
+    shape = (320, 384)
+    lc = (30.0, -20.0)
+    k1 = lr.lens_for_corner_shift(2.0, shape, lc)
+    fld = lr.Field(center_um=(1.7, -2.2), theta=-0.15, pixel_um=1.0, k1=k1, lens_center_px=lc)
+    img = lr.render(PERIODIC, fld, shape, noise=20.0, rng=5)
+    cal = phasepose.CameraCalibration(k1=k1, center_px=lc, shape_px=shape, covariance=np.diag([1e-8] * 6))
+    calls = []
+    fresh = _lens._error_jacobian
+
+    def counted(*a):
+        calls.append(a)
+        return fresh(*a)
+
+    monkeypatch.setattr(_lens, "_error_jacobian", counted)
+    monkeypatch.setattr(_lens, "_ERROR_JACOBIANS", _lens._Recent(8))
+    m1 = phasepose.measure(img, PERIODIC, calibration=cal)
+    res = phasepose.measure_stack(np.array([img, img + 1.0, img]), PERIODIC, calibration=cal, unwrap=False)
+    assert len(calls) == 1  # four frames through one calibration: one Jacobian
+    # the kept one is the fresh computation (read-only), and the frames' results are those of a
+    # fresh computation: the same image gives the same pose and sigmas, bit for bit
+    (p, radius, shp), = calls
+    E = _lens._field_error_jacobian(p, radius, shp)
+    assert not E.flags.writeable and np.array_equal(E, fresh(p, radius, shp))
+    m2 = phasepose.measure(img, PERIODIC, calibration=cal)
+    assert (m2.x_um, m2.y_um, m2.theta_rad, m2.sigma_x_um, m2.sigma_theta_rad) == (
+        m1.x_um, m1.y_um, m1.theta_rad, m1.sigma_x_um, m1.sigma_theta_rad)
+    assert res.table["x_um"][2] == m1.x_um and res.table["sigma_x_um"][2] == m1.sigma_x_um
+
+
+def _coded_stage(shape=(448, 512), rng=2):
+    fld = lr.Field(center_um=(40_123.4, 35_678.9), theta=1.9, pixel_um=1.0)
+    img = lr.render(CODED, fld, shape, noise=20.0, rng=rng)
+    opts = lens_options(CODED, {})
+    return img, opts, _lens.measure_stage(img, CODED, None, opts, None)
+
+
+def test_a_known_lattice_and_decoding_are_checked_before_they_are_used():
+    img, opts, st = _coded_stage()
+    m0 = st.measurement
+    # the lattice as it is: the measurement from it is the full one's, within a small
+    # fraction of its sigma (the crop fitted from the prediction, not from the carriers;
+    # a tracked frame differs from its single-frame measurement by up to 0.05 sigma,
+    # docs/benchmarks.md, "Tracked stacks")
+    known = _lens.Known(st.fit, st.decoded, np.eye(2), np.zeros(2))
+    kn = _lens.measure_known(img, CODED, None, opts, None, known)
+    assert kn is not None
+    m = kn.measurement
+    assert (m.decoding.row_index, m.decoding.col_index) == (m0.decoding.row_index, m0.decoding.col_index)
+    assert abs(m.x_um - m0.x_um) < 0.05 * m0.sigma_x_um and abs(m.y_um - m0.y_um) < 0.05 * m0.sigma_y_um
+    assert abs(m.theta_rad - m0.theta_rad) < 0.05 * m0.sigma_theta_rad
+    # predicted one period off along either axis (the cells then disagree with the decoded
+    # indices), or 0.4 period off (the cells are read between the dots and the crop fit
+    # leaves its start by more than a quarter period): never trusted
+    period = 2 * math.pi / st.fit.kappa
+    K = st.fit.carrier_matrix()
+    for shift in (period * K[0] / st.fit.kappa, period * K[1] / st.fit.kappa, -period * K[1] / st.fit.kappa,
+                  0.4 * period * K[0] / st.fit.kappa):
+        assert _lens.measure_known(img, CODED, None, opts, None, _lens.Known(st.fit, st.decoded, np.eye(2), shift)) is None
+    # ... and the stage falls back to the full measurement, which decodes afresh
+    off = _lens.Known(st.fit, st.decoded, np.eye(2), period * K[0] / st.fit.kappa)
+    again = _lens.measure_stage(img, CODED, None, opts, None, known=off).measurement
+    assert (again.x_um, again.y_um) == (m0.x_um, m0.y_um)
+
+
+def test_the_lens_path_remeasures_from_what_it_knows(monkeypatch):
+    img = _coded_lens_render()[0]
+    used = []
+    known = _lens.measure_known
+
+    def counted(*a, **k):
+        st = known(*a, **k)
+        used.append(st is not None)
+        return st
+
+    monkeypatch.setattr(_lens, "measure_known", counted)
+    m = phasepose.measure(img, CODED)
+    assert m.field.model == "lens" and used and all(used)
+    # against the full measurement at every step
+    monkeypatch.setattr(_lens, "measure_known", lambda *a, **k: None)
+    m_full = phasepose.measure(img, CODED)
+    assert abs(m.x_um - m_full.x_um) < 0.1 * m.sigma_x_um and abs(m.y_um - m_full.y_um) < 0.1 * m.sigma_y_um
+    assert abs(m.theta_rad - m_full.theta_rad) < 0.1 * m.sigma_theta_rad
+    assert m.sigma_x_um == pytest.approx(m_full.sigma_x_um, rel=0.01)
