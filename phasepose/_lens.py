@@ -131,6 +131,10 @@ class FieldMap:
     def jacobian(self, x_d) -> np.ndarray:
         return self.S @ radial_jacobian(x_d, self.k1, self.k2, self.center, self.radius, self.prism)
 
+    def grid(self, xs, ys) -> np.ndarray:
+        """:meth:`forward` at every pixel of the grid ``xs x ys`` (H, W, 2)."""
+        return _lens_affine_grid(self.k1, self.k2, self.center, self.radius, self.prism, self.S, (0.0, 0.0), xs, ys)
+
     @property
     def identity(self) -> bool:
         return (self.k1 == 0 and self.k2 == 0 and self.prism[0] == 0 and self.prism[1] == 0
@@ -278,6 +282,33 @@ def _smooth_field(fun, xs, ys):
     gy = np.linspace(ys[0] - 1, ys[-1] + 1, max(4, len(ys) // _MAP_STEP + 2))
     coarse = fun(np.stack(np.meshgrid(gx, gy), axis=-1))
     return np.stack([RectBivariateSpline(gy, gx, coarse[..., k])(ys, xs) for k in (0, 1)], axis=-1)
+
+
+def _lens_affine_grid(k1, k2, center, radius, prism, A, b, xs, ys) -> np.ndarray:
+    """``b + A L(x)`` (``L`` the lens, :func:`~phasepose._calibration.radial_undistort`) at every
+    pixel ``x`` of the grid ``xs x ys``: (H, W, 2), px. The closed form, its radius separable
+    in the two axes (a few passes over the grid)."""
+    cx, cy = float(center[0]), float(center[1])
+    dx, dy = np.asarray(xs, float) - cx, np.asarray(ys, float) - cy
+    r2 = np.add.outer(dy * dy / radius**2, dx * dx / radius**2)
+    f = k2 * r2
+    f += k1
+    f *= r2
+    f += 1.0
+    lx = f * dx[None, :]
+    ly = f * dy[:, None]
+    lx += cx
+    ly += cy
+    if prism[0] or prism[1]:
+        lx += (radius * float(prism[0])) * r2
+        ly += (radius * float(prism[1])) * r2
+    A = np.asarray(A, float)
+    out = np.empty((len(ys), len(xs), 2))
+    for i in (0, 1):
+        np.multiply(lx, A[i, 0], out=out[..., i])
+        out[..., i] += A[i, 1] * ly
+        out[..., i] += float(b[i])
+    return out
 
 
 def _pixel_coords(shape):
@@ -599,7 +630,7 @@ def _tile_points(st: Stage, T, arr32, user_mask, sat_mask, raw_stage: bool = Fal
     (``raw_stage``: ``st`` is a measurement of the raw image, its weights are the raw
     pixels')."""
     rows, cols = st.region
-    Y = None if T.identity else _smooth_field(T.forward, *_pixel_coords(arr32.shape))  # T at every pixel
+    Y = None if T.identity else T.grid(*_pixel_coords(arr32.shape))  # T at every pixel
     w = _raw_weights(st, FieldMap() if raw_stage else T, arr32.shape, Y, user_mask, sat_mask)
     img = arr32[rows, cols].astype(float)
     if w is not None:
@@ -688,8 +719,8 @@ def _test_tiles(image, st: Stage) -> TilePhases | None:
     return tp
 
 
-def _test_statistic(tp: TilePhases, radius: float):
-    """:func:`lens_test`'s statistic of its tiles."""
+def _test_statistic(tp: TilePhases, radius: float, p=None):
+    """:func:`lens_test`'s statistic of its tiles (``p``: their lens and affine map, if fitted)."""
     x = tp.centers
     d = tp.positions - x  # displacements from the fit's map, px
     r2 = (x**2).sum(axis=1) / radius**2
@@ -714,7 +745,7 @@ def _test_statistic(tp: TilePhases, radius: float):
     # the same tiles fitted with the whole lens and affine map (centre free): a field that is
     # not a radial distortion leaves them far off it
     q = _tile_quadrature(tp)
-    return (z, abs(k1) * radius, *_misfits(q, _GL_WEIGHTS, tp.positions, tp.cov, radius))
+    return (z, abs(k1) * radius, *_misfits(q, _GL_WEIGHTS, tp.positions, tp.cov, radius, p))
 
 
 def lens_start(image, st: Stage, shape) -> tuple[tuple[float, float, float, float] | None, np.ndarray | None]:
@@ -725,15 +756,16 @@ def lens_start(image, st: Stage, shape) -> tuple[tuple[float, float, float, floa
     tp = _test_tiles(image, st)
     if tp is None:
         return None, None
-    stat = _test_statistic(tp, half_diagonal(shape))
-    if stat is None:
-        return None, None
     radius = half_diagonal(shape)
     try:
         p, _ = fit_field_map(_tile_quadrature(tp), _GL_WEIGHTS, tp.positions, tp.cov, radius)
     except (np.linalg.LinAlgError, ValueError):
-        return stat, None
-    return stat, np.array(p, float)
+        p = None
+    # (the statistic's lens and affine misfit is that of the same fit)
+    stat = _test_statistic(tp, radius, p)
+    if stat is None:
+        return None, None
+    return stat, None if p is None else np.array(p, float)
 
 
 def start_map(p, fit: LatticeFit, radius: float) -> tuple[FieldMap, np.ndarray]:
@@ -762,6 +794,11 @@ class _LensAffineMap:
     def jacobian(self, x_d) -> np.ndarray:
         p = self.p
         return p[2:6].reshape(2, 2) @ radial_jacobian(x_d, p[8], p[9], p[6:8], self.radius, p[10:12])
+
+    def grid(self, xs, ys) -> np.ndarray:
+        """:meth:`forward` at every pixel of the grid ``xs x ys`` (H, W, 2)."""
+        p = self.p
+        return _lens_affine_grid(p[8], p[9], p[6:8], self.radius, p[10:12], p[2:6].reshape(2, 2), p[:2], xs, ys)
 
 
 def _misfits(q, wq, y, cov, radius, p=None) -> tuple[float, float]:

@@ -437,3 +437,13 @@ def test_the_lens_path_remeasures_from_what_it_knows(monkeypatch):
     assert abs(m.x_um - m_full.x_um) < 0.1 * m.sigma_x_um and abs(m.y_um - m_full.y_um) < 0.1 * m.sigma_y_um
     assert abs(m.theta_rad - m_full.theta_rad) < 0.1 * m.sigma_theta_rad
     assert m.sigma_x_um == pytest.approx(m_full.sigma_x_um, rel=0.01)
+
+
+def test_maps_on_the_pixel_grid_are_their_closed_forms():
+    xs, ys = np.arange(37) - 18.0 + 0.25, np.arange(29) * 7.0 - 90.0
+    pts = np.stack(np.meshgrid(xs, ys), axis=-1)
+    T = FieldMap(-0.02, 1e-4, (-55.0, -80.0), 667.0, np.array([[1.001, 0.0007], [0.0007, 0.999]]), (-1e-3, 2e-3))
+    np.testing.assert_allclose(T.grid(xs, ys), T.forward(pts), rtol=0, atol=1e-11)
+    p = np.array([0.3, -0.2, 1.001, 0.002, -0.001, 0.998, -55.0, -80.0, -0.02, 1e-4, -1e-3, 2e-3])
+    L = _lens._LensAffineMap(p, 667.0)
+    np.testing.assert_allclose(L.grid(xs, ys), L.forward(pts), rtol=0, atol=1e-11)
