@@ -342,6 +342,13 @@ def real_image():
     return cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.exists() else None
 
 
+def real_calibration(real):
+    """The shared real image's lens as estimated from the image itself, as a calibration."""
+    est = _lens.lens_field(real, CODED, options=lens_options(CODED, {})).calibration
+    return phasepose.CameraCalibration(est.k1, est.k2, est.center_px, est.radius_px, shape_px=real.shape,
+                                       covariance=est.covariance, s1=est.s1, s2=est.s2)
+
+
 def section_speed(shape, reps, frames=8):
     from threadpoolctl import threadpool_limits
 
@@ -369,13 +376,16 @@ def section_speed(shape, reps, frames=8):
     }
     real = real_image()
     if real is not None:
-        # its lens as estimated from the image itself, then used as a calibration
-        est = _lens.lens_field(real, CODED, options=lens_options(CODED, {})).calibration
-        cal_real = phasepose.CameraCalibration(est.k1, est.k2, est.center_px, est.radius_px, shape_px=real.shape)
+        # its lens as estimated from the image itself (radial, prism, covariance), then used as
+        # a calibration
+        cal_real = real_calibration(real)
         r32 = real.astype(np.float32)
+        opts = lens_options(CODED, {})
         fns["rfft2, real image"] = lambda: sfft.rfft2(r32, workers=1)
         fns["measure, real image (default)"] = lambda: phasepose.measure(real, CODED)
         fns["measure through a calibration, real image"] = lambda: phasepose.measure(real, CODED, calibration=cal_real)
+        fns["the lattice fit of the real image alone (field='auto', no lens test)"] = lambda: _lens.measure_stage(
+            real, CODED, None, opts, None, field="auto")
     stack = np.repeat(img[None], frames, axis=0)
     fns[f"measure_stack(calibration=...), {frames} frames, per frame"] = lambda: phasepose.measure_stack(
         stack, CODED, calibration=cal, unwrap=False)
@@ -670,15 +680,32 @@ class _StageClock:
             setattr(_lens, name, fun)
 
 
+def _over_rfft2(fn, f32):
+    """The wall time of ``fn()`` over that of one float32 ``scipy.fft.rfft2`` of ``f32`` (one
+    worker), the smaller of two timed just before and just after it; and that time, s."""
+    t0 = time.perf_counter()
+    sfft.rfft2(f32, workers=1)
+    ref = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    fn()
+    total = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sfft.rfft2(f32, workers=1)
+    ref = min(ref, time.perf_counter() - t0)
+    return total / ref, ref
+
+
 def section_lens_time(reps):
     print(f"\n== 8. Time of the lens estimate (single thread: OPENBLAS_NUM_THREADS=1 as run; medians of {reps} "
-          "interleaved repeats, over one float32 rfft2 of the image)")
+          "repeats, each over one float32 scipy.fft.rfft2 of the image, workers=1, timed just before and after)")
     shape = (856, 1024)
     lc = (-60.0, -65.0)
     k1 = lr.lens_for_corner_shift(2.0, shape, lc)
     fld = lr.Field(center_um=(40_000.0, 30_000.0), theta=0.3, pixel_um=1.0, k1=k1, lens_center_px=lc,
                    strain=lr.strain(0.005, 0.0, 1.0))
     render = lr.render(CODED, fld, shape, noise=NOISE, rng=1)
+    ideal = lr.render(CODED, lr.Field(center_um=(40_000.0, 30_000.0), theta=0.3, pixel_um=1.0), shape, noise=NOISE,
+                      rng=1)
     cal = phasepose.CameraCalibration(k1=k1, center_px=lc, shape_px=shape)
     images = [("lens render, coded, 9 px/period", render)]
     real = _real_image()
@@ -692,43 +719,41 @@ def section_lens_time(reps):
         m = phasepose.measure(img, CODED)
         ratios, parts = [], []
         for _ in range(reps):
-            t0 = time.perf_counter()
-            np.fft.rfft2(f32)
-            ref = time.perf_counter() - t0
             with _StageClock() as clock:
-                t0 = time.perf_counter()
-                phasepose.measure(img, CODED)
-                total = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            np.fft.rfft2(f32)
-            ref = min(ref, time.perf_counter() - t0)
-            ratios.append(total / ref)
+                ratio, ref = _over_rfft2(lambda img=img: phasepose.measure(img, CODED), f32)
+            ratios.append(ratio)
             tm = clock.times
             # _measure_through calls measure_stage: the first measure_stage is the lattice fit
-            first = tm["measure_stage"][0]
+            first, test = tm["measure_stage"][0], sum(tm.get("_lens_call", []))
             through, tiles = tm.get("_measure_through", []), tm.get("_tile_points", [])
-            rest = total - first - sum(tm.get("_lens_call", [])) - sum(through) - sum(tiles)
-            parts.append([first / ref, sum(tm.get("_lens_call", [])) / ref,
-                          np.mean(through) / ref if through else math.nan,
+            rest = ratio * ref - first - test - sum(through) - sum(tiles)
+            parts.append([first / ref, test / ref, np.mean(through) / ref if through else math.nan,
                           np.mean(tiles) / ref if tiles else math.nan, rest / ref, len(through), len(tiles)])
         pm = np.median(np.array(parts), axis=0)
         print(f"| {name} | {np.median(ratios):.1f} | {m.field.model} | {int(pm[5])} | {int(pm[6])} | {pm[0]:.1f} | "
               f"{pm[1]:.1f} | {pm[2]:.1f} | {pm[3]:.1f} | {pm[4]:.1f} |")
-    f32 = render.astype(np.float32)
-    phasepose.measure(render, CODED, calibration=cal)  # the maps, made once per calibration
-    ratios = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        np.fft.rfft2(f32)
-        ref = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        phasepose.measure(render, CODED, calibration=cal)
-        total = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        np.fft.rfft2(f32)
-        ratios.append(total / min(ref, time.perf_counter() - t0))
-    print(f"  measure through a calibration (the lens render): {np.median(ratios):.1f} x rfft2 (one resampling and "
-          "one rigid measurement: no tiles)")
+    # the coded measurement of each kind of image, and the lattice fit alone (where the
+    # real image's own fit is compared)
+    rows = [("ideal render (no lens), default measure", ideal, lambda: phasepose.measure(ideal, CODED)),
+            ("lens render through a calibration", render, lambda: phasepose.measure(render, CODED, calibration=cal))]
+    if real is not None:
+        cal_real = real_calibration(real)
+        opts = lens_options(CODED, {})
+        rows += [("real image, default measure", real, lambda: phasepose.measure(real, CODED)),
+                 ("real image through its calibration", real,
+                  lambda: phasepose.measure(real, CODED, calibration=cal_real)),
+                 ("real image, the lattice fit alone (field='auto', the lens test left out)", real,
+                  lambda: _lens.measure_stage(real, CODED, None, opts, None, field="auto"))]
+    print("\n| coded measurement, 856 x 1024 px | over one rfft2 (median) |")
+    print("|---|---|")
+    for _, _, fn in rows:  # (the maps and a calibration's error Jacobian are made once)
+        fn()
+    ratios = {name: [] for name, _, _ in rows}
+    for _ in range(reps):  # interleaved
+        for name, img, fn in rows:
+            ratios[name].append(_over_rfft2(fn, np.asarray(img, np.float32))[0])
+    for name, _, _ in rows:
+        print(f"| {name} | {np.median(ratios[name]):.1f} |")
 
 
 def main(argv=None):

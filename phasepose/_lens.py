@@ -553,28 +553,31 @@ class _Recent:
         return hit
 
 
-# The resamplers of the last few fields (a calibrated lens is the same for every frame).
+# The resamplers of the last few calibrations' fields (a calibrated lens is the same for every
+# frame); the lens path's own fields, each used once, are not kept, so that they never push
+# a calibration's out.
 _MAP_CACHE = _Recent(4)
 
 
-def _cached_resampler(T: FieldMap, shape) -> Resampler:
-    """The :class:`~phasepose._resample.Resampler` of ``T`` (its maps and what depends on them only)."""
+def _cached_resampler(T: FieldMap, shape, keep: bool = False) -> Resampler:
+    """The :class:`~phasepose._resample.Resampler` of ``T`` (its maps and what depends on them
+    only), kept for the next frames where ``keep`` (a calibration's field)."""
     key = (T.k1, T.k2, T.center, T.radius, T.prism, T.S.tobytes(), tuple(shape))
 
     def make():
         _, _, mx, my, _ = remap_maps(T, shape)
         return Resampler(mx, my)
 
-    return _MAP_CACHE.get(key, make)
+    return _MAP_CACHE.get(key, make) if keep else make()
 
 
 def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts, field: str = "rigid",
-                     known: Known | None = None):
-    """Resample through ``T`` (not at all for the identity) and measure (from ``known``, where
-    given: :func:`measure_stage`): (stage, noise gain)."""
+                     known: Known | None = None, keep: bool = False):
+    """Resample through ``T`` (not at all for the identity; its maps kept where ``keep``) and
+    measure (from ``known``, where given: :func:`measure_stage`): (stage, noise gain)."""
     if T.identity:
         return measure_stage(arr, pattern, user_mask, opts, opts["roi"], field), 1.0
-    rs = _cached_resampler(T, arr.shape)
+    rs = _cached_resampler(T, arr.shape, keep)
     img, roi, bad = rs.for_fit(arr32, opts["roi"], (user_mask, sat_mask))
     st = measure_stage(img, pattern, bad, opts, roi, field, known)
     omega, info = _information(st.fit)
@@ -999,8 +1002,8 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
         if not affine:
             # the resampled image measured with the lattice fit's own field model: a tilted
             # target is affine once the lens is taken out
-            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, stage_field)
-            m = _raw_centre_measurement(st, T, gain, p, cov_lens, pattern, (H, W))
+            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, stage_field, keep=True)
+            m = _raw_centre_measurement(st, T, gain, p, cov_lens, pattern, (H, W), keep=True)
             return LensResult(m, T, p, cov_lens, None, None, 1, gain)
     previous = math.inf
     n_measured = 0
@@ -1021,7 +1024,9 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
             return LensResult(m, T, p, cov_p, tiles, pts, 1, gain)
         p_T = p.copy()
     for it in range(1, max_iter + 1):
-        st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, known=known)
+        # (a calibration's own field first: its maps are kept for the next frames)
+        st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, known=known,
+                                    keep=calibration is not None and it == 1)
         n_measured += 1
         tiles, pts = _tile_points(st, T, arr32, user_mask, sat_mask)
         p0 = None if p is None else np.array([0, 0, 1, 0, 0, 1, *p[6:]], float)
@@ -1087,8 +1092,10 @@ def _negligible(rate: float, p, p_T, cov_p, radius: float, shape) -> bool:
     return bool(np.all(step < _NEGLIGIBLE_SIGMA * sigma))
 
 
-def _raw_centre_measurement(st: Stage, T: FieldMap, gain: float, p, cov_p, pattern, shape) -> Measurement:
-    """The pose at the raw image centre from the rigid measurement of the resampled image."""
+def _raw_centre_measurement(st: Stage, T: FieldMap, gain: float, p, cov_p, pattern, shape,
+                            keep: bool = False) -> Measurement:
+    """The pose at the raw image centre from the rigid measurement of the resampled image
+    (the field's error Jacobian kept for the next frames where ``keep``: a calibration's)."""
     m = st.measurement
     s, th = m.pixel_size_um, m.theta_rad
     c, sn = math.cos(th), math.sin(th)
@@ -1109,7 +1116,7 @@ def _raw_centre_measurement(st: Stage, T: FieldMap, gain: float, p, cov_p, patte
     var_th = gain * m.sigma_theta_rad**2
     var_s = gain * m.sigma_pixel_size_um**2
     # the field's: its non-rigid part at the centre (the rigid fit takes up the rest)
-    E = _field_error_jacobian(p, T.radius, shape)  # (4, 10): centre px (2), rotation, log scale
+    E = _field_error_jacobian(p, T.radius, shape, keep)  # (4, 10): centre px (2), rotation, log scale
     cov_e = E @ cov_p @ E.T
     cov_centre = np.diag(var_c) + Jr @ cov_e[:2, :2] @ Jr.T
     var_th += cov_e[2, 2]
@@ -1140,12 +1147,16 @@ def lens_field_model(J: np.ndarray, T: FieldMap, cov_p: np.ndarray) -> FieldMode
                       tilt_rad=lp.tilt, tilt_direction_rad=lp.tilt_direction, lens=lens)
 
 
-# The error Jacobians of the last few fields (a calibration's is the same for every frame).
+# The error Jacobians of the last few calibrations' fields (the same for every frame), and
+# of the last fields of the lens path (the last one's is needed twice: the stopping rule,
+# then the pose).
 _ERROR_JACOBIANS = _Recent(8)
+_LAST_ERROR_JACOBIANS = _Recent(2)
 
 
-def _field_error_jacobian(p, radius, shape) -> np.ndarray:
-    """:func:`_error_jacobian` of the field ``p``, made once per field and frame shape (read-only)."""
+def _field_error_jacobian(p, radius, shape, keep: bool = False) -> np.ndarray:
+    """:func:`_error_jacobian` of the field ``p``, made once per field and frame shape
+    (read-only), kept among the calibrations' where ``keep``."""
     p = np.asarray(p, float)
 
     def make():
@@ -1153,7 +1164,7 @@ def _field_error_jacobian(p, radius, shape) -> np.ndarray:
         E.flags.writeable = False
         return E
 
-    return _ERROR_JACOBIANS.get((p.tobytes(), float(radius), tuple(shape)), make)
+    return (_ERROR_JACOBIANS if keep else _LAST_ERROR_JACOBIANS).get((p.tobytes(), float(radius), tuple(shape)), make)
 
 
 def _error_jacobian(p, radius, shape) -> np.ndarray:

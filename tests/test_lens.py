@@ -381,6 +381,14 @@ def test_a_calibration_makes_its_error_jacobian_once_and_frames_stay_the_same(mo
     assert (m2.x_um, m2.y_um, m2.theta_rad, m2.sigma_x_um, m2.sigma_theta_rad) == (
         m1.x_um, m1.y_um, m1.theta_rad, m1.sigma_x_um, m1.sigma_theta_rad)
     assert res.table["x_um"][2] == m1.x_um and res.table["sigma_x_um"][2] == m1.sigma_x_um
+    # lens estimates of other frames in between (their own fields, several each) do not push
+    # the calibration's maps and Jacobian out
+    maps = len(_lens._MAP_CACHE.items)
+    for _ in range(3):
+        phasepose.measure(img, PERIODIC, field="lens")
+    n = len(calls)
+    phasepose.measure(img, PERIODIC, calibration=cal)
+    assert len(calls) == n and len(_lens._MAP_CACHE.items) == maps
 
 
 def _coded_stage(shape=(448, 512), rng=2):
