@@ -11,8 +11,9 @@ The lattice fit is rigid. A lens (and a sheared or tilted target) is handled aro
    weighted least squares;
 3. resample the raw image onto the coordinates ``T(x_d) = S L(x_d)``, where ``S`` is the
    symmetric unimodular part of ``M`` (its rotation, scale and ``b`` are the rigid fit's
-   to find), and measure that image with the rigid pipeline; repeat from 1 with the new
-   ``T`` until its change is negligible;
+   to find), and measure that image with the rigid pipeline (a coded target's from the
+   lattice and decoding already known, checked by its cells: :func:`measure_known`);
+   repeat from 1 with the new ``T`` until its change is negligible;
 4. report the pose at the raw image centre: the pattern point ``p(T(0))`` and the polar
    decomposition of the full Jacobian ``J_r dT/dx_d(0)``.
 
@@ -337,7 +338,7 @@ class Stage:
     missing-dot (and mask) weights over the region fitted, the region and its pixel
     coordinates (px from the image centre)."""
 
-    measurement: Measurement
+    measurement: Measurement | None  # None: a lattice predicted, not fitted (measure_known)
     fit: LatticeFit
     weights: np.ndarray | None  # over the region, in the resampled image
     region: tuple  # (rows, cols) of the region fitted
@@ -389,12 +390,13 @@ def known_of(st: Stage, p, T: FieldMap, frame=None) -> Known | None:
 _MAX_CELL_MISMATCH = 0.01
 
 
-def measure_known(img, pattern: MegarenaPattern, mask, opts, roi, known: Known) -> Stage | None:
+def measure_known(img, pattern: MegarenaPattern, mask, opts, roi, known: Known, fit: bool = True) -> Stage | None:
     """The rigid measurement of a resampled coded image whose lattice and decoded indices are
     known from an earlier measurement (:class:`Known`), without the carrier search, the first
     crop fit and the decoding; None where the cells read at the predicted places do not show
     the dots the decoded indices predict, or the fit leaves its start: the full measurement
-    (:func:`measure_stage`) is then needed.
+    (:func:`measure_stage`) is then needed. ``fit=False``: no fit, the predicted lattice
+    and the missing-dot weights on it (the stage's ``measurement`` None), for tiles.
 
     As a tracked frame (:mod:`phasepose._tracking`): the central crop's cells are read on the
     predicted lattice (the code window's where the crop spans fewer than twice the code
@@ -421,6 +423,11 @@ def measure_known(img, pattern: MegarenaPattern, mask, opts, roi, known: Known) 
         log.debug("the cells read on the predicted lattice disagree with the decoding (%d of %d)", mismatch,
                   int(read.sum()))
         return None
+    H, W = prep.img.shape
+    if not fit:
+        m1, m2 = cell_indices(prep, nodes, slice(0, H), slice(0, W))
+        w = missing_dot_weights(prep, nodes, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
+        return Stage(None, start, w, (prep.rows, prep.cols), prep.xi, decoded)
     harmonics, weighting, min_snr = opts["harmonics"], opts["weighting"], opts["min_snr"]
     w_crop = missing_dot_weights(prep, nodes, crop_cells.m1, crop_cells.m2, crop_cells.score >= 0.5, window=window)
     try:
@@ -430,7 +437,6 @@ def measure_known(img, pattern: MegarenaPattern, mask, opts, roi, known: Known) 
         crop.fit.phi = start.phi + phase_change(crop.fit.phi, start.phi, "the crop fit")
         model = select_harmonics(crop, harmonics=harmonics)
         nodes = node_fit(crop.fit, decoded.polarity)
-        H, W = prep.img.shape
         m1, m2 = cell_indices(prep, nodes, slice(0, H), slice(0, W))
         w = missing_dot_weights(prep, nodes, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
         fine = fine_fit(CodedStages(prep, crop, model, crop.fit, decoded, w), weighting=weighting, min_snr=min_snr,
@@ -586,6 +592,15 @@ def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts
     # amplitudes (the kernel flattens the harmonics by a few per cent)
     st.fit = dataclasses.replace(st.fit, amps=np.asarray(st.fit.amps, float) / rs.transfer(omega))
     return st, gain
+
+
+def _predicted_through(T: FieldMap, arr32, user_mask, sat_mask, pattern, opts, known: Known) -> Stage | None:
+    """The lattice ``known`` predicts in the image resampled through ``T``, with that image's
+    missing-dot weights, where its cells show the dots the decoding predicts (no fit:
+    :func:`measure_known`); None otherwise."""
+    rs = _cached_resampler(T, arr32.shape)
+    img, roi, bad = rs.for_fit(arr32, opts["roi"], (user_mask, sat_mask))
+    return measure_known(img, pattern, bad, opts, roi, known, fit=False)
 
 
 def _raw_weights(st: Stage, T: FieldMap, shape, Y, user_mask, sat_mask):
@@ -970,7 +985,10 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
         Without ``calibration``: a lens and affine map (:func:`fit_field_map`'s parameters)
         in the coordinates of the lattice fit of a measurement of the raw image (the
         :class:`Stage`), e.g. :func:`lens_start`'s: the first map ``T`` (default the
-        identity).
+        identity). On a coded target the first tiles are measured against the lattice
+        that stage predicts in the image resampled through it, where that image's cells
+        confirm the decoding (no rigid measurement: :func:`measure_known`); later rigid
+        measurements start from the last lattice and decoding.
     start_pass : bool
         With ``start``: measure the first pass of tiles against that fit seen through that
         map, without a rigid measurement (where the fit's missing-dot masks lie on the
@@ -1024,10 +1042,18 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
             return LensResult(m, T, p, cov_p, tiles, pts, 1, gain)
         p_T = p.copy()
     for it in range(1, max_iter + 1):
-        # (a calibration's own field first: its maps are kept for the next frames)
-        st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, known=known,
-                                    keep=calibration is not None and it == 1)
-        n_measured += 1
+        # From the start's map, the tiles are measured against the lattice predicted in the
+        # image resampled through it, where its cells confirm the decoding: that lattice
+        # differs from the image's rigid fit by a similarity, which the field's affine part
+        # takes up.
+        st = None
+        if it == 1 and start is not None and known is not None:
+            st = _predicted_through(T, arr32, user_mask, sat_mask, pattern, opts, known)
+        if st is None:
+            # (a calibration's own field first: its maps are kept for the next frames)
+            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, known=known,
+                                        keep=calibration is not None and it == 1)
+            n_measured += 1
         tiles, pts = _tile_points(st, T, arr32, user_mask, sat_mask)
         p0 = None if p is None else np.array([0, 0, 1, 0, 0, 1, *p[6:]], float)
         p, cov_p = fit_field_map(*pts, radius, p0=p0, lens=fit_lens)
@@ -1038,6 +1064,10 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
         change = float(np.max(np.hypot(*nonrigid.T)))
         log.debug("lens iteration %d: correction %.3g px", it, change)
         if change < tol_px:
+            if st.measurement is None:  # the lattice was predicted: measure through T
+                st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts,
+                                            known=Known(st.fit, st.decoded, np.eye(2), np.zeros(2)))
+                n_measured += 1
             break
         T = T_new
         known = known_of(st, p, T)

@@ -426,19 +426,24 @@ def test_a_known_lattice_and_decoding_are_checked_before_they_are_used():
     assert (again.x_um, again.y_um) == (m0.x_um, m0.y_um)
 
 
-def test_the_lens_path_remeasures_from_what_it_knows(monkeypatch):
+@pytest.mark.parametrize("start_pass", [True, False])
+def test_the_lens_path_remeasures_from_what_it_knows(monkeypatch, start_pass):
     img = _coded_lens_render()[0]
+    if not start_pass:  # the first tiles against the lattice predicted in the image resampled through the start
+        monkeypatch.setattr(_lens, "START_PASS_MAX_AFFINE_PX", 0.0)
     used = []
     known = _lens.measure_known
 
     def counted(*a, **k):
         st = known(*a, **k)
-        used.append(st is not None)
+        used.append((st is not None, st is not None and st.measurement is None))
         return st
 
     monkeypatch.setattr(_lens, "measure_known", counted)
     m = phasepose.measure(img, CODED)
-    assert m.field.model == "lens" and used and all(used)
+    assert m.field.model == "lens" and used and all(ok for ok, _ in used)
+    # without the start pass, the first tiles are against the predicted lattice (no fit)
+    assert used[0][1] is not start_pass
     # against the full measurement at every step
     monkeypatch.setattr(_lens, "measure_known", lambda *a, **k: None)
     m_full = phasepose.measure(img, CODED)
