@@ -72,9 +72,12 @@ log = logging.getLogger(__name__)
 __all__ = [
     "START_PASS_MAX_AFFINE_PX",
     "FieldMap",
+    "Known",
     "LensResult",
     "Stage",
+    "decoding_holds",
     "fit_field_map",
+    "known_of",
     "lens_called_for",
     "lens_field",
     "lens_fits",
@@ -84,6 +87,7 @@ __all__ = [
     "lens_test",
     "map_of_params",
     "measure_fitted",
+    "measure_known",
     "measure_stage",
     "nonrigid_part",
     "pooled_lens_fit",
@@ -390,6 +394,27 @@ def known_of(st: Stage, p, T: FieldMap, frame=None) -> Known | None:
 _MAX_CELL_MISMATCH = 0.01
 
 
+def decoding_holds(prep, nodes: LatticeFit, crop_cells, window, pattern: MegarenaPattern, decoded: Decoded) -> bool:
+    """Whether the cells read on the lattice ``nodes`` (phases zero on the dots) show the dots
+    that ``decoded`` predicts there: those of the central crop ``crop_cells`` (read over
+    ``window``) where it spans twice the code depth (a position of the code is unique over
+    that many cells along each axis), else those of the code window; at most
+    :data:`_MAX_CELL_MISMATCH` of the cells read may disagree."""
+    period = 2 * math.pi / nodes.kappa
+    cells = crop_cells
+    if min(r.stop - r.start for r in window) < 2 * pattern.code_depth * period:
+        cells = read_cells(prep, nodes, *read_window(prep.img.shape, period, pattern.code_depth),
+                           pattern.dot_size_um / pattern.period_um, dark=decoded.polarity == "dark")
+    read = np.isfinite(cells.score)
+    expected = pattern.dot_present(*decoded.dot_indices(cells.m1, cells.m2))
+    mismatch = int(np.count_nonzero(read & ((cells.score >= 0.5) != expected)))
+    if not read.any() or mismatch > _MAX_CELL_MISMATCH * int(read.sum()):
+        log.debug("the cells read on the predicted lattice disagree with the decoding (%d of %d)", mismatch,
+                  int(read.sum()))
+        return False
+    return True
+
+
 def measure_known(img, pattern: MegarenaPattern, mask, opts, roi, known: Known, fit: bool = True) -> Stage | None:
     """The rigid measurement of a resampled coded image whose lattice and decoded indices are
     known from an earlier measurement (:class:`Known`), without the carrier search, the first
@@ -413,15 +438,7 @@ def measure_known(img, pattern: MegarenaPattern, mask, opts, roi, known: Known, 
     nodes = node_fit(start, decoded.polarity)
     window = crop_window(prep, period)
     crop_cells = read_cells(prep, nodes, *window, frac, dark=dark)
-    cells = crop_cells
-    if min(r.stop - r.start for r in window) < 2 * pattern.code_depth * period:
-        cells = read_cells(prep, nodes, *read_window(prep.img.shape, period, pattern.code_depth), frac, dark=dark)
-    read = np.isfinite(cells.score)
-    expected = pattern.dot_present(*decoded.dot_indices(cells.m1, cells.m2))
-    mismatch = int(np.count_nonzero(read & ((cells.score >= 0.5) != expected)))
-    if not read.any() or mismatch > _MAX_CELL_MISMATCH * int(read.sum()):
-        log.debug("the cells read on the predicted lattice disagree with the decoding (%d of %d)", mismatch,
-                  int(read.sum()))
+    if not decoding_holds(prep, nodes, crop_cells, window, pattern, decoded):
         return None
     H, W = prep.img.shape
     if not fit:
