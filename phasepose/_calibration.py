@@ -66,9 +66,9 @@ def radial_distort(x_u, k1: float, k2: float, center, radius: float, prism=(0.0,
 
     Without a prism the radius ``r_d`` solves ``r_d (1 + k1 rho^2 + k2 rho^4) = r_u``
     (Newton's method on the radius alone: the radial map keeps the direction from the
-    centre). With one, ``x_d`` is the fixed point of ``x_d = R^-1(x_u - P(x_d))`` (``R`` the
-    radial map, ``P`` the prism term): ``P``'s derivative is ``2 |s| rho``, a few 1e-3 for any
-    real lens, so each pass gains that factor.
+    centre). With one, Newton's method on the whole map from the radial map's inverse
+    (the prism's derivative is ``2 |s| rho``, a few 1e-3 for any real lens: the start is
+    within the prism's displacement, and each step squares the error).
 
     Raises
     ------
@@ -83,15 +83,28 @@ def radial_distort(x_u, k1: float, k2: float, center, radius: float, prism=(0.0,
             raise ValueError(f"the thin-prism distortion {tuple(prism)} is too large to invert (|s| < 0.06)")
         c = np.asarray(center, dtype=float)
         x = radial_distort(x_u, k1, k2, center, radius, tol=tol, max_iter=max_iter)
+        dx, dy = x[..., 0] - c[0], x[..., 1] - c[1]  # the components apart: a 2 x 2 Newton step in closed form
+        ux, uy = x_u[..., 0] - c[0], x_u[..., 1] - c[1]
         for _ in range(max_iter):
-            d = x - c
-            shift = s * (np.sum(d * d, axis=-1, keepdims=True) / radius)
-            x_new = radial_distort(x_u - shift, k1, k2, center, radius, tol=tol, max_iter=max_iter)
-            done = np.max(np.abs(x_new - x), initial=0.0) < 1e-10
-            x = x_new
-            if done:
+            r2 = (dx * dx + dy * dy) / radius**2
+            f = 1.0 + r2 * (k1 + k2 * r2)
+            g = (k1 + 2.0 * k2 * r2) * (2.0 / radius**2)  # d f / d |d|^2 times 2
+            h = 2.0 / radius
+            fx = dx * f + radius * s[0] * r2 - ux
+            fy = dy * f + radius * s[1] * r2 - uy
+            j00 = f + g * dx * dx + h * s[0] * dx
+            j01 = g * dx * dy + h * s[0] * dy
+            j10 = g * dx * dy + h * s[1] * dx
+            j11 = f + g * dy * dy + h * s[1] * dy
+            det = j00 * j11 - j01 * j10
+            if np.any(det <= 0.01):
+                raise ValueError("the lens distortion is not invertible over the field (k1, k2 or the prism "
+                                 "too large for the image size)")
+            sx, sy = (j11 * fx - j01 * fy) / det, (j00 * fy - j10 * fx) / det
+            dx, dy = dx - sx, dy - sy
+            if max(np.max(np.abs(sx), initial=0.0), np.max(np.abs(sy), initial=0.0)) < 1e-10:
                 break
-        return x
+        return np.stack([dx + c[0], dy + c[1]], axis=-1)
     c = np.asarray(center, dtype=float)
     d = x_u - c
     ru = np.sqrt(np.sum(d * d, axis=-1)) / radius

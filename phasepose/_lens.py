@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.interpolate import RectBivariateSpline
+from scipy.interpolate import BSpline, RectBivariateSpline
 
 from ._calibration import (
     CameraCalibration,
@@ -282,11 +282,19 @@ def nonrigid_part(T: FieldMap, T0: FieldMap, pts) -> np.ndarray:
 
 def _smooth_field(fun, xs, ys):
     """``fun`` ((..., 2) -> (..., 2), a smooth polynomial field) on the grid ``xs x ys``: exact on
-    an 8 px grid, cubic splines between (they follow it to ~1e-6 px, tests/test_lens.py)."""
+    an 8 px grid, cubic splines between (they follow it to ~1e-6 px, tests/test_lens.py),
+    evaluated as products with their sparse B-spline bases along each axis."""
     gx = np.linspace(xs[0] - 1, xs[-1] + 1, max(4, len(xs) // _MAP_STEP + 2))
     gy = np.linspace(ys[0] - 1, ys[-1] + 1, max(4, len(ys) // _MAP_STEP + 2))
     coarse = fun(np.stack(np.meshgrid(gx, gy), axis=-1))
-    return np.stack([RectBivariateSpline(gy, gx, coarse[..., k])(ys, xs) for k in (0, 1)], axis=-1)
+    out = np.empty((len(ys), len(xs), 2))
+    for k in (0, 1):
+        ty, tx, c = RectBivariateSpline(gy, gx, coarse[..., k]).tck
+        if k == 0:  # the same knots for both components (the grid's)
+            By = BSpline.design_matrix(ys, ty, 3).tocsr()
+            Bx = BSpline.design_matrix(xs, tx, 3).tocsr()
+        out[..., k] = By @ (Bx @ c.reshape(len(ty) - 4, len(tx) - 4).T).T
+    return out
 
 
 def _lens_affine_grid(k1, k2, center, radius, prism, A, b, xs, ys) -> np.ndarray:
@@ -326,11 +334,17 @@ def remap_maps(T: FieldMap, shape):
     pixels whose source lies at least 3 px inside the frame below and 4 px above (a Lanczos-4
     reach; :class:`~phasepose._resample.Resampler` finds its own window from the positions)."""
     H, W = shape
-    src = _smooth_field(T.inverse, *_pixel_coords(shape))
-    mx = src[..., 0] + (W - 1) / 2.0
-    my = src[..., 1] + (H - 1) / 2.0
+    mx, my = _source_maps(T, shape)
     valid = (mx >= 3) & (mx <= W - 5) & (my >= 3) & (my <= H - 5)
     return mx.astype(np.float32), my.astype(np.float32), mx, my, valid
+
+
+def _source_maps(T: FieldMap, shape):
+    """The source column and row of every output pixel of ``T`` (float64, px from the top-left
+    pixel's centre)."""
+    H, W = shape
+    src = _smooth_field(T.inverse, *_pixel_coords(shape))
+    return src[..., 0] + (W - 1) / 2.0, src[..., 1] + (H - 1) / 2.0
 
 
 # Measuring one resampled image ---------------------------------------------------------------
@@ -588,8 +602,7 @@ def _cached_resampler(T: FieldMap, shape, keep: bool = False) -> Resampler:
     key = (T.k1, T.k2, T.center, T.radius, T.prism, T.S.tobytes(), tuple(shape))
 
     def make():
-        _, _, mx, my, _ = remap_maps(T, shape)
-        return Resampler(mx, my)
+        return Resampler(*_source_maps(T, shape))
 
     return _MAP_CACHE.get(key, make) if keep else make()
 

@@ -75,7 +75,11 @@ def test_prism_map_inverse_and_jacobian():
     d = x - c
     rho2 = (d**2).sum(axis=1, keepdims=True) / r**2
     np.testing.assert_allclose(xu - radial_undistort(x, k1, k2, c, r), r * rho2 * np.array(s), rtol=0, atol=1e-10)
-    assert np.max(np.abs(radial_distort(xu, k1, k2, c, r, s) - x)) < 1e-9
+    # Newton's method stops at a step below 1e-10 px, the error left about its square
+    assert np.max(np.abs(radial_distort(xu, k1, k2, c, r, s) - x)) < 1e-11
+    # a prism too strong for the field is refused, not inverted wrongly
+    with pytest.raises(ValueError, match="too large"):
+        radial_distort(xu, k1, k2, c, r, (0.05, 0.05))
     h = 1e-5
     J = radial_jacobian(x, k1, k2, c, r, s)
     for k in range(2):
