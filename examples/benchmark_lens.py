@@ -554,7 +554,7 @@ def _fine_tiles(img, pattern, side):
     arr32 = np.asarray(img, np.float32)
     st, _ = _lens._measure_through(T, arr32.astype(float), arr32, None, None, pattern, opts)
     rows, cols = st.region
-    Y = _lens._smooth_field(T.forward, *_lens._pixel_coords(arr32.shape))
+    Y = T.grid(*_lens._pixel_coords(arr32.shape))
     w = _lens._raw_weights(st, T, arr32.shape, Y, None, None)
     im = arr32[rows, cols].astype(float)
     if w is not None:

@@ -281,19 +281,20 @@ def nonrigid_part(T: FieldMap, T0: FieldMap, pts) -> np.ndarray:
 
 
 def _smooth_field(fun, xs, ys):
-    """``fun`` ((..., 2) -> (..., 2), a smooth polynomial field) on the grid ``xs x ys``: exact on
-    an 8 px grid, cubic splines between (they follow it to ~1e-6 px, tests/test_lens.py),
-    evaluated as products with their sparse B-spline bases along each axis."""
+    """``fun`` ((..., 2) -> (..., 2), a smooth polynomial field) on the grid ``xs x ys``, its two
+    components (H, W) each: exact on an 8 px grid, cubic splines between (they follow it to
+    ~1e-6 px, tests/test_lens.py), evaluated as products with their sparse B-spline bases
+    along each axis."""
     gx = np.linspace(xs[0] - 1, xs[-1] + 1, max(4, len(xs) // _MAP_STEP + 2))
     gy = np.linspace(ys[0] - 1, ys[-1] + 1, max(4, len(ys) // _MAP_STEP + 2))
     coarse = fun(np.stack(np.meshgrid(gx, gy), axis=-1))
-    out = np.empty((len(ys), len(xs), 2))
+    out = []
     for k in (0, 1):
         ty, tx, c = RectBivariateSpline(gy, gx, coarse[..., k]).tck
         if k == 0:  # the same knots for both components (the grid's)
             By = BSpline.design_matrix(ys, ty, 3).tocsr()
             Bx = BSpline.design_matrix(xs, tx, 3).tocsr()
-        out[..., k] = By @ (Bx @ c.reshape(len(ty) - 4, len(tx) - 4).T).T
+        out.append(By @ (Bx @ c.reshape(len(ty) - 4, len(tx) - 4).T).T)
     return out
 
 
@@ -343,8 +344,10 @@ def _source_maps(T: FieldMap, shape):
     """The source column and row of every output pixel of ``T`` (float64, px from the top-left
     pixel's centre)."""
     H, W = shape
-    src = _smooth_field(T.inverse, *_pixel_coords(shape))
-    return src[..., 0] + (W - 1) / 2.0, src[..., 1] + (H - 1) / 2.0
+    mx, my = _smooth_field(T.inverse, *_pixel_coords(shape))
+    mx += (W - 1) / 2.0
+    my += (H - 1) / 2.0
+    return mx, my
 
 
 # Measuring one resampled image ---------------------------------------------------------------

@@ -143,7 +143,8 @@ class Resampler:
             raise ValueError(f"the source maps must be two arrays of one 2-D shape (got {mx.shape}, {my.shape})")
         H, W = mx.shape
         self.shape = (H, W)
-        self.maps = ((2.0 * mx).astype(np.float32), (2.0 * my).astype(np.float32))
+        # (rounded to float32, then doubled: the same numbers as doubled, then rounded)
+        self.maps = tuple(np.multiply(m.astype(np.float32), np.float32(2.0)) for m in (mx, my))
         # the floors of the positions the interpolation is given (float32), which the kernel
         # reads from n - 5 to n + 6 along each axis
         fx, fy = (np.floor(m * np.float32(0.5)) for m in self.maps)
