@@ -21,11 +21,12 @@ Sections:
 4. Calibration: k1, k2 and the centre from a few frames at different poses, each with its
    own affine part, over several seeds: (estimate - truth) / sigma, and the scatter of the
    estimates against their mean sigma.
-5. Speed, as multiples of one float32 ``scipy.fft.rfft2`` of the image timed in the same
-   rounds (interleaved medians, with the default BLAS threads and with one): measure of an
-   ideal render, measure through a calibration (a render, the shared real image with its
-   own lens estimate as the calibration, a stack), the resampling alone against OpenCV's
-   Lanczos-4, and the lens estimated from one image.
+5. Speed, as multiples of one float32 ``scipy.fft.rfft2`` of the image (one worker) timed
+   in the same rounds (interleaved medians, with the default BLAS threads and with one):
+   measure of an ideal render, measure through a calibration (a render, the shared real
+   image with its own lens estimate as the calibration, a stack), the resampling alone
+   against OpenCV's Lanczos-4, the lens estimated from one image, and the real image's
+   default measure and lattice fit alone.
 6. Real image (the shared sample, when present): the pattern point at the image centre and
    the angle from the whole field (the default, each field model, a calibration made from
    the image) against the measurement of its own central 256 x 256 px crop (as periodic
@@ -35,11 +36,15 @@ Sections:
 7. Real image: the tiles' residual beyond the fitted lens and prism, against renders of
    the same view through that lens (8 bit, and JPEG), and its structure (smooth terms,
    rows, columns).
-8. Time of the lens estimate: the default ``measure`` on the real image and on a coded
-   lens render, and ``measure`` through a calibration, over one float32 rfft2 of the
-   image (interleaved medians), and stage by stage: the lattice fit with the automatic
-   choice, the nine test tiles (and the start map fitted to them), each rigid measurement
-   of a resampled image, each pass of tiles.
+8. Time of the lens estimate, single thread, over one float32 ``scipy.fft.rfft2`` of the
+   image (one worker) timed just before and after each call (medians): the default
+   ``measure`` on the real image and on a coded lens render, stage by stage (the lattice
+   fit with the automatic choice, the nine test tiles and the start map fitted to them,
+   the first lattice predicted in the image resampled through it, each rigid measurement
+   of a resampled image, each pass of tiles); then, interleaved, the coded measurement of
+   an ideal render, of the lens render through its calibration, of the real image by
+   default and through its calibration (its own lens estimate), and the real image's
+   lattice fit alone.
 
 Run: python examples/benchmark_lens.py [--quick] [--seeds N] [--trials N] [--reps N] [--only 1,3]
 """
@@ -661,7 +666,7 @@ class _StageClock:
         self.saved = {}
 
     def __enter__(self):
-        for name in ("measure_stage", "_lens_call", "_measure_through", "_tile_points"):
+        for name in ("measure_stage", "_lens_call", "_predicted_through", "_measure_through", "_tile_points"):
             fun = getattr(_lens, name)
             self.saved[name] = fun
 
@@ -712,8 +717,8 @@ def section_lens_time(reps):
     if real is not None:
         images.insert(0, ("real image, coded, 14.7 px/period", real))
     print("| image | default measure / rfft2 | model | rigid measurements | tile passes | lattice fit, auto | "
-          "test tiles + start | each rigid measurement | each tile pass | rest |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "test tiles + start | first lattice predicted | each rigid measurement | each tile pass | rest |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, img in images:
         f32 = np.asarray(img, np.float32)
         m = phasepose.measure(img, CODED)
@@ -725,13 +730,15 @@ def section_lens_time(reps):
             tm = clock.times
             # _measure_through calls measure_stage: the first measure_stage is the lattice fit
             first, test = tm["measure_stage"][0], sum(tm.get("_lens_call", []))
+            predicted = sum(tm.get("_predicted_through", []))
             through, tiles = tm.get("_measure_through", []), tm.get("_tile_points", [])
-            rest = ratio * ref - first - test - sum(through) - sum(tiles)
+            rest = ratio * ref - first - test - predicted - sum(through) - sum(tiles)
             parts.append([first / ref, test / ref, np.mean(through) / ref if through else math.nan,
-                          np.mean(tiles) / ref if tiles else math.nan, rest / ref, len(through), len(tiles)])
+                          np.mean(tiles) / ref if tiles else math.nan, rest / ref, len(through), len(tiles),
+                          predicted / ref])
         pm = np.median(np.array(parts), axis=0)
         print(f"| {name} | {np.median(ratios):.1f} | {m.field.model} | {int(pm[5])} | {int(pm[6])} | {pm[0]:.1f} | "
-              f"{pm[1]:.1f} | {pm[2]:.1f} | {pm[3]:.1f} | {pm[4]:.1f} |")
+              f"{pm[1]:.1f} | {pm[7]:.1f} | {pm[2]:.1f} | {pm[3]:.1f} | {pm[4]:.1f} |")
     # the coded measurement of each kind of image, and the lattice fit alone (where the
     # real image's own fit is compared)
     rows = [("ideal render (no lens), default measure", ideal, lambda: phasepose.measure(ideal, CODED)),
