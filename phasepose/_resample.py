@@ -145,17 +145,20 @@ class Resampler:
         self.shape = (H, W)
         # (rounded to float32, then doubled: the same numbers as doubled, then rounded)
         self.maps = tuple(np.multiply(m.astype(np.float32), np.float32(2.0)) for m in (mx, my))
-        # the floors of the positions the interpolation is given (float32), which the kernel
-        # reads from n - 5 to n + 6 along each axis
-        fx, fy = (np.floor(m * np.float32(0.5)) for m in self.maps)
-        self.valid = (fx >= REACH[0]) & (fx <= W - 1 - REACH[1]) & (fy >= REACH[0]) & (fy <= H - 1 - REACH[1])
+        # the kernel reads the raw pixels n - 5 to n + 6 along each axis, n the floor of the
+        # position the interpolation is given (float32, half the doubled map's: exact), so
+        # n >= 5 and n <= W - 7 are the doubled position >= 10 and < 2 (W - 6)
+        mx2, my2 = self.maps
+        self.valid = ((mx2 >= 2 * REACH[0]) & (mx2 < 2 * (W - REACH[1])) & (my2 >= 2 * REACH[0])
+                      & (my2 < 2 * (H - REACH[1])))
         self._floor = None  # the floors as maps, made when a mask first needs them
         # the joint distribution of the sub-pixel positions over the valid pixels, from every
         # other row and column (a smooth map: the same to ~1e-3), and the kernel's weights at
         # each bin's mean position along each axis
         sub = (slice(None, None, 2), slice(None, None, 2))
         v = self.valid[sub]
-        sx, sy = ((m[sub] * np.float32(0.5) - f[sub])[v].astype(float) for m, f in zip(self.maps, (fx, fy)))
+        half = [m[sub] * np.float32(0.5) for m in self.maps]
+        sx, sy = ((h - np.floor(h))[v].astype(float) for h in half)
         bx, by = (np.minimum((s * _GAIN_BINS).astype(int), _GAIN_BINS - 1) for s in (sx, sy))
         hist = np.bincount(bx * _GAIN_BINS + by, minlength=_GAIN_BINS**2).reshape(_GAIN_BINS, _GAIN_BINS)
         self._hist = hist / max(hist.sum(), 1)
