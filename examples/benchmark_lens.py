@@ -72,6 +72,7 @@ import phasepose
 from phasepose import _lens
 from phasepose._calibrate import lens_options
 from phasepose._resample import Resampler
+from phasepose._threads import limited_blas
 
 PERIODIC = phasepose.PeriodicPattern(period_um=9.0)
 CODED = phasepose.MegarenaPattern(period_um=9.0, code_depth=12)
@@ -389,8 +390,9 @@ def section_speed(shape, reps, frames=8):
         fns["rfft2, real image"] = lambda: sfft.rfft2(r32, workers=1)
         fns["measure, real image (default)"] = lambda: phasepose.measure(real, CODED)
         fns["measure through a calibration, real image"] = lambda: phasepose.measure(real, CODED, calibration=cal_real)
-        fns["the lattice fit of the real image alone (field='auto', no lens test)"] = lambda: _lens.measure_stage(
-            real, CODED, None, opts, None, field="auto")
+        # (under measure's own limit of the BLAS threads, as measure runs it)
+        fns["the lattice fit of the real image alone (field='auto', no lens test)"] = limited_blas(
+            lambda: _lens.measure_stage(real, CODED, None, opts, None, field="auto"))
     stack = np.repeat(img[None], frames, axis=0)
     fns[f"measure_stack(calibration=...), {frames} frames, per frame"] = lambda: phasepose.measure_stack(
         stack, CODED, calibration=cal, unwrap=False)
@@ -750,7 +752,7 @@ def section_lens_time(reps):
                  ("real image through its calibration", real,
                   lambda: phasepose.measure(real, CODED, calibration=cal_real)),
                  ("real image, the lattice fit alone (field='auto', the lens test left out)", real,
-                  lambda: _lens.measure_stage(real, CODED, None, opts, None, field="auto"))]
+                  limited_blas(lambda: _lens.measure_stage(real, CODED, None, opts, None, field="auto")))]
     print("\n| coded measurement, 856 x 1024 px | over one rfft2 (median) |")
     print("|---|---|")
     for _, _, fn in rows:  # (the maps and a calibration's error Jacobian are made once)
