@@ -21,11 +21,12 @@ Sections:
 4. Calibration: k1, k2 and the centre from a few frames at different poses, each with its
    own affine part, over several seeds: (estimate - truth) / sigma, and the scatter of the
    estimates against their mean sigma.
-5. Speed, as multiples of one float32 ``scipy.fft.rfft2`` of the image timed in the same
-   rounds (interleaved medians, with the default BLAS threads and with one): measure of an
-   ideal render, measure through a calibration (a render, the shared real image with its
-   own lens estimate as the calibration, a stack), the resampling alone against OpenCV's
-   Lanczos-4, and the lens estimated from one image.
+5. Speed, as multiples of one float32 ``scipy.fft.rfft2`` of the image (one worker) timed
+   in the same rounds (interleaved medians, with the default BLAS threads and with one):
+   measure of an ideal render, measure through a calibration (a render, the shared real
+   image with its own lens estimate as the calibration, a stack), the resampling alone
+   against OpenCV's Lanczos-4, the lens estimated from one image, and the real image's
+   default measure and lattice fit alone.
 6. Real image (the shared sample, when present): the pattern point at the image centre and
    the angle from the whole field (the default, each field model, a calibration made from
    the image) against the measurement of its own central 256 x 256 px crop (as periodic
@@ -35,11 +36,15 @@ Sections:
 7. Real image: the tiles' residual beyond the fitted lens and prism, against renders of
    the same view through that lens (8 bit, and JPEG), and its structure (smooth terms,
    rows, columns).
-8. Time of the lens estimate: the default ``measure`` on the real image and on a coded
-   lens render, and ``measure`` through a calibration, over one float32 rfft2 of the
-   image (interleaved medians), and stage by stage: the lattice fit with the automatic
-   choice, the nine test tiles (and the start map fitted to them), each rigid measurement
-   of a resampled image, each pass of tiles.
+8. Time of the lens estimate, single thread, over one float32 ``scipy.fft.rfft2`` of the
+   image (one worker) timed just before and after each call (medians): the default
+   ``measure`` on the real image and on a coded lens render, stage by stage (the lattice
+   fit with the automatic choice, the nine test tiles and the start map fitted to them,
+   the first lattice predicted in the image resampled through it, each rigid measurement
+   of a resampled image, each pass of tiles); then, interleaved, the coded measurement of
+   an ideal render, of the lens render through its calibration, of the real image by
+   default and through its calibration (its own lens estimate), and the real image's
+   lattice fit alone.
 
 Run: python examples/benchmark_lens.py [--quick] [--seeds N] [--trials N] [--reps N] [--only 1,3]
 """
@@ -50,6 +55,7 @@ import argparse
 import dataclasses
 import math
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -66,6 +72,7 @@ import phasepose
 from phasepose import _lens
 from phasepose._calibrate import lens_options
 from phasepose._resample import Resampler
+from phasepose._threads import limited_blas
 
 PERIODIC = phasepose.PeriodicPattern(period_um=9.0)
 CODED = phasepose.MegarenaPattern(period_um=9.0, code_depth=12)
@@ -341,6 +348,13 @@ def real_image():
     return cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.exists() else None
 
 
+def real_calibration(real):
+    """The shared real image's lens as estimated from the image itself, as a calibration."""
+    est = _lens.lens_field(real, CODED, options=lens_options(CODED, {})).calibration
+    return phasepose.CameraCalibration(est.k1, est.k2, est.center_px, est.radius_px, shape_px=real.shape,
+                                       covariance=est.covariance, s1=est.s1, s2=est.s2)
+
+
 def section_speed(shape, reps, frames=8):
     from threadpoolctl import threadpool_limits
 
@@ -368,13 +382,17 @@ def section_speed(shape, reps, frames=8):
     }
     real = real_image()
     if real is not None:
-        # its lens as estimated from the image itself, then used as a calibration
-        est = _lens.lens_field(real, CODED, options=lens_options(CODED, {})).calibration
-        cal_real = phasepose.CameraCalibration(est.k1, est.k2, est.center_px, est.radius_px, shape_px=real.shape)
+        # its lens as estimated from the image itself (radial, prism, covariance), then used as
+        # a calibration
+        cal_real = real_calibration(real)
         r32 = real.astype(np.float32)
+        opts = lens_options(CODED, {})
         fns["rfft2, real image"] = lambda: sfft.rfft2(r32, workers=1)
         fns["measure, real image (default)"] = lambda: phasepose.measure(real, CODED)
         fns["measure through a calibration, real image"] = lambda: phasepose.measure(real, CODED, calibration=cal_real)
+        # (under measure's own limit of the BLAS threads, as measure runs it)
+        fns["the lattice fit of the real image alone (field='auto', no lens test)"] = limited_blas(
+            lambda: _lens.measure_stage(real, CODED, None, opts, None, field="auto"))
     stack = np.repeat(img[None], frames, axis=0)
     fns[f"measure_stack(calibration=...), {frames} frames, per frame"] = lambda: phasepose.measure_stack(
         stack, CODED, calibration=cal, unwrap=False)
@@ -543,7 +561,7 @@ def _fine_tiles(img, pattern, side):
     arr32 = np.asarray(img, np.float32)
     st, _ = _lens._measure_through(T, arr32.astype(float), arr32, None, None, pattern, opts)
     rows, cols = st.region
-    Y = _lens._smooth_field(T.forward, *_lens._pixel_coords(arr32.shape))
+    Y = T.grid(*_lens._pixel_coords(arr32.shape))
     w = _lens._raw_weights(st, T, arr32.shape, Y, None, None)
     im = arr32[rows, cols].astype(float)
     if w is not None:
@@ -650,7 +668,7 @@ class _StageClock:
         self.saved = {}
 
     def __enter__(self):
-        for name in ("measure_stage", "_lens_call", "_measure_through", "_tile_points"):
+        for name in ("measure_stage", "_lens_call", "_predicted_through", "_measure_through", "_tile_points"):
             fun = getattr(_lens, name)
             self.saved[name] = fun
 
@@ -669,65 +687,82 @@ class _StageClock:
             setattr(_lens, name, fun)
 
 
+def _over_rfft2(fn, f32):
+    """The wall time of ``fn()`` over that of one float32 ``scipy.fft.rfft2`` of ``f32`` (one
+    worker), the smaller of two timed just before and just after it; and that time, s."""
+    t0 = time.perf_counter()
+    sfft.rfft2(f32, workers=1)
+    ref = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    fn()
+    total = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sfft.rfft2(f32, workers=1)
+    ref = min(ref, time.perf_counter() - t0)
+    return total / ref, ref
+
+
 def section_lens_time(reps):
     print(f"\n== 8. Time of the lens estimate (single thread: OPENBLAS_NUM_THREADS=1 as run; medians of {reps} "
-          "interleaved repeats, over one float32 rfft2 of the image)")
+          "repeats, each over one float32 scipy.fft.rfft2 of the image, workers=1, timed just before and after)")
     shape = (856, 1024)
     lc = (-60.0, -65.0)
     k1 = lr.lens_for_corner_shift(2.0, shape, lc)
     fld = lr.Field(center_um=(40_000.0, 30_000.0), theta=0.3, pixel_um=1.0, k1=k1, lens_center_px=lc,
                    strain=lr.strain(0.005, 0.0, 1.0))
     render = lr.render(CODED, fld, shape, noise=NOISE, rng=1)
+    ideal = lr.render(CODED, lr.Field(center_um=(40_000.0, 30_000.0), theta=0.3, pixel_um=1.0), shape, noise=NOISE,
+                      rng=1)
     cal = phasepose.CameraCalibration(k1=k1, center_px=lc, shape_px=shape)
     images = [("lens render, coded, 9 px/period", render)]
     real = _real_image()
     if real is not None:
         images.insert(0, ("real image, coded, 14.7 px/period", real))
     print("| image | default measure / rfft2 | model | rigid measurements | tile passes | lattice fit, auto | "
-          "test tiles + start | each rigid measurement | each tile pass | rest |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "test tiles + start | first lattice predicted | each rigid measurement | each tile pass | rest |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, img in images:
         f32 = np.asarray(img, np.float32)
         m = phasepose.measure(img, CODED)
         ratios, parts = [], []
         for _ in range(reps):
-            t0 = time.perf_counter()
-            np.fft.rfft2(f32)
-            ref = time.perf_counter() - t0
             with _StageClock() as clock:
-                t0 = time.perf_counter()
-                phasepose.measure(img, CODED)
-                total = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            np.fft.rfft2(f32)
-            ref = min(ref, time.perf_counter() - t0)
-            ratios.append(total / ref)
+                ratio, ref = _over_rfft2(lambda img=img: phasepose.measure(img, CODED), f32)
+            ratios.append(ratio)
             tm = clock.times
             # _measure_through calls measure_stage: the first measure_stage is the lattice fit
-            first = tm["measure_stage"][0]
+            first, test = tm["measure_stage"][0], sum(tm.get("_lens_call", []))
+            predicted = sum(tm.get("_predicted_through", []))
             through, tiles = tm.get("_measure_through", []), tm.get("_tile_points", [])
-            rest = total - first - sum(tm.get("_lens_call", [])) - sum(through) - sum(tiles)
-            parts.append([first / ref, sum(tm.get("_lens_call", [])) / ref,
-                          np.mean(through) / ref if through else math.nan,
-                          np.mean(tiles) / ref if tiles else math.nan, rest / ref, len(through), len(tiles)])
+            rest = ratio * ref - first - test - predicted - sum(through) - sum(tiles)
+            parts.append([first / ref, test / ref, np.mean(through) / ref if through else math.nan,
+                          np.mean(tiles) / ref if tiles else math.nan, rest / ref, len(through), len(tiles),
+                          predicted / ref])
         pm = np.median(np.array(parts), axis=0)
         print(f"| {name} | {np.median(ratios):.1f} | {m.field.model} | {int(pm[5])} | {int(pm[6])} | {pm[0]:.1f} | "
-              f"{pm[1]:.1f} | {pm[2]:.1f} | {pm[3]:.1f} | {pm[4]:.1f} |")
-    f32 = render.astype(np.float32)
-    phasepose.measure(render, CODED, calibration=cal)  # the maps, made once per calibration
-    ratios = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        np.fft.rfft2(f32)
-        ref = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        phasepose.measure(render, CODED, calibration=cal)
-        total = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        np.fft.rfft2(f32)
-        ratios.append(total / min(ref, time.perf_counter() - t0))
-    print(f"  measure through a calibration (the lens render): {np.median(ratios):.1f} x rfft2 (one resampling and "
-          "one rigid measurement: no tiles)")
+              f"{pm[1]:.1f} | {pm[7]:.1f} | {pm[2]:.1f} | {pm[3]:.1f} | {pm[4]:.1f} |")
+    # the coded measurement of each kind of image, and the lattice fit alone (where the
+    # real image's own fit is compared)
+    rows = [("ideal render (no lens), default measure", ideal, lambda: phasepose.measure(ideal, CODED)),
+            ("lens render through a calibration", render, lambda: phasepose.measure(render, CODED, calibration=cal))]
+    if real is not None:
+        cal_real = real_calibration(real)
+        opts = lens_options(CODED, {})
+        rows += [("real image, default measure", real, lambda: phasepose.measure(real, CODED)),
+                 ("real image through its calibration", real,
+                  lambda: phasepose.measure(real, CODED, calibration=cal_real)),
+                 ("real image, the lattice fit alone (field='auto', the lens test left out)", real,
+                  limited_blas(lambda: _lens.measure_stage(real, CODED, None, opts, None, field="auto")))]
+    print("\n| coded measurement, 856 x 1024 px | over one rfft2 (median) |")
+    print("|---|---|")
+    for _, _, fn in rows:  # (the maps and a calibration's error Jacobian are made once)
+        fn()
+    ratios = {name: [] for name, _, _ in rows}
+    for _ in range(reps):  # interleaved
+        for name, img, fn in rows:
+            ratios[name].append(_over_rfft2(fn, np.asarray(img, np.float32))[0])
+    for name, _, _ in rows:
+        print(f"| {name} | {np.median(ratios[name]):.1f} |")
 
 
 def main(argv=None):

@@ -11,8 +11,9 @@ The lattice fit is rigid. A lens (and a sheared or tilted target) is handled aro
    weighted least squares;
 3. resample the raw image onto the coordinates ``T(x_d) = S L(x_d)``, where ``S`` is the
    symmetric unimodular part of ``M`` (its rotation, scale and ``b`` are the rigid fit's
-   to find), and measure that image with the rigid pipeline; repeat from 1 with the new
-   ``T`` until its change is negligible;
+   to find), and measure that image with the rigid pipeline (a coded target's from the
+   lattice and decoding already known, checked by its cells: :func:`measure_known`);
+   repeat from 1 with the new ``T`` until its change is negligible;
 4. report the pose at the raw image centre: the pattern point ``p(T(0))`` and the polar
    decomposition of the full Jacobian ``J_r dT/dx_d(0)``.
 
@@ -30,7 +31,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.interpolate import RectBivariateSpline
+from scipy.interpolate import BSpline, RectBivariateSpline
 from scipy.stats import norm
 
 from ._calibration import (
@@ -40,16 +41,31 @@ from ._calibration import (
     radial_jacobian,
     radial_undistort,
 )
-from ._coded import absolute_measurement, decode_stages, fine_fit
-from ._errors import PatternNotFoundError
+from ._coded import (
+    CodedStages,
+    absolute_measurement,
+    decode_stages,
+    fine_fit,
+    phase_change,
+)
+from ._errors import DecodingError, PatternNotFoundError
 from ._geometry import local_pose
 from ._lattice import LatticeFit, component_frequencies
 from ._measurement import FieldModel, Measurement
+from ._megarena import (
+    Decoded,
+    cell_indices,
+    missing_dot_weights,
+    node_fit,
+    read_cells,
+    read_window,
+)
 from ._patterns import MegarenaPattern
 from ._periodic import periodic_measurement, periodic_stages
-from ._threads import limited_blas
+from ._pipeline import check_fit, crop_window, fit_crop, prepare_image, select_harmonics
 from ._resample import Resampler
 from ._rigidity import RIGIDITY_MAX_CHI2, crop_disagreement
+from ._threads import limited_blas
 from ._tiles import TilePhases, tile_phases
 from ._validate import as_grey_image, saturation_level
 
@@ -58,9 +74,12 @@ log = logging.getLogger(__name__)
 __all__ = [
     "START_PASS_MAX_AFFINE_PX",
     "FieldMap",
+    "Known",
     "LensResult",
     "Stage",
+    "decoding_holds",
     "fit_field_map",
+    "known_of",
     "lens_called_for",
     "lens_field",
     "lens_fits",
@@ -70,6 +89,7 @@ __all__ = [
     "lens_test",
     "map_of_params",
     "measure_fitted",
+    "measure_known",
     "measure_stage",
     "nonrigid_part",
     "pooled_lens_fit",
@@ -122,6 +142,10 @@ class FieldMap:
 
     def jacobian(self, x_d) -> np.ndarray:
         return self.S @ radial_jacobian(x_d, self.k1, self.k2, self.center, self.radius, self.prism)
+
+    def grid(self, xs, ys) -> np.ndarray:
+        """:meth:`forward` at every pixel of the grid ``xs x ys`` (H, W, 2)."""
+        return _lens_affine_grid(self.k1, self.k2, self.center, self.radius, self.prism, self.S, (0.0, 0.0), xs, ys)
 
     @property
     def identity(self) -> bool:
@@ -264,12 +288,48 @@ def nonrigid_part(T: FieldMap, T0: FieldMap, pts) -> np.ndarray:
 
 
 def _smooth_field(fun, xs, ys):
-    """``fun`` ((..., 2) -> (..., 2), a smooth polynomial field) on the grid ``xs x ys``: exact on
-    an 8 px grid, cubic splines between (they follow it to ~1e-6 px, tests/test_lens.py)."""
+    """``fun`` ((..., 2) -> (..., 2), a smooth polynomial field) on the grid ``xs x ys``, its two
+    components (H, W) each: exact on an 8 px grid, cubic splines between (they follow it to
+    ~1e-6 px, tests/test_lens.py), evaluated as products with their sparse B-spline bases
+    along each axis."""
     gx = np.linspace(xs[0] - 1, xs[-1] + 1, max(4, len(xs) // _MAP_STEP + 2))
     gy = np.linspace(ys[0] - 1, ys[-1] + 1, max(4, len(ys) // _MAP_STEP + 2))
     coarse = fun(np.stack(np.meshgrid(gx, gy), axis=-1))
-    return np.stack([RectBivariateSpline(gy, gx, coarse[..., k])(ys, xs) for k in (0, 1)], axis=-1)
+    out = []
+    for k in (0, 1):
+        ty, tx, c = RectBivariateSpline(gy, gx, coarse[..., k]).tck
+        if k == 0:  # the same knots for both components (the grid's)
+            By = BSpline.design_matrix(ys, ty, 3).tocsr()
+            Bx = BSpline.design_matrix(xs, tx, 3).tocsr()
+        out.append(By @ (Bx @ c.reshape(len(ty) - 4, len(tx) - 4).T).T)
+    return out
+
+
+def _lens_affine_grid(k1, k2, center, radius, prism, A, b, xs, ys) -> np.ndarray:
+    """``b + A L(x)`` (``L`` the lens, :func:`~phasepose._calibration.radial_undistort`) at every
+    pixel ``x`` of the grid ``xs x ys``: (H, W, 2), px. The closed form, its radius separable
+    in the two axes (a few passes over the grid)."""
+    cx, cy = float(center[0]), float(center[1])
+    dx, dy = np.asarray(xs, float) - cx, np.asarray(ys, float) - cy
+    r2 = np.add.outer(dy * dy / radius**2, dx * dx / radius**2)
+    f = k2 * r2
+    f += k1
+    f *= r2
+    f += 1.0
+    lx = f * dx[None, :]
+    ly = f * dy[:, None]
+    lx += cx
+    ly += cy
+    if prism[0] or prism[1]:
+        lx += (radius * float(prism[0])) * r2
+        ly += (radius * float(prism[1])) * r2
+    A = np.asarray(A, float)
+    out = np.empty((len(ys), len(xs), 2))
+    for i in (0, 1):
+        np.multiply(lx, A[i, 0], out=out[..., i])
+        out[..., i] += A[i, 1] * ly
+        out[..., i] += float(b[i])
+    return out
 
 
 def _pixel_coords(shape):
@@ -282,11 +342,19 @@ def remap_maps(T: FieldMap, shape):
     pixels whose source lies at least 3 px inside the frame below and 4 px above (a Lanczos-4
     reach; :class:`~phasepose._resample.Resampler` finds its own window from the positions)."""
     H, W = shape
-    src = _smooth_field(T.inverse, *_pixel_coords(shape))
-    mx = src[..., 0] + (W - 1) / 2.0
-    my = src[..., 1] + (H - 1) / 2.0
+    mx, my = _source_maps(T, shape)
     valid = (mx >= 3) & (mx <= W - 5) & (my >= 3) & (my <= H - 5)
     return mx.astype(np.float32), my.astype(np.float32), mx, my, valid
+
+
+def _source_maps(T: FieldMap, shape):
+    """The source column and row of every output pixel of ``T`` (float64, px from the top-left
+    pixel's centre)."""
+    H, W = shape
+    mx, my = _smooth_field(T.inverse, *_pixel_coords(shape))
+    mx += (W - 1) / 2.0
+    my += (H - 1) / 2.0
+    return mx, my
 
 
 # Measuring one resampled image ---------------------------------------------------------------
@@ -298,17 +366,139 @@ class Stage:
     missing-dot (and mask) weights over the region fitted, the region and its pixel
     coordinates (px from the image centre)."""
 
-    measurement: Measurement
+    measurement: Measurement | None  # None: a lattice predicted, not fitted (measure_known)
     fit: LatticeFit
     weights: np.ndarray | None  # over the region, in the resampled image
     region: tuple  # (rows, cols) of the region fitted
     xi: tuple
+    decoded: Decoded | None = None  # a coded target's decoded indices, to which fit's phases refer
     crop: LatticeFit | None = None  # the central crop's fit, for the rigidity test (phasepose._rigidity)
 
 
-def measure_stage(img, pattern, mask, opts, roi, field: str = "rigid") -> Stage:
+@dataclass(frozen=True)
+class Known:
+    """What a measurement of a resampled image starts from: the lattice ``fit`` of an earlier
+    measurement (phases ``K y + phi`` over its coordinates ``y``), the map ``y = A x + b`` from
+    the coordinates ``x`` of the image to measure to those, and the decoded indices the
+    fit's phases refer to."""
+
+    fit: LatticeFit
+    decoded: Decoded
+    A: np.ndarray
+    b: np.ndarray
+
+    def predicted(self) -> LatticeFit:
+        """The rigid lattice nearest to ``fit`` seen through the map (phases continuous with
+        ``fit``'s, so that the decoded indices still refer to them)."""
+        K = self.fit.carrier_matrix() @ self.A
+        theta = math.atan2(K[0, 1] - K[1, 0], K[0, 0] + K[1, 1])
+        kappa = math.sqrt(max(float(np.linalg.det(K)), 0.0))
+        phi = np.asarray(self.fit.phi, float) + self.fit.carrier_matrix() @ self.b
+        return dataclasses.replace(self.fit, kappa=kappa, theta=theta, phi=phi, carriers=None)
+
+
+def known_of(st: Stage, p, T: FieldMap, frame=None) -> Known | None:
+    """How the lattice of ``st`` is seen in an image resampled through ``T``, where ``p``
+    (:func:`fit_field_map`'s parameters) is the map ``y = b + M L(x_d)`` from raw pixels to
+    the coordinates of ``st``'s fit and ``T = S L`` shares its lens: ``y = b + M S^-1 T(x_d)``.
+    ``frame`` ``(A0, b0)``: ``p`` maps to ``y' `` with ``y = A0 y' + b0``. None without a
+    decoded stage."""
+    if st.decoded is None:
+        return None
+    A = np.asarray(p[2:6], float).reshape(2, 2) @ np.linalg.inv(T.S)
+    b = np.asarray(p[:2], float)
+    if frame is not None:
+        A0, b0 = frame
+        A, b = A0 @ A, A0 @ b + b0
+    return Known(st.fit, st.decoded, A, b)
+
+
+# Largest share of the cells read whose presence may disagree with the decoded indices
+# carried from an earlier measurement (as a tracked frame's: a lattice placed one period off
+# disagrees on most missing dots, noise on far fewer than 1 %).
+_MAX_CELL_MISMATCH = 0.01
+
+
+def decoding_holds(prep, nodes: LatticeFit, crop_cells, window, pattern: MegarenaPattern, decoded: Decoded) -> bool:
+    """Whether the cells read on the lattice ``nodes`` (phases zero on the dots) show the dots
+    that ``decoded`` predicts there: those of the central crop ``crop_cells`` (read over
+    ``window``) where it spans twice the code depth (a position of the code is unique over
+    that many cells along each axis), else those of the code window; at most
+    :data:`_MAX_CELL_MISMATCH` of the cells read may disagree."""
+    period = 2 * math.pi / nodes.kappa
+    cells = crop_cells
+    if min(r.stop - r.start for r in window) < 2 * pattern.code_depth * period:
+        cells = read_cells(prep, nodes, *read_window(prep.img.shape, period, pattern.code_depth),
+                           pattern.dot_size_um / pattern.period_um, dark=decoded.polarity == "dark")
+    read = np.isfinite(cells.score)
+    expected = pattern.dot_present(*decoded.dot_indices(cells.m1, cells.m2))
+    mismatch = int(np.count_nonzero(read & ((cells.score >= 0.5) != expected)))
+    if not read.any() or mismatch > _MAX_CELL_MISMATCH * int(read.sum()):
+        log.debug("the cells read on the predicted lattice disagree with the decoding (%d of %d)", mismatch,
+                  int(read.sum()))
+        return False
+    return True
+
+
+def measure_known(img, pattern: MegarenaPattern, mask, opts, roi, known: Known, fit: bool = True) -> Stage | None:
+    """The rigid measurement of a resampled coded image whose lattice and decoded indices are
+    known from an earlier measurement (:class:`Known`), without the carrier search, the first
+    crop fit and the decoding; None where the cells read at the predicted places do not show
+    the dots the decoded indices predict, or the fit leaves its start: the full measurement
+    (:func:`measure_stage`) is then needed. ``fit=False``: no fit, the predicted lattice
+    and the missing-dot weights on it (the stage's ``measurement`` None), for tiles.
+
+    As a tracked frame (:mod:`phasepose._tracking`): the central crop's cells are read on the
+    predicted lattice (the code window's where the crop spans fewer than twice the code
+    depth) and must show the predicted dots; the crop is fitted from the prediction with its
+    missing dots masked, the harmonics selected on it, the whole field fitted with the
+    missing dots masked as the single-frame path does (:func:`phasepose._coded.fine_fit`).
+    """
+    start = known.predicted()
+    decoded = known.decoded
+    prep = prepare_image(img, roi, mask)
+    frac = pattern.dot_size_um / pattern.period_um
+    period = 2 * math.pi / start.kappa
+    dark = decoded.polarity == "dark"
+    nodes = node_fit(start, decoded.polarity)
+    window = crop_window(prep, period)
+    crop_cells = read_cells(prep, nodes, *window, frac, dark=dark)
+    if not decoding_holds(prep, nodes, crop_cells, window, pattern, decoded):
+        return None
+    H, W = prep.img.shape
+    if not fit:
+        m1, m2 = cell_indices(prep, nodes, slice(0, H), slice(0, W))
+        w = missing_dot_weights(prep, nodes, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
+        return Stage(None, start, w, (prep.rows, prep.cols), prep.xi, decoded)
+    harmonics, weighting, min_snr = opts["harmonics"], opts["weighting"], opts["min_snr"]
+    w_crop = missing_dot_weights(prep, nodes, crop_cells.m1, crop_cells.m2, crop_cells.score >= 0.5, window=window)
+    try:
+        crop = fit_crop(prep, start.kappa, start.theta, harmonics=harmonics, weighting=weighting, phi=start.phi,
+                        crop_weights=w_crop, window=window)
+        check_fit(crop.fit, min_snr)
+        crop.fit.phi = start.phi + phase_change(crop.fit.phi, start.phi, "the crop fit")
+        model = select_harmonics(crop, harmonics=harmonics)
+        nodes = node_fit(crop.fit, decoded.polarity)
+        m1, m2 = cell_indices(prep, nodes, slice(0, H), slice(0, W))
+        w = missing_dot_weights(prep, nodes, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
+        fine = fine_fit(CodedStages(prep, crop, model, crop.fit, decoded, w), weighting=weighting, min_snr=min_snr,
+                        field="rigid")
+    except (PatternNotFoundError, DecodingError) as err:
+        log.debug("the measurement from the predicted lattice failed (%s)", err)
+        return None
+    m = absolute_measurement(fine, pattern, decoded)
+    return Stage(m, fine, w, (prep.rows, prep.cols), prep.xi, decoded)
+
+
+def measure_stage(img, pattern, mask, opts, roi, field: str = "rigid", known: Known | None = None) -> Stage:
     """The measurement of ``img`` (raw or resampled) with the lattice fit's ``field`` model,
-    and what the tiles need of it (:class:`Stage`); ``opts`` as for :func:`lens_field`."""
+    and what the tiles need of it (:class:`Stage`); ``opts`` as for :func:`lens_field`.
+    ``known``: a rigid measurement of a coded target from a known lattice and decoding
+    (:func:`measure_known`), the full one where that fails."""
+    if known is not None and field == "rigid" and isinstance(pattern, MegarenaPattern):
+        st = measure_known(img, pattern, mask, opts, roi, known)
+        if st is not None:
+            return st
     # rigid by default: the map T takes up the affine part, what is left of the resampled
     # image is rigid
     common = {"roi": roi, "mask": mask, "period_range_px": opts["period_range_px"], "harmonics": opts["harmonics"],
@@ -319,10 +509,10 @@ def measure_stage(img, pattern, mask, opts, roi, field: str = "rigid") -> Stage:
                           max_bit_errors=opts["max_bit_errors"], **common)
         fine = fine_fit(s, weighting=opts["weighting"], min_snr=opts["min_snr"], field=field)
         m = absolute_measurement(fine, pattern, s.decoded)
-        return Stage(m, fine, s.weights, (s.prep.rows, s.prep.cols), s.prep.xi, s.crop.fit)
+        return Stage(m, fine, s.weights, (s.prep.rows, s.prep.cols), s.prep.xi, s.decoded, crop=s.crop.fit)
     prep, crop, _, fit = periodic_stages(img, **common)
     return Stage(periodic_measurement(fit, pattern.period_um, pattern.polarity), fit, prep.weights, (prep.rows, prep.cols),
-                 prep.xi, crop.fit)
+                 prep.xi, crop=crop.fit)
 
 
 def _information(fit: LatticeFit):
@@ -394,37 +584,65 @@ def _prepare(image, pattern, calibration, opts):
     return arr, arr.astype(np.float32), user_mask, sat_mask
 
 
-# The resamplers of the last few fields (a calibrated lens is the same for every frame).
-_MAP_CACHE: dict = {}
-_MAP_CACHE_SIZE = 4
+class _Recent:
+    """The values of the last few keys (oldest dropped first): what depends only on a map
+    and the frame's shape is the same for every frame through one calibration."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self.items: dict = {}
+
+    def get(self, key, make):
+        hit = self.items.get(key)
+        if hit is None:
+            hit = make()
+            if len(self.items) >= self.size:
+                self.items.pop(next(iter(self.items)))
+            self.items[key] = hit
+        return hit
 
 
-def _cached_resampler(T: FieldMap, shape) -> Resampler:
-    """The :class:`~phasepose._resample.Resampler` of ``T`` (its maps and what depends on them only)."""
+# The resamplers of the last few calibrations' fields (a calibrated lens is the same for every
+# frame); the lens path's own fields, each used once, are not kept, so that they never push
+# a calibration's out.
+_MAP_CACHE = _Recent(4)
+
+
+def _cached_resampler(T: FieldMap, shape, keep: bool = False) -> Resampler:
+    """The :class:`~phasepose._resample.Resampler` of ``T`` (its maps and what depends on them
+    only), kept for the next frames where ``keep`` (a calibration's field)."""
     key = (T.k1, T.k2, T.center, T.radius, T.prism, T.S.tobytes(), tuple(shape))
-    hit = _MAP_CACHE.get(key)
-    if hit is None:
-        _, _, mx, my, _ = remap_maps(T, shape)
-        hit = Resampler(mx, my)
-        if len(_MAP_CACHE) >= _MAP_CACHE_SIZE:
-            _MAP_CACHE.pop(next(iter(_MAP_CACHE)))
-        _MAP_CACHE[key] = hit
-    return hit
+
+    def make():
+        return Resampler(*_source_maps(T, shape))
+
+    return _MAP_CACHE.get(key, make) if keep else make()
 
 
-def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts, field: str = "rigid"):
-    """Resample through ``T`` (not at all for the identity) and measure: (stage, noise gain)."""
+def _measure_through(T: FieldMap, arr, arr32, user_mask, sat_mask, pattern, opts, field: str = "rigid",
+                     known: Known | None = None, keep: bool = False):
+    """Resample through ``T`` (not at all for the identity; its maps kept where ``keep``) and
+    measure (from ``known``, where given: :func:`measure_stage`): (stage, noise gain)."""
     if T.identity:
         return measure_stage(arr, pattern, user_mask, opts, opts["roi"], field), 1.0
-    rs = _cached_resampler(T, arr.shape)
+    rs = _cached_resampler(T, arr.shape, keep)
     img, roi, bad = rs.for_fit(arr32, opts["roi"], (user_mask, sat_mask))
-    st = measure_stage(img, pattern, bad, opts, roi, field)
+    st = measure_stage(img, pattern, bad, opts, roi, field, known)
     omega, info = _information(st.fit)
     gain = rs.noise_gain(omega, info)
     # the tiles fit the raw image with this fit's components: give them the raw image's
     # amplitudes (the kernel flattens the harmonics by a few per cent)
     st.fit = dataclasses.replace(st.fit, amps=np.asarray(st.fit.amps, float) / rs.transfer(omega))
     return st, gain
+
+
+def _predicted_through(T: FieldMap, arr32, user_mask, sat_mask, pattern, opts, known: Known) -> Stage | None:
+    """The lattice ``known`` predicts in the image resampled through ``T``, with that image's
+    missing-dot weights, where its cells show the dots the decoding predicts (no fit:
+    :func:`measure_known`); None otherwise."""
+    rs = _cached_resampler(T, arr32.shape)
+    img, roi, bad = rs.for_fit(arr32, opts["roi"], (user_mask, sat_mask))
+    return measure_known(img, pattern, bad, opts, roi, known, fit=False)
 
 
 def _raw_weights(st: Stage, T: FieldMap, shape, Y, user_mask, sat_mask):
@@ -472,7 +690,7 @@ def _tile_points(st: Stage, T, arr32, user_mask, sat_mask, raw_stage: bool = Fal
     (``raw_stage``: ``st`` is a measurement of the raw image, its weights are the raw
     pixels')."""
     rows, cols = st.region
-    Y = None if T.identity else _smooth_field(T.forward, *_pixel_coords(arr32.shape))  # T at every pixel
+    Y = None if T.identity else T.grid(*_pixel_coords(arr32.shape))  # T at every pixel
     w = _raw_weights(st, FieldMap() if raw_stage else T, arr32.shape, Y, user_mask, sat_mask)
     img = arr32[rows, cols].astype(float)
     if w is not None:
@@ -561,8 +779,8 @@ def _test_tiles(image, st: Stage) -> TilePhases | None:
     return tp
 
 
-def _test_statistic(tp: TilePhases, radius: float):
-    """:func:`lens_test`'s statistic of its tiles."""
+def _test_statistic(tp: TilePhases, radius: float, p=None):
+    """:func:`lens_test`'s statistic of its tiles (``p``: their lens and affine map, if fitted)."""
     x = tp.centers
     d = tp.positions - x  # displacements from the fit's map, px
     r2 = (x**2).sum(axis=1) / radius**2
@@ -602,7 +820,7 @@ def _test_statistic(tp: TilePhases, radius: float):
     # the same tiles fitted with the whole lens and affine map (centre free): a field that is
     # not a radial distortion leaves them far off it
     q = _tile_quadrature(tp)
-    return (z, corner, *_misfits(q, _GL_WEIGHTS, tp.positions, tp.cov, radius))
+    return (z, corner, *_misfits(q, _GL_WEIGHTS, tp.positions, tp.cov, radius, p))
 
 
 def lens_start(image, st: Stage, shape) -> tuple[tuple[float, float, float, float] | None, np.ndarray | None]:
@@ -613,15 +831,16 @@ def lens_start(image, st: Stage, shape) -> tuple[tuple[float, float, float, floa
     tp = _test_tiles(image, st)
     if tp is None:
         return None, None
-    stat = _test_statistic(tp, half_diagonal(shape))
-    if stat is None:
-        return None, None
     radius = half_diagonal(shape)
     try:
         p, _ = fit_field_map(_tile_quadrature(tp), _GL_WEIGHTS, tp.positions, tp.cov, radius)
     except (np.linalg.LinAlgError, ValueError):
-        return stat, None
-    return stat, np.array(p, float)
+        p = None
+    # (the statistic's lens and affine misfit is that of the same fit)
+    stat = _test_statistic(tp, radius, p)
+    if stat is None:
+        return None, None
+    return stat, None if p is None else np.array(p, float)
 
 
 def start_map(p, fit: LatticeFit, radius: float) -> tuple[FieldMap, np.ndarray]:
@@ -650,6 +869,11 @@ class _LensAffineMap:
     def jacobian(self, x_d) -> np.ndarray:
         p = self.p
         return p[2:6].reshape(2, 2) @ radial_jacobian(x_d, p[8], p[9], p[6:8], self.radius, p[10:12])
+
+    def grid(self, xs, ys) -> np.ndarray:
+        """:meth:`forward` at every pixel of the grid ``xs x ys`` (H, W, 2)."""
+        p = self.p
+        return _lens_affine_grid(p[8], p[9], p[6:8], self.radius, p[10:12], p[2:6].reshape(2, 2), p[:2], xs, ys)
 
 
 def _misfits(q, wq, y, cov, radius, p=None) -> tuple[float, float]:
@@ -831,7 +1055,10 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
         Without ``calibration``: a lens and affine map (:func:`fit_field_map`'s parameters)
         in the coordinates of the lattice fit of a measurement of the raw image (the
         :class:`Stage`), e.g. :func:`lens_start`'s: the first map ``T`` (default the
-        identity).
+        identity). On a coded target the first tiles are measured against the lattice
+        that stage predicts in the image resampled through it, where that image's cells
+        confirm the decoding (no rigid measurement: :func:`measure_known`); later rigid
+        measurements start from the last lattice and decoding.
     start_pass : bool
         With ``start``: measure the first pass of tiles against that fit seen through that
         map, without a rigid measurement (where the fit's missing-dot masks lie on the
@@ -863,27 +1090,40 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
         if not affine:
             # the resampled image measured with the lattice fit's own field model: a tilted
             # target is affine once the lens is taken out
-            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, stage_field)
-            m = _raw_centre_measurement(st, T, gain, p, cov_lens, pattern, (H, W))
+            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, stage_field, keep=True)
+            m = _raw_centre_measurement(st, T, gain, p, cov_lens, pattern, (H, W), keep=True)
             return LensResult(m, T, p, cov_lens, None, None, 1, gain)
     previous = math.inf
     n_measured = 0
+    known = None  # what the next rigid measurement starts from (none: the full one)
     p_T = np.array([0, 0, *T.S.ravel(), *T.center, T.k1, T.k2, *T.prism], float)  # T's parameters
     if start is not None and calibration is None and not start_pass:
         T, p = start_map(start[0], start[1].fit, radius)
+        known = known_of(start[1], start[0], T)
         p_T = p.copy()
     elif start is not None and calibration is None:
-        T, p, cov_p, tiles, pts, previous = _start_pass(start, arr32, user_mask, sat_mask, radius)
+        T, p, cov_p, tiles, pts, previous, frame = _start_pass(start, arr32, user_mask, sat_mask, radius)
         p_T = np.array([0, 0, *T.S.ravel(), *T.center, T.k1, T.k2, *T.prism], float)
         T = map_of_params(p, radius)
+        known = known_of(start[1], p, T, frame)
         if previous * _MAX_RATE < tol_px or _negligible(_MAX_RATE, p, p_T, cov_p, radius, (H, W)):
-            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
+            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, known=known)
             m = _raw_centre_measurement(st, T, gain, p, cov_p, pattern, (H, W))
             return LensResult(m, T, p, cov_p, tiles, pts, 1, gain)
         p_T = p.copy()
     for it in range(1, max_iter + 1):
-        st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
-        n_measured += 1
+        # From the start's map, the tiles are measured against the lattice predicted in the
+        # image resampled through it, where its cells confirm the decoding: that lattice
+        # differs from the image's rigid fit by a similarity, which the field's affine part
+        # takes up.
+        st = None
+        if it == 1 and start is not None and known is not None:
+            st = _predicted_through(T, arr32, user_mask, sat_mask, pattern, opts, known)
+        if st is None:
+            # (a calibration's own field first: its maps are kept for the next frames)
+            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, known=known,
+                                        keep=calibration is not None and it == 1)
+            n_measured += 1
         tiles, pts = _tile_points(st, T, arr32, user_mask, sat_mask)
         p0 = None if p is None else np.array([0, 0, 1, 0, 0, 1, *p[6:]], float)
         p, cov_p = fit_field_map(*pts, radius, p0=p0, lens=fit_lens)
@@ -894,12 +1134,17 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
         change = float(np.max(np.hypot(*nonrigid.T)))
         log.debug("lens iteration %d: correction %.3g px", it, change)
         if change < tol_px:
+            if st.measurement is None:  # the lattice was predicted: measure through T
+                st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts,
+                                            known=Known(st.fit, st.decoded, np.eye(2), np.zeros(2)))
+                n_measured += 1
             break
         T = T_new
+        known = known_of(st, p, T)
         rate = change / previous if math.isfinite(previous) else _MAX_RATE
         if (change * rate < tol_px or _negligible(rate, p, p_T, cov_p, radius, (H, W))) and it < max_iter:
             # the next correction would be negligible: the last measurement, through T_new
-            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts)
+            st, gain = _measure_through(T, arr, arr32, user_mask, sat_mask, pattern, opts, known=known)
             n_measured += 1
             break
         previous, p_T = change, p.copy()
@@ -910,8 +1155,8 @@ def lens_field(image, pattern, calibration: CameraCalibration | None = None, *, 
 def _start_pass(start, arr32, user_mask, sat_mask, radius: float):
     """The first pass of tiles, against the raw image's own lattice fit seen through the
     start's lens and affine map (no rigid measurement): ``(T_start, p, cov_p, tiles,
-    tile points, correction px)``, ``p`` and the tile points in the coordinates of the
-    map to resample with (``y' = A (y - b)``, ``A = (s Q)^-1 K`` of the polar
+    tile points, correction px, (A^-1, b))``, ``p`` and the tile points in the coordinates of
+    the map to resample with (``y' = A (y - b)``, ``A = (s Q)^-1 K`` of the polar
     decomposition ``K M = s Q S``: a linear change of the data, refitted)."""
     p_start, st0 = start
     T0, _ = start_map(p_start, st0.fit, radius)
@@ -921,13 +1166,14 @@ def _start_pass(start, arr32, user_mask, sat_mask, radius: float):
     K = st0.fit.carrier_matrix()
     s, Q, _ = _polar(K @ p[2:6].reshape(2, 2))
     A = np.linalg.inv(s * Q) @ K
-    pts = (q, wq, (y - p[:2]) @ A.T, np.einsum("ij,njk,lk->nil", A, cov, A))
+    b = p[:2].copy()
+    pts = (q, wq, (y - b) @ A.T, np.einsum("ij,njk,lk->nil", A, cov, A))
     _, p0 = start_map(p, st0.fit, radius)
     p, cov_p = fit_field_map(*pts, radius, p0=p0)
     nonrigid, _ = nonrigid_part(map_of_params(p, radius), T0, tiles.centers)
     change = float(np.max(np.hypot(*nonrigid.T)))
     log.debug("lens start: correction %.3g px", change)
-    return T0, p, cov_p, tiles, pts, change
+    return T0, p, cov_p, tiles, pts, change, (np.linalg.inv(A), b)
 
 
 # The next correction is negligible where it would move the reported pose (centre,
@@ -946,8 +1192,10 @@ def _negligible(rate: float, p, p_T, cov_p, radius: float, shape) -> bool:
     return bool(np.all(step < _NEGLIGIBLE_SIGMA * sigma))
 
 
-def _raw_centre_measurement(st: Stage, T: FieldMap, gain: float, p, cov_p, pattern, shape) -> Measurement:
-    """The pose at the raw image centre from the rigid measurement of the resampled image."""
+def _raw_centre_measurement(st: Stage, T: FieldMap, gain: float, p, cov_p, pattern, shape,
+                            keep: bool = False) -> Measurement:
+    """The pose at the raw image centre from the rigid measurement of the resampled image
+    (the field's error Jacobian kept for the next frames where ``keep``: a calibration's)."""
     m = st.measurement
     s, th = m.pixel_size_um, m.theta_rad
     c, sn = math.cos(th), math.sin(th)
@@ -968,7 +1216,7 @@ def _raw_centre_measurement(st: Stage, T: FieldMap, gain: float, p, cov_p, patte
     var_th = gain * m.sigma_theta_rad**2
     var_s = gain * m.sigma_pixel_size_um**2
     # the field's: its non-rigid part at the centre (the rigid fit takes up the rest)
-    E = _field_error_jacobian(p, T.radius, shape)  # (4, 10): centre px (2), rotation, log scale
+    E = _field_error_jacobian(p, T.radius, shape, keep)  # (4, 10): centre px (2), rotation, log scale
     cov_e = E @ cov_p @ E.T
     cov_centre = np.diag(var_c) + Jr @ cov_e[:2, :2] @ Jr.T
     var_th += cov_e[2, 2]
@@ -999,7 +1247,27 @@ def lens_field_model(J: np.ndarray, T: FieldMap, cov_p: np.ndarray) -> FieldMode
                       tilt_rad=lp.tilt, tilt_direction_rad=lp.tilt_direction, lens=lens)
 
 
-def _field_error_jacobian(p, radius, shape) -> np.ndarray:
+# The error Jacobians of the last few calibrations' fields (the same for every frame), and
+# of the last fields of the lens path (the last one's is needed twice: the stopping rule,
+# then the pose).
+_ERROR_JACOBIANS = _Recent(8)
+_LAST_ERROR_JACOBIANS = _Recent(2)
+
+
+def _field_error_jacobian(p, radius, shape, keep: bool = False) -> np.ndarray:
+    """:func:`_error_jacobian` of the field ``p``, made once per field and frame shape
+    (read-only), kept among the calibrations' where ``keep``."""
+    p = np.asarray(p, float)
+
+    def make():
+        E = _error_jacobian(p, radius, shape)
+        E.flags.writeable = False
+        return E
+
+    return (_ERROR_JACOBIANS if keep else _LAST_ERROR_JACOBIANS).get((p.tobytes(), float(radius), tuple(shape)), make)
+
+
+def _error_jacobian(p, radius, shape) -> np.ndarray:
     """How an error of the field's parameters moves the reported pose (4 x 12).
 
     A change ``dT`` of the map moves the reported centre by its value at the raw centre

@@ -442,7 +442,7 @@ class _ThroughLens(Exception):
 
 def _through_lens(image, m: Measurement, fit: LatticeFit, weights, prep: Prepared, crop: LatticeFit) -> bool:
     """Whether single-frame ``measure`` would take the lens path for this frame (its test)."""
-    return lens_called_for(image, Stage(m, fit, weights, (prep.rows, prep.cols), prep.xi, crop))
+    return lens_called_for(image, Stage(m, fit, weights, (prep.rows, prep.cols), prep.xi, crop=crop))
 
 
 @limited_blas
