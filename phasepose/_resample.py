@@ -1,19 +1,29 @@
 """Resampling an image at the source positions of a smooth map, fast and at exact positions.
 
-The kernel (``docs/lens.md``, "Resampling"): the image is first upsampled by two in each
-axis with a fixed band-limited filter (the samples halfway between pixels are a 12-tap
-symmetric FIR of the image, designed by least squares to pass 0 to 2.1 rad/px, two thirds
-of Nyquist, within 1.5e-3), then read by bilinear interpolation at the exact positions (``cv2.remap`` with
-float maps, which interpolates in floating point, not through a 1/32 px table). On the
-doubled grid a lattice's frequencies are halved, where linear interpolation is accurate.
-Both steps are fixed filters plus one interpolation, so the cost is a few passes over the
-image; what depends only on the map (the maps, the valid pixels, the distribution of the
-sub-pixel positions for the noise gain) is made once in :class:`Resampler` and reused for
-every frame resampled through it.
+The kernel (``docs/lens.md``, "Resampling") works in three steps, each a fixed filter or
+an interpolation in floating point, so the cost is a few passes over the image:
 
-The kernel is separable: along each axis the output at source position ``n + s`` is
-``(1 - f) A + f B`` of two samples of the doubled grid, ``f = 2s`` or ``2s - 1``; its weights
-over the raw pixels are :func:`kernel_weights`.
+1. a symmetric 17-tap low-pass filter along each axis, within 2 % of 1 up to 2.1 rad/px
+   (6 % at 2.2) and below 2.5 % from 2.75 rad/px to Nyquist: what lies above the band
+   cannot be resampled right (a point-sampled image holds there the aliases of higher
+   harmonics, which the map would move), so it is removed;
+2. upsampling by two in each axis: the raw samples stay, the samples halfway between are a
+   12-tap symmetric FIR designed by least squares to pass 0 to 2.1 rad/px within 1.5e-3;
+3. a cubic B-spline on the doubled grid at the exact positions, read as four bilinear
+   interpolations (``cv2.remap`` with float maps, which interpolates in floating point)
+   at positions and with weights that depend only on the map. Its moments up to the
+   third do not depend on the sub-pixel position, so its phase error at a frequency
+   ``theta`` (rad per doubled-grid sample) is of order ``theta^5`` and its gain,
+   ``(sin(theta/2) / (theta/2))^4`` to that order, is the same at every position: it
+   flattens, it does not move. Bilinear interpolation alone has a phase error
+   ``-(theta^3 / 6) f (1 - f)(1 - 2 f)`` at the fraction ``f`` between samples, which a
+   map whose fractions do not sweep the whole cell (a thin prism, a lens near its centre)
+   does not average out: it moves the pose.
+
+What depends only on the map (the fetch positions and weights, the valid pixels, the
+distribution of the sub-pixel positions for the noise gain) is made once in
+:class:`Resampler` and reused for every frame resampled through it. The kernel is
+separable; its weights over the raw pixels along one axis are :func:`kernel_weights`.
 """
 
 from __future__ import annotations
@@ -23,21 +33,34 @@ import numpy as np
 
 __all__ = [
     "HALF_TAPS",
+    "LOW_PASS_TAPS",
     "REACH",
     "Resampler",
     "half_pixel_filter",
     "kernel_weights",
+    "low_pass",
+    "low_pass_filter",
+    "spline_weights",
     "upsample2",
 ]
 
 #: Half the length of the half-pixel filter: it reads the raw pixels ``n - 5 .. n + 6``.
 HALF_TAPS = 6
-#: The raw pixels below and above the floor of a source position that the kernel reads.
-REACH = (HALF_TAPS - 1, HALF_TAPS)
+#: Half the length of the low-pass filter: it reads the raw pixels ``n - 8 .. n + 8``.
+LOW_PASS_TAPS = 8
+#: The raw pixels below and above the floor ``n`` of a source position that the kernel
+#: reads: the spline reads the doubled grid from ``2n - 1`` to ``2n + 3``, the half-pixel
+#: filter 5 pixels below and 6 above, the low-pass 8 either side.
+REACH = (HALF_TAPS + LOW_PASS_TAPS, HALF_TAPS + 1 + LOW_PASS_TAPS)
 # The band (rad/px) over which the half-pixel filter is fitted: the lattice frequencies the
 # fit uses (up to the third harmonic at 9 px per period, 2.1 rad/px). 12 taps hold it to
 # 1.5e-3 up to 2.1 rad/px; beyond the band the filter rolls off.
 _BAND = 2.2
+# The low-pass filter's pass band (the fit's frequencies, up to the third harmonic at 9 px
+# per period and its diagonal neighbours, 2.2 rad/px) and the start of its stop band: the
+# aliases of the fifth harmonic at 9 px per period lie at 2.8 rad/px.
+_PASS = 2.2
+_STOP = 2.7
 # Bins per axis of the histogram of sub-pixel positions that the noise gain averages over:
 # |H|^2 varies by < 1e-3 across a bin of 1/64 px.
 _GAIN_BINS = 64
@@ -69,10 +92,65 @@ def half_pixel_filter(half: int = HALF_TAPS, band: float = _BAND) -> np.ndarray:
     return np.concatenate([c[::-1], c])
 
 
+def low_pass_filter(half: int = LOW_PASS_TAPS, band: float = _PASS, stop: float = _STOP) -> np.ndarray:
+    """The taps ``g[t]``, ``t = -half .. half``, of the symmetric low-pass FIR of the kernel's
+    first step.
+
+    Least squares of its frequency response against 1 over ``[0, band]`` and 0 over
+    ``[stop, pi]`` rad/px (the transition is free), scaled to a gain of exactly 1 at zero
+    frequency.
+
+    Parameters
+    ----------
+    half : int
+        The filter has ``2 half + 1`` taps.
+    band, stop : float
+        The end of the pass band and the start of the stop band, rad/px.
+
+    Returns
+    -------
+    numpy.ndarray (2 half + 1,)
+        The taps (their sum is 1).
+    """
+    om = np.linspace(0.0, np.pi, 800)
+    keep = (om <= band) | (om >= stop)
+    om = om[keep]
+    k = np.arange(half + 1)
+    A = np.where(k == 0, 1.0, 2.0) * np.cos(np.outer(om, k))
+    c, *_ = np.linalg.lstsq(A, (om <= band).astype(float), rcond=None)
+    g = np.concatenate([c[:0:-1], c])
+    return g / g.sum()
+
+
+def spline_weights(f):
+    """The cubic B-spline's weights of the samples ``k - 1 .. k + 2`` at ``k + f``.
+
+    Parameters
+    ----------
+    f : array_like
+        Fractions in [0, 1), in samples.
+
+    Returns
+    -------
+    numpy.ndarray (..., 4)
+        Non-negative weights summing to 1.
+    """
+    f = np.asarray(f, float)
+    g = 1.0 - f
+    return np.stack([g**3 / 6.0, 2.0 / 3.0 - f**2 + f**3 / 2.0, 2.0 / 3.0 - g**2 + g**3 / 2.0, f**3 / 6.0], axis=-1)
+
+
 _H = half_pixel_filter()
 _H32 = _H.astype(np.float32)
+_G = low_pass_filter()
+_G32 = _G.astype(np.float32)
 # taps of the kernel's 1-D weights, from the source's floor
 _TAPS = np.arange(-REACH[0], REACH[1] + 1)
+
+
+def low_pass(img: np.ndarray) -> np.ndarray:
+    """The image through the low-pass filter along both axes (borders replicated), float32."""
+    return cv2.sepFilter2D(img, -1, _G32, _G32, borderType=cv2.BORDER_REPLICATE)
 
 
 def upsample2(img: np.ndarray) -> np.ndarray:
@@ -90,9 +168,10 @@ def upsample2(img: np.ndarray) -> np.ndarray:
     """
     H, W = img.shape
     U = np.empty((H, 2, 2 * W), np.float32)
-    ix = cv2.filter2D(img, -1, _H32[None, :], anchor=(REACH[0], 0), borderType=cv2.BORDER_REPLICATE)
-    iy = cv2.filter2D(img, -1, _H32[:, None], anchor=(0, REACH[0]), borderType=cv2.BORDER_REPLICATE)
-    ixy = cv2.filter2D(ix, -1, _H32[:, None], anchor=(0, REACH[0]), borderType=cv2.BORDER_REPLICATE)
+    a = HALF_TAPS - 1  # the anchor: the half-pixel filter reads n - 5 .. n + 6
+    ix = cv2.filter2D(img, -1, _H32[None, :], anchor=(a, 0), borderType=cv2.BORDER_REPLICATE)
+    iy = cv2.filter2D(img, -1, _H32[:, None], anchor=(0, a), borderType=cv2.BORDER_REPLICATE)
+    ixy = cv2.filter2D(ix, -1, _H32[:, None], anchor=(0, a), borderType=cv2.BORDER_REPLICATE)
     # even rows: a raw row and its half-pixel samples interleaved; odd rows: the same half a
     # pixel down
     for a, pair in ((0, [img, ix]), (1, [iy, ixy])):
@@ -104,7 +183,7 @@ def upsample2(img: np.ndarray) -> np.ndarray:
 
 
 def kernel_weights(s) -> np.ndarray:
-    """The kernel's weights over the raw pixels ``n - 5 .. n + 6`` for source positions
+    """The kernel's weights over the raw pixels ``n - 14 .. n + 15`` for source positions
     ``n + s`` along one axis.
 
     Parameters
@@ -114,17 +193,39 @@ def kernel_weights(s) -> np.ndarray:
 
     Returns
     -------
-    numpy.ndarray (N, 12)
-        Weights; each row sums to the half-pixel filter's DC gain (1 within 1e-3) or 1.
+    numpy.ndarray (N, 30)
+        Weights; each row sums to 1 within 1e-3 (the half-pixel filter's gain at zero
+        frequency).
     """
     s = np.asarray(s, float).ravel()
-    lo = s < 0.5
-    f = np.where(lo, 2.0 * s, 2.0 * s - 1.0)
-    w = np.where(lo, f, 1.0 - f)[:, None] * _H[None, :]
-    i0 = REACH[0]  # the column of the raw pixel n
-    w[:, i0] += np.where(lo, 1.0 - f, 0.0)
-    w[:, i0 + 1] += np.where(lo, 0.0, f)
+    k = np.floor(2.0 * s).astype(int)  # the doubled-grid sample at or below 2 s: 0 or 1
+    ws = spline_weights(2.0 * s - k)
+    # weights over the low-passed image's pixels n - 6 .. n + 7: a doubled-grid sample 2 m
+    # is the pixel m, 2 m + 1 the half-pixel filter's output at m (pixels m - 5 .. m + 6)
+    lo = HALF_TAPS
+    P = np.zeros((len(s), 2 * HALF_TAPS + 2))
+    rows = np.arange(len(s))
+    for q in range(4):
+        j = k - 1 + q
+        even = j % 2 == 0
+        P[rows[even], j[even] // 2 + lo] += ws[even, q]
+        m = (j[~even] - 1) // 2
+        for t in range(2 * HALF_TAPS):
+            P[rows[~even], m + t - (HALF_TAPS - 1) + lo] += ws[~even, q] * _H[t]
+    w = np.zeros((len(s), len(_TAPS)))
+    for i, g in enumerate(_G):  # then through the low-pass filter
+        w[:, i:i + P.shape[1]] += g * P
     return w
+
+
+def _fetches(m2):
+    """The two bilinear reads along one axis that make the cubic B-spline at the doubled-grid
+    positions ``m2``: ``(weight, position)`` of the samples ``k - 1, k`` and of ``k + 1, k + 2``
+    (``k`` the floor), float64."""
+    k = np.floor(m2)
+    w = spline_weights(m2 - k)
+    ga, gb = w[..., 0] + w[..., 1], w[..., 2] + w[..., 3]  # both >= 1/6
+    return (ga, k - 1.0 + w[..., 1] / ga), (gb, k + 1.0 + w[..., 3] / gb)
 
 
 class Resampler:
@@ -144,6 +245,10 @@ class Resampler:
         H, W = mx.shape
         self.shape = (H, W)
         self.maps = ((2.0 * mx).astype(np.float32), (2.0 * my).astype(np.float32))
+        # the spline's four bilinear reads: their positions on the doubled grid and weights
+        fx, fy = _fetches(2.0 * mx), _fetches(2.0 * my)
+        self._reads = [(px.astype(np.float32), py.astype(np.float32), (gx * gy).astype(np.float32))
+                       for gx, px in fx for gy, py in fy]
         # the floors of the positions the interpolation is given (float32), which the kernel
         # reads from n - 5 to n + 6 along each axis
         fx, fy = (np.floor(m * np.float32(0.5)) for m in self.maps)
@@ -167,8 +272,13 @@ class Resampler:
         """The image at the source positions, (H, W) float32."""
         if img32.shape != self.shape:
             raise ValueError(f"the image is {img32.shape}, the resampling maps {self.shape}")
-        return cv2.remap(upsample2(np.ascontiguousarray(img32, np.float32)), *self.maps, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE)
+        U = upsample2(low_pass(np.ascontiguousarray(img32, np.float32)))
+        out = np.zeros(self.shape, np.float32)
+        part = np.empty(self.shape, np.float32)
+        for px, py, g in self._reads:
+            cv2.remap(U, px, py, cv2.INTER_LINEAR, dst=part, borderMode=cv2.BORDER_REPLICATE)
+            cv2.accumulateProduct(part, g, out)
+        return out
 
     def touched(self, mask: np.ndarray) -> np.ndarray:
         """The output pixels whose kernel reads a True pixel of ``mask`` (H, W) bool."""
@@ -179,7 +289,7 @@ class Resampler:
             self._floor = tuple(np.floor(m * np.float32(0.5)) for m in self.maps)
         return cv2.remap(grown, *self._floor, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE) > 0
 
-    def window(self, roi, max_trim: int = 16):
+    def window(self, roi, max_trim: int = 24):
         """The largest window within ``roi`` (or the image) that shrinks by at most ``max_trim``
         px a side to leave out the invalid pixels near the edges (the kernel's reach outside
         the raw image): an roi costs the fit nothing, a mask makes it weighted. Returns

@@ -14,10 +14,14 @@ import phasepose
 from phasepose._calibration import half_diagonal
 from phasepose._lens import FieldMap, remap_maps
 from phasepose._resample import (
+    HALF_TAPS,
     REACH,
     Resampler,
     half_pixel_filter,
     kernel_weights,
+    low_pass,
+    low_pass_filter,
+    spline_weights,
     upsample2,
 )
 
@@ -41,8 +45,8 @@ def _plane_wave(k, phase=0.3, amplitude=1000.0):
 
 def test_half_pixel_filter_passes_the_band():
     h = half_pixel_filter()
-    assert len(h) == 2 * (REACH[0] + 1) and np.allclose(h, h[::-1])
-    t = np.arange(-REACH[0], REACH[1] + 1) - 0.5  # tap offsets from the half-pixel point
+    assert len(h) == 2 * HALF_TAPS and np.allclose(h, h[::-1])
+    t = np.arange(-HALF_TAPS + 1, HALF_TAPS + 1) - 0.5  # tap offsets from the half-pixel point
     for om in np.linspace(0.0, 2.2, 23):
         response = np.sum(h * np.exp(1j * om * t))
         # symmetric about the half pixel: no phase; the least-squares fit holds 1.5e-3 up to
@@ -75,7 +79,8 @@ def test_kernel_weights_are_what_the_resampler_applies(maps):
         wx = kernel_weights([mx[r, c] - n])[0]
         wy = kernel_weights([my[r, c] - m])[0]
         patch = img[m - REACH[0]: m + REACH[1] + 1, n - REACH[0]: n + REACH[1] + 1].astype(float)
-        # float32 arithmetic of two filters and a bilinear step on values of ~1000
+        # float32 arithmetic of three filters and four bilinear reads on values of ~1000
+        # (measured: up to 3e-4)
         assert wy @ patch @ wx == pytest.approx(float(out[r, c]), abs=2e-3)
 
 
@@ -83,15 +88,18 @@ def test_resampled_plane_waves_against_the_exact_positions(maps):
     # The oracle: a plane wave evaluated exactly at the mapped positions. The complex wave's
     # ratio out / exact is (1 + amplitude error) exp(i phase error); the phase error over the
     # frequency is the position error, px. Measured (docs/benchmarks.md, "Resampling kernel"):
-    # rms 5e-4 px at 0.7 rad/px, 5e-3 px at 2.1 rad/px; OpenCV's Lanczos-4, whose 1/32 px table
-    # rounds the positions, 1e-2 px at every frequency.
+    # rms 4e-5 px at 0.43 rad/px, 2e-5 px at 0.7 rad/px, 2.6e-4 px at 2.1 rad/px, the largest
+    # mean over an angle 4e-6, 4e-6 and 9e-5 px; the bounds are about twice those. Bilinear
+    # interpolation of the doubled grid (its phase error ~theta^3 at the fraction between
+    # samples) gave 2e-4, 5e-4 and 5e-3 px rms, means 6e-5, 1.5e-4 and 1.5e-3 px; OpenCV's
+    # Lanczos-4, whose 1/32 px table rounds the positions, 1e-2 px at every frequency.
     mx, my, rs = maps
     yy, xx = np.mgrid[: SHAPE[0], : SHAPE[1]].astype(float)
     inner = np.zeros(SHAPE, bool)
     inner[16:-16, 16:-16] = True
     inner &= rs.valid
     mx32, my32 = mx.astype(np.float32), my.astype(np.float32)
-    for om, bound_rms, bound_mean in ((0.43, 4e-4, 1.5e-4), (0.7, 1e-3, 3e-4), (2.1, 1e-2, 3e-3)):
+    for om, bound_rms, bound_mean in ((0.43, 8e-5, 1e-5), (0.7, 5e-5, 1e-5), (2.1, 6e-4, 2e-4)):
         rms_new, rms_lanczos = [], []
         for th in np.linspace(0.0, math.pi, 5, endpoint=False):
             f = _plane_wave(om * np.array([math.cos(th), math.sin(th)]))
@@ -133,9 +141,14 @@ def test_noise_gain_against_resampled_white_noise():
     # the band's bins share the transfer to ~1 %
     assert power[0] / power[1] / g == pytest.approx(ratio, rel=0.03)
     assert ratio > 1.2  # the smoothing lowers the residual's variance more than the carrier's
-    # no shift: the kernel is the identity and changes nothing
+    # no shift: the kernel still smooths (the low-pass and the spline), by the same ratio of
+    # its gain at the component to its noise variance
     X0, Y0 = np.meshgrid(np.arange(64.0), np.arange(48.0))
-    assert Resampler(X0, Y0).noise_gain(omega, np.ones(1)) == pytest.approx(1.0, abs=1e-12)
+    w0 = kernel_weights([0.0])[0]
+    t = np.arange(-REACH[0], REACH[1] + 1)
+    h0 = [abs(np.sum(w0 * np.exp(1j * om * t))) ** 2 for om in omega[0]]
+    expect = h0[0] * h0[1] / np.sum(w0**2) ** 2
+    assert Resampler(X0, Y0).noise_gain(omega, np.ones(1)) == pytest.approx(expect, rel=1e-9)
 
 
 def test_masked_pixels_reach_the_outputs_that_read_them(maps):
@@ -200,6 +213,70 @@ def test_transfer_is_the_mean_gain_a_fit_finds(maps):
         measured = abs(np.mean((out / f(mx, my))[rs.valid]))
         # the histogram's bins of 1/64 px and the phase errors' cosine: 1e-4
         assert measured == pytest.approx(g, abs=5e-4), (kk, measured, g)
-    assert gains[0] < 0.97 < gains[1]  # the kernel flattens 2 rad/px by a few per cent
+    assert gains[0] < 0.9 < gains[1]  # the spline flattens 2 rad/px by ~20 %, 0.5 rad/px by 1 %
     # at zero frequency: the raw samples' gain 1 and the half-pixel filter's sum, 1 - 6e-4
     assert rs.transfer(np.zeros((1, 2)))[0] == pytest.approx(1.0, abs=1e-3)
+
+
+def test_phase_error_does_not_depend_on_the_sub_pixel_position():
+    # The oracle: the kernel's exact response at a constant sub-pixel shift s (its weights,
+    # which test_kernel_weights_are_what_the_resampler_applies ties to the resampler), against
+    # the wave shifted by s. A map whose fractions do not sweep the whole pixel (a thin prism,
+    # a lens near its centre) averages this error over a few fractions only, so its largest
+    # value over s is what can move a pose. Measured: 1.4e-5 px at 0.7 rad/px, 6.6e-4 px at
+    # 2.1 rad/px; bilinear interpolation of the doubled grid gives 9.9e-4 and 9.4e-3 px
+    # (-(theta^3 / 6) f (1 - f)(1 - 2 f), theta the frequency per doubled-grid sample).
+    s = np.linspace(0.0, 1.0, 81)[:-1]
+    w = kernel_weights(s)
+    taps = np.arange(-REACH[0], REACH[1] + 1)
+    for om, bound in ((0.35, 1e-4), (0.7, 5e-5), (1.4, 3e-4), (2.1, 1.3e-3)):
+        err = np.angle((w @ np.exp(1j * om * taps)) * np.exp(-1j * om * s)) / om
+        assert np.max(np.abs(err)) < bound, (om, np.max(np.abs(err)))
+
+
+def test_spline_weights_and_low_pass():
+    f = np.linspace(0.0, 1.0, 11)[:-1]
+    w = spline_weights(f)
+    assert np.allclose(w.sum(axis=1), 1.0) and (w >= 0).all()
+    # the spline's first and third moments about the position are nil at every fraction:
+    # why its phase error is of fifth order
+    d = np.arange(-1, 3)[None, :] - f[:, None]
+    assert np.allclose(np.sum(w * d, axis=1), 0.0) and np.allclose(np.sum(w * d**3, axis=1), 0.0)
+    g = low_pass_filter()
+    assert np.allclose(g, g[::-1]) and g.sum() == pytest.approx(1.0, abs=1e-12)
+    t = np.arange(len(g)) - len(g) // 2
+    for om in np.linspace(0.0, math.pi, 64):
+        r = float(np.sum(g * np.cos(om * t)))
+        # least squares, 17 taps, the transition free: within 1.8e-2 of 1 up to 2.1 rad/px,
+        # below 2.4e-2 from 2.75 rad/px to Nyquist (measured); amplitudes only, the filter
+        # being real
+        if om <= 2.1:
+            assert abs(r - 1.0) < 2e-2, om
+        elif om >= 2.75:
+            assert abs(r) < 2.5e-2, om
+    # an image: a wave above the band is removed, one in it passes
+    yy, xx = np.mgrid[:64, :80].astype(np.float32)
+    inner = (slice(16, -16), slice(16, -16))
+    assert np.abs(low_pass(np.cos(2.85 * xx))[inner]).max() < 2.5e-2
+    assert np.abs(low_pass(np.cos(0.7 * xx + 0.3 * yy)) - np.cos(0.7 * xx + 0.3 * yy))[inner].max() < 4e-2
+
+
+def test_pose_through_a_thin_prism():
+    # A render through a known lens with a thin prism, measured through the exact calibration.
+    # The prism moves every point along x by 0 to 0.4 px over this frame, so the sub-pixel
+    # fractions of the map cover part of a pixel only: bilinear interpolation of the doubled
+    # grid put the centre 1.4 nm (1.4e-3 px) off and the scale 5.8e-6 off (measured). Now
+    # measured 0.034 nm and 1.6e-7; the bounds are a tenth of those errors (the renders' own
+    # sigmas are ~0.01 nm, the same renders with noise ~0.07 nm).
+    shape = (320, 384)
+    pattern = phasepose.PeriodicPattern(period_um=9.0)
+    fld = lr.Field(center_um=(4.0, 3.0), theta=0.2, pixel_um=1.0, k1=1e-3, prism=(1e-3, 0.0))
+    img = lr.render(pattern, fld, shape)
+    cal = phasepose.CameraCalibration(k1=1e-3, center_px=(0.0, 0.0), s1=1e-3, s2=0.0, shape_px=shape)
+    m = phasepose.measure(img, pattern, calibration=cal)
+    p0, theta, size, _ = fld.truth(shape)
+    d = np.asarray(m.center_um) - p0
+    d -= 9.0 * np.round(d / 9.0)
+    assert float(np.hypot(*d)) < 1.5e-4, d
+    assert abs(m.pixel_size_um / size - 1.0) < 6e-7
+    assert abs(m.theta_rad - theta) < 0.2e-6
