@@ -3,8 +3,9 @@
 The kernel (``docs/lens.md``, "Resampling") works in three steps, each a fixed filter or
 an interpolation in floating point, so the cost is a few passes over the image:
 
-1. a symmetric 17-tap low-pass filter along each axis, within 2 % of 1 up to 2.1 rad/px
-   (6 % at 2.2) and below 2.5 % from 2.75 rad/px to Nyquist: what lies above the band
+1. a symmetric 17-tap filter along each axis: a low-pass, below 3.1 % from 2.75 rad/px to
+   Nyquist, whose pass band (to 2.1 rad/px, within 2.1 %; 2.2 rad/px, 7 %) is the inverse
+   of step 3's gain, so that the kernel interpolates the band. What lies above the band
    cannot be resampled right (a point-sampled image holds there the aliases of higher
    harmonics, which the map would move), so it is removed;
 2. upsampling by two in each axis: the raw samples stay, the samples halfway between are a
@@ -13,12 +14,11 @@ an interpolation in floating point, so the cost is a few passes over the image:
    interpolations (``cv2.remap`` with float maps, which interpolates in floating point)
    at positions and with weights that depend only on the map. Its moments up to the
    third do not depend on the sub-pixel position, so its phase error at a frequency
-   ``theta`` (rad per doubled-grid sample) is of order ``theta^5`` and its gain,
-   ``(sin(theta/2) / (theta/2))^4`` to that order, is the same at every position: it
-   flattens, it does not move. Bilinear interpolation alone has a phase error
-   ``-(theta^3 / 6) f (1 - f)(1 - 2 f)`` at the fraction ``f`` between samples, which a
-   map whose fractions do not sweep the whole cell (a thin prism, a lens near its centre)
-   does not average out: it moves the pose.
+   ``theta`` (rad per doubled-grid sample) is of order ``theta^5`` and its gain (``(2 +
+   cos theta) / 3`` to fourth order, which step 1 undoes) is the same at every position.
+   Bilinear interpolation alone has a phase error ``-(theta^3 / 6) f (1 - f)(1 - 2 f)`` at
+   the fraction ``f`` between samples, which a map whose fractions do not sweep the whole
+   cell (a thin prism, a lens near its centre) does not average out: it moves the pose.
 
 What depends only on the map (the fetch positions and weights, the valid pixels, the
 distribution of the sub-pixel positions for the noise gain) is made once in
@@ -117,7 +117,11 @@ def low_pass_filter(half: int = LOW_PASS_TAPS, band: float = _PASS, stop: float 
     om = om[keep]
     k = np.arange(half + 1)
     A = np.where(k == 0, 1.0, 2.0) * np.cos(np.outer(om, k))
-    c, *_ = np.linalg.lstsq(A, (om <= band).astype(float), rcond=None)
+    # in the band, the inverse of the cubic B-spline's gain on the doubled grid, 3 / (2 +
+    # cos(w / 2)) at w rad/px: the spline then interpolates the band (its amplitudes and the
+    # noise at its frequencies pass as they are)
+    target = np.where(om <= band, 3.0 / (2.0 + np.cos(0.5 * om)), 0.0)
+    c, *_ = np.linalg.lstsq(A, target, rcond=None)
     g = np.concatenate([c[:0:-1], c])
     return g / g.sum()
 

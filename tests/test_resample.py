@@ -213,7 +213,9 @@ def test_transfer_is_the_mean_gain_a_fit_finds(maps):
         measured = abs(np.mean((out / f(mx, my))[rs.valid]))
         # the histogram's bins of 1/64 px and the phase errors' cosine: 1e-4
         assert measured == pytest.approx(g, abs=5e-4), (kk, measured, g)
-    assert gains[0] < 0.9 < gains[1]  # the spline flattens 2 rad/px by ~20 %, 0.5 rad/px by 1 %
+    # the kernel interpolates the band: the low-pass undoes the spline's smoothing there, to
+    # the low-pass filter's ripple along each axis (2.1 %; measured 2.9 % at (0.4, 0.3))
+    assert np.all(np.abs(gains - 1.0) < 4e-2), gains
     # at zero frequency: the raw samples' gain 1 and the half-pixel filter's sum, 1 - 6e-4
     assert rs.transfer(np.zeros((1, 2)))[0] == pytest.approx(1.0, abs=1e-3)
 
@@ -247,18 +249,17 @@ def test_spline_weights_and_low_pass():
     t = np.arange(len(g)) - len(g) // 2
     for om in np.linspace(0.0, math.pi, 64):
         r = float(np.sum(g * np.cos(om * t)))
-        # least squares, 17 taps, the transition free: within 1.8e-2 of 1 up to 2.1 rad/px,
-        # below 2.4e-2 from 2.75 rad/px to Nyquist (measured); amplitudes only, the filter
-        # being real
+        # least squares, 17 taps, the transition free: within 2.1e-2 of its target up to 2.1
+        # rad/px (the inverse of the spline's gain, 3 / (2 + cos(w / 2))), below 3.1e-2 from
+        # 2.75 rad/px to Nyquist (measured); amplitudes only, the filter being real
         if om <= 2.1:
-            assert abs(r - 1.0) < 2e-2, om
+            assert abs(r * (2.0 + math.cos(0.5 * om)) / 3.0 - 1.0) < 2.5e-2, om
         elif om >= 2.75:
-            assert abs(r) < 2.5e-2, om
-    # an image: a wave above the band is removed, one in it passes
-    yy, xx = np.mgrid[:64, :80].astype(np.float32)
+            assert abs(r) < 3.5e-2, om
+    # an image: a wave above the band is removed
+    xx = np.mgrid[:64, :80][1].astype(np.float32)
     inner = (slice(16, -16), slice(16, -16))
-    assert np.abs(low_pass(np.cos(2.85 * xx))[inner]).max() < 2.5e-2
-    assert np.abs(low_pass(np.cos(0.7 * xx + 0.3 * yy)) - np.cos(0.7 * xx + 0.3 * yy))[inner].max() < 4e-2
+    assert np.abs(low_pass(np.cos(2.85 * xx))[inner]).max() < 3.5e-2
 
 
 def test_pose_through_a_thin_prism():
