@@ -15,12 +15,19 @@ error (nm, = 1e-3 px), the local rotation's (urad) and the scale's, and the sigm
 measurement states; then the time of one resampling over one float32 ``rfft2`` of the image
 (single thread, interleaved medians).
 
-Run: python examples/benchmark_resampling_bias.py [--blur PX] [--reps N]
+With ``--harmonics N`` the renders are replaced by sums of the lattice's harmonics up to
+the order N along each axis (the square dots' Fourier coefficients times the Gaussian
+blur's), sampled at the pixel centres: band-limited for N <= 4 at 9 px per period, aliased
+beyond (the fifth harmonic at 3.5 rad/px, the seventh at 4.9 rad/px, which falls on the
+second's frequency).
+
+Run: python examples/benchmark_resampling_bias.py [--blur PX] [--harmonics N] [--reps N]
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -57,6 +64,25 @@ def fields():
                                                       lens_center_px=lc)
 
 
+def harmonic_render(fld, order: int, blur_px: float | None):
+    """The pattern as a sum of its harmonics up to ``order`` along each axis, through ``fld``."""
+    H, W = SHAPE
+    P, a = PATTERN.period_um, PATTERN.dot_size_um
+    blur = 0.6 * fld.pixel_um if blur_px is None else blur_px
+    X, Y = np.meshgrid(np.arange(W) - (W - 1) / 2, np.arange(H) - (H - 1) / 2)
+    p = fld.pattern_points(np.stack([X, Y], axis=-1), SHAPE) * (2.0 * np.pi / P)
+
+    def coefficient(n):  # of a square dot of side a, blurred
+        n = abs(n)
+        return a / P if n == 0 else math.sin(n * math.pi * a / P) / (n * math.pi) * math.exp(-0.5 * (2 * math.pi * n * blur / P) ** 2)
+
+    acc = np.zeros(X.shape)
+    for nx in range(-order, order + 1):
+        for ny in range(-order, order + 1):
+            acc += coefficient(nx) * coefficient(ny) * np.cos(nx * p[..., 0] + ny * p[..., 1])
+    return 600.0 + 2400.0 * acc
+
+
 def measure_errors(img, fld):
     cal = phasepose.CameraCalibration(k1=fld.k1, center_px=fld.lens_center_px, s1=fld.prism[0], s2=fld.prism[1],
                                       shape_px=SHAPE)
@@ -71,6 +97,7 @@ def measure_errors(img, fld):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--blur", type=float, default=None, help="the renders' blur, px (default 0.6)")
+    ap.add_argument("--harmonics", type=int, default=None, help="sums of the harmonics up to this order")
     ap.add_argument("--reps", type=int, default=7, help="repeats of the timing")
     args = ap.parse_args()
     used = Resampler.resample
@@ -78,7 +105,10 @@ def main():
           "rotation urad, scale | stated sigmas: centre nm, rotation urad, scale |")
     print("|---|---|---|---|---|")
     for name, fld in fields():
-        img = lr.render(PATTERN, fld, SHAPE, blur_um=args.blur)
+        if args.harmonics is None:
+            img = lr.render(PATTERN, fld, SHAPE, blur_um=args.blur)
+        else:
+            img = harmonic_render(fld, args.harmonics, args.blur)
         cells = []
         for kernel in (bilinear_doubled, used):
             Resampler.resample = kernel
