@@ -224,12 +224,19 @@ def kernel_weights(s) -> np.ndarray:
 
 def _fetches(m2):
     """The two bilinear reads along one axis that make the cubic B-spline at the doubled-grid
-    positions ``m2``: ``(weight, position)`` of the samples ``k - 1, k`` and of ``k + 1, k + 2``
-    (``k`` the floor), float64."""
+    positions ``m2`` (float64): ``(weight, position)`` of the samples ``k - 1, k`` and of
+    ``k + 1, k + 2`` (``k`` the floor), float32. The weights of :func:`spline_weights`,
+    written out in float32 (1e-7 of a sample: the positions are float32 anyway)."""
     k = np.floor(m2)
-    w = spline_weights(m2 - k)
-    ga, gb = w[..., 0] + w[..., 1], w[..., 2] + w[..., 3]  # both >= 1/6
-    return (ga, k - 1.0 + w[..., 1] / ga), (gb, k + 1.0 + w[..., 3] / gb)
+    f = (m2 - k).astype(np.float32)
+    g = 1.0 - f
+    f2 = f * f
+    w1 = (2.0 / 3.0) - f2 + 0.5 * f2 * f
+    w3 = f2 * f * (1.0 / 6.0)
+    ga = g * g * g * (1.0 / 6.0) + w1  # >= 1/6
+    gb = 1.0 - ga
+    k32 = k.astype(np.float32)
+    return (ga, k32 + (w1 / ga - 1.0)), (gb, k32 + (w3 / gb + 1.0))
 
 
 class Resampler:
@@ -251,8 +258,7 @@ class Resampler:
         self.maps = ((2.0 * mx).astype(np.float32), (2.0 * my).astype(np.float32))
         # the spline's four bilinear reads: their positions on the doubled grid and weights
         fx, fy = _fetches(2.0 * mx), _fetches(2.0 * my)
-        self._reads = [(px.astype(np.float32), py.astype(np.float32), (gx * gy).astype(np.float32))
-                       for gx, px in fx for gy, py in fy]
+        self._reads = [(px, py, gx * gy) for gx, px in fx for gy, py in fy]
         # the floors of the positions the interpolation is given (float32), which the kernel
         # reads from n - 5 to n + 6 along each axis
         fx, fy = (np.floor(m * np.float32(0.5)) for m in self.maps)
