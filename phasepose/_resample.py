@@ -1,24 +1,20 @@
 """Resampling an image at the source positions of a smooth map, fast and at exact positions.
 
-The kernel (``docs/lens.md``, "Resampling") works in three steps, each a fixed filter or
-an interpolation in floating point, so the cost is a few passes over the image:
+The kernel (``docs/lens.md``, "Resampling") works in two steps, each a fixed filter or an
+interpolation in floating point, so the cost is a few passes over the image:
 
-1. a symmetric 17-tap filter along each axis: a low-pass, below 3.1 % from 2.75 rad/px to
-   Nyquist, whose pass band (to 2.1 rad/px, within 2.1 %; 2.2 rad/px, 7 %) is the inverse
-   of step 3's gain, so that the kernel interpolates the band. What lies above the band
-   cannot be resampled right (a point-sampled image holds there the aliases of higher
-   harmonics, which the map would move), so it is removed;
-2. upsampling by two in each axis: the raw samples stay, the samples halfway between are a
+1. upsampling by two in each axis: the raw samples stay, the samples halfway between are a
    12-tap symmetric FIR designed by least squares to pass 0 to 2.1 rad/px within 1.5e-3;
-3. a cubic B-spline on the doubled grid at the exact positions, read as four bilinear
+2. a cubic B-spline on the doubled grid at the exact positions, read as four bilinear
    interpolations (``cv2.remap`` with float maps, which interpolates in floating point)
    at positions and with weights that depend only on the map. Its moments up to the
    third do not depend on the sub-pixel position, so its phase error at a frequency
-   ``theta`` (rad per doubled-grid sample) is of order ``theta^5`` and its gain (``(2 +
-   cos theta) / 3`` to fourth order, which step 1 undoes) is the same at every position.
-   Bilinear interpolation alone has a phase error ``-(theta^3 / 6) f (1 - f)(1 - 2 f)`` at
-   the fraction ``f`` between samples, which a map whose fractions do not sweep the whole
-   cell (a thin prism, a lens near its centre) does not average out: it moves the pose.
+   ``theta`` (rad per doubled-grid sample) is of order ``theta^5``, and its gain (``(2 +
+   cos theta) / 3`` to fourth order) is the same at every position: it flattens the
+   higher frequencies, it does not move them. Bilinear interpolation alone has a phase
+   error ``-(theta^3 / 6) f (1 - f)(1 - 2 f)`` at the fraction ``f`` between samples,
+   which a map whose fractions do not sweep the whole cell (a thin prism, a lens near its
+   centre) does not average out: it moves the pose.
 
 What depends only on the map (the fetch positions and weights, the valid pixels, the
 distribution of the sub-pixel positions for the noise gain) is made once in
@@ -33,34 +29,24 @@ import numpy as np
 
 __all__ = [
     "HALF_TAPS",
-    "LOW_PASS_TAPS",
     "REACH",
     "Resampler",
     "half_pixel_filter",
     "kernel_weights",
-    "low_pass",
-    "low_pass_filter",
     "spline_weights",
     "upsample2",
 ]
 
 #: Half the length of the half-pixel filter: it reads the raw pixels ``n - 5 .. n + 6``.
 HALF_TAPS = 6
-#: Half the length of the low-pass filter: it reads the raw pixels ``n - 8 .. n + 8``.
-LOW_PASS_TAPS = 8
 #: The raw pixels below and above the floor ``n`` of a source position that the kernel
 #: reads: the spline reads the doubled grid from ``2n - 1`` to ``2n + 3``, the half-pixel
-#: filter 5 pixels below and 6 above, the low-pass 8 either side.
-REACH = (HALF_TAPS + LOW_PASS_TAPS, HALF_TAPS + 1 + LOW_PASS_TAPS)
+#: filter 5 pixels below and 6 above.
+REACH = (HALF_TAPS, HALF_TAPS + 1)
 # The band (rad/px) over which the half-pixel filter is fitted: the lattice frequencies the
 # fit uses (up to the third harmonic at 9 px per period, 2.1 rad/px). 12 taps hold it to
 # 1.5e-3 up to 2.1 rad/px; beyond the band the filter rolls off.
 _BAND = 2.2
-# The low-pass filter's pass band (the fit's frequencies, up to the third harmonic at 9 px
-# per period and its diagonal neighbours, 2.2 rad/px) and the start of its stop band: the
-# aliases of the fifth harmonic at 9 px per period lie at 2.8 rad/px.
-_PASS = 2.2
-_STOP = 2.7
 # Bins per axis of the histogram of sub-pixel positions that the noise gain averages over:
 # |H|^2 varies by < 1e-3 across a bin of 1/64 px.
 _GAIN_BINS = 64
@@ -92,40 +78,6 @@ def half_pixel_filter(half: int = HALF_TAPS, band: float = _BAND) -> np.ndarray:
     return np.concatenate([c[::-1], c])
 
 
-def low_pass_filter(half: int = LOW_PASS_TAPS, band: float = _PASS, stop: float = _STOP) -> np.ndarray:
-    """The taps ``g[t]``, ``t = -half .. half``, of the symmetric low-pass FIR of the kernel's
-    first step.
-
-    Least squares of its frequency response against 1 over ``[0, band]`` and 0 over
-    ``[stop, pi]`` rad/px (the transition is free), scaled to a gain of exactly 1 at zero
-    frequency.
-
-    Parameters
-    ----------
-    half : int
-        The filter has ``2 half + 1`` taps.
-    band, stop : float
-        The end of the pass band and the start of the stop band, rad/px.
-
-    Returns
-    -------
-    numpy.ndarray (2 half + 1,)
-        The taps (their sum is 1).
-    """
-    om = np.linspace(0.0, np.pi, 800)
-    keep = (om <= band) | (om >= stop)
-    om = om[keep]
-    k = np.arange(half + 1)
-    A = np.where(k == 0, 1.0, 2.0) * np.cos(np.outer(om, k))
-    # in the band, the inverse of the cubic B-spline's gain on the doubled grid, 3 / (2 +
-    # cos(w / 2)) at w rad/px: the spline then interpolates the band (its amplitudes and the
-    # noise at its frequencies pass as they are)
-    target = np.where(om <= band, 3.0 / (2.0 + np.cos(0.5 * om)), 0.0)
-    c, *_ = np.linalg.lstsq(A, target, rcond=None)
-    g = np.concatenate([c[:0:-1], c])
-    return g / g.sum()
-
-
 def spline_weights(f):
     """The cubic B-spline's weights of the samples ``k - 1 .. k + 2`` at ``k + f``.
 
@@ -146,15 +98,8 @@ def spline_weights(f):
 
 _H = half_pixel_filter()
 _H32 = _H.astype(np.float32)
-_G = low_pass_filter()
-_G32 = _G.astype(np.float32)
 # taps of the kernel's 1-D weights, from the source's floor
 _TAPS = np.arange(-REACH[0], REACH[1] + 1)
-
-
-def low_pass(img: np.ndarray) -> np.ndarray:
-    """The image through the low-pass filter along both axes (borders replicated), float32."""
-    return cv2.sepFilter2D(img, -1, _G32, _G32, borderType=cv2.BORDER_REPLICATE)
 
 
 def upsample2(img: np.ndarray) -> np.ndarray:
@@ -187,7 +132,7 @@ def upsample2(img: np.ndarray) -> np.ndarray:
 
 
 def kernel_weights(s) -> np.ndarray:
-    """The kernel's weights over the raw pixels ``n - 14 .. n + 15`` for source positions
+    """The kernel's weights over the raw pixels ``n - 6 .. n + 7`` for source positions
     ``n + s`` along one axis.
 
     Parameters
@@ -197,17 +142,17 @@ def kernel_weights(s) -> np.ndarray:
 
     Returns
     -------
-    numpy.ndarray (N, 30)
+    numpy.ndarray (N, 14)
         Weights; each row sums to 1 within 1e-3 (the half-pixel filter's gain at zero
         frequency).
     """
     s = np.asarray(s, float).ravel()
     k = np.floor(2.0 * s).astype(int)  # the doubled-grid sample at or below 2 s: 0 or 1
     ws = spline_weights(2.0 * s - k)
-    # weights over the low-passed image's pixels n - 6 .. n + 7: a doubled-grid sample 2 m
-    # is the pixel m, 2 m + 1 the half-pixel filter's output at m (pixels m - 5 .. m + 6)
-    lo = HALF_TAPS
-    P = np.zeros((len(s), 2 * HALF_TAPS + 2))
+    # a doubled-grid sample 2 m is the pixel m, 2 m + 1 the half-pixel filter's output at m
+    # (pixels m - 5 .. m + 6)
+    lo = REACH[0]
+    P = np.zeros((len(s), len(_TAPS)))
     rows = np.arange(len(s))
     for q in range(4):
         j = k - 1 + q
@@ -216,10 +161,7 @@ def kernel_weights(s) -> np.ndarray:
         m = (j[~even] - 1) // 2
         for t in range(2 * HALF_TAPS):
             P[rows[~even], m + t - (HALF_TAPS - 1) + lo] += ws[~even, q] * _H[t]
-    w = np.zeros((len(s), len(_TAPS)))
-    for i, g in enumerate(_G):  # then through the low-pass filter
-        w[:, i:i + P.shape[1]] += g * P
-    return w
+    return P
 
 
 def _fetches(m2):
@@ -282,7 +224,7 @@ class Resampler:
         """The image at the source positions, (H, W) float32."""
         if img32.shape != self.shape:
             raise ValueError(f"the image is {img32.shape}, the resampling maps {self.shape}")
-        U = upsample2(low_pass(np.ascontiguousarray(img32, np.float32)))
+        U = upsample2(np.ascontiguousarray(img32, np.float32))
         out = np.zeros(self.shape, np.float32)
         part = np.empty(self.shape, np.float32)
         for px, py, g in self._reads:
@@ -299,7 +241,7 @@ class Resampler:
             self._floor = tuple(np.floor(m * np.float32(0.5)) for m in self.maps)
         return cv2.remap(grown, *self._floor, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE) > 0
 
-    def window(self, roi, max_trim: int = 24):
+    def window(self, roi, max_trim: int = 16):
         """The largest window within ``roi`` (or the image) that shrinks by at most ``max_trim``
         px a side to leave out the invalid pixels near the edges (the kernel's reach outside
         the raw image): an roi costs the fit nothing, a mask makes it weighted. Returns

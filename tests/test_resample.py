@@ -19,8 +19,6 @@ from phasepose._resample import (
     Resampler,
     half_pixel_filter,
     kernel_weights,
-    low_pass,
-    low_pass_filter,
     spline_weights,
     upsample2,
 )
@@ -141,7 +139,7 @@ def test_noise_gain_against_resampled_white_noise():
     # the band's bins share the transfer to ~1 %
     assert power[0] / power[1] / g == pytest.approx(ratio, rel=0.03)
     assert ratio > 1.2  # the smoothing lowers the residual's variance more than the carrier's
-    # no shift: the kernel still smooths (the low-pass and the spline), by the same ratio of
+    # no shift: the kernel still smooths (the spline), by the same ratio of
     # its gain at the component to its noise variance
     X0, Y0 = np.meshgrid(np.arange(64.0), np.arange(48.0))
     w0 = kernel_weights([0.0])[0]
@@ -213,9 +211,8 @@ def test_transfer_is_the_mean_gain_a_fit_finds(maps):
         measured = abs(np.mean((out / f(mx, my))[rs.valid]))
         # the histogram's bins of 1/64 px and the phase errors' cosine: 1e-4
         assert measured == pytest.approx(g, abs=5e-4), (kk, measured, g)
-    # the kernel interpolates the band: the low-pass undoes the spline's smoothing there, to
-    # the low-pass filter's ripple along each axis (2.1 %; measured 2.9 % at (0.4, 0.3))
-    assert np.all(np.abs(gains - 1.0) < 4e-2), gains
+    # the spline flattens 2 rad/px by ~17 % ((2 + cos(w / 2)) / 3 per axis), 0.5 rad/px by 1 %
+    assert gains[0] < 0.9 < gains[1], gains
     # at zero frequency: the raw samples' gain 1 and the half-pixel filter's sum, 1 - 6e-4
     assert rs.transfer(np.zeros((1, 2)))[0] == pytest.approx(1.0, abs=1e-3)
 
@@ -236,7 +233,7 @@ def test_phase_error_does_not_depend_on_the_sub_pixel_position():
         assert np.max(np.abs(err)) < bound, (om, np.max(np.abs(err)))
 
 
-def test_spline_weights_and_low_pass():
+def test_spline_weights():
     f = np.linspace(0.0, 1.0, 11)[:-1]
     w = spline_weights(f)
     assert np.allclose(w.sum(axis=1), 1.0) and (w >= 0).all()
@@ -244,22 +241,6 @@ def test_spline_weights_and_low_pass():
     # why its phase error is of fifth order
     d = np.arange(-1, 3)[None, :] - f[:, None]
     assert np.allclose(np.sum(w * d, axis=1), 0.0) and np.allclose(np.sum(w * d**3, axis=1), 0.0)
-    g = low_pass_filter()
-    assert np.allclose(g, g[::-1]) and g.sum() == pytest.approx(1.0, abs=1e-12)
-    t = np.arange(len(g)) - len(g) // 2
-    for om in np.linspace(0.0, math.pi, 64):
-        r = float(np.sum(g * np.cos(om * t)))
-        # least squares, 17 taps, the transition free: within 2.1e-2 of its target up to 2.1
-        # rad/px (the inverse of the spline's gain, 3 / (2 + cos(w / 2))), below 3.1e-2 from
-        # 2.75 rad/px to Nyquist (measured); amplitudes only, the filter being real
-        if om <= 2.1:
-            assert abs(r * (2.0 + math.cos(0.5 * om)) / 3.0 - 1.0) < 2.5e-2, om
-        elif om >= 2.75:
-            assert abs(r) < 3.5e-2, om
-    # an image: a wave above the band is removed
-    xx = np.mgrid[:64, :80][1].astype(np.float32)
-    inner = (slice(16, -16), slice(16, -16))
-    assert np.abs(low_pass(np.cos(2.85 * xx))[inner]).max() < 3.5e-2
 
 
 def test_pose_through_a_thin_prism():
