@@ -7,8 +7,8 @@ resampling and the fit, not from the calibration. Fields: k1 = 1e-3 about the im
 plus a thin prism (s1, 0), and barrel lenses moving the corners by 2 px, centred and 100 px
 off; the target at 0 and 0.2 rad.
 
-Two kernels (docs/lens.md, "Resampling"): the one used (a low-pass above 2.2 rad/px, the
-doubled grid, a cubic B-spline read as four bilinear interpolations) and, for comparison,
+Two kernels (docs/lens.md, "Resampling"): the one used (the doubled grid read by a cubic
+B-spline, as four bilinear interpolations) and, for comparison,
 bilinear interpolation of the doubled grid alone (whose phase error depends on the
 sub-pixel fraction, ``-(theta^3 / 6) f (1 - f)(1 - 2 f)``). Each row: the centre point's
 error (nm, = 1e-3 px), the local rotation's (urad) and the scale's, and the sigmas the
