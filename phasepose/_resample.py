@@ -1,19 +1,25 @@
 """Resampling an image at the source positions of a smooth map, fast and at exact positions.
 
-The kernel (``docs/lens.md``, "Resampling"): the image is first upsampled by two in each
-axis with a fixed band-limited filter (the samples halfway between pixels are a 12-tap
-symmetric FIR of the image, designed by least squares to pass 0 to 2.1 rad/px, two thirds
-of Nyquist, within 1.5e-3), then read by bilinear interpolation at the exact positions (``cv2.remap`` with
-float maps, which interpolates in floating point, not through a 1/32 px table). On the
-doubled grid a lattice's frequencies are halved, where linear interpolation is accurate.
-Both steps are fixed filters plus one interpolation, so the cost is a few passes over the
-image; what depends only on the map (the maps, the valid pixels, the distribution of the
-sub-pixel positions for the noise gain) is made once in :class:`Resampler` and reused for
-every frame resampled through it.
+The kernel (``docs/lens.md``, "Resampling") works in two steps, each a fixed filter or an
+interpolation in floating point, so the cost is a few passes over the image:
 
-The kernel is separable: along each axis the output at source position ``n + s`` is
-``(1 - f) A + f B`` of two samples of the doubled grid, ``f = 2s`` or ``2s - 1``; its weights
-over the raw pixels are :func:`kernel_weights`.
+1. upsampling by two in each axis: the raw samples stay, the samples halfway between are a
+   12-tap symmetric FIR designed by least squares to pass 0 to 2.1 rad/px within 1.5e-3;
+2. a cubic B-spline on the doubled grid at the exact positions, read as four bilinear
+   interpolations (``cv2.remap`` with float maps, which interpolates in floating point)
+   at positions and with weights that depend only on the map. Its moments up to the
+   third do not depend on the sub-pixel position, so its phase error at a frequency
+   ``theta`` (rad per doubled-grid sample) is of order ``theta^5``, and its gain (``(2 +
+   cos theta) / 3`` to fourth order) is the same at every position: it flattens the
+   higher frequencies, it does not move them. Bilinear interpolation alone has a phase
+   error ``-(theta^3 / 6) f (1 - f)(1 - 2 f)`` at the fraction ``f`` between samples,
+   which a map whose fractions do not sweep the whole cell (a thin prism, a lens near its
+   centre) does not average out: it moves the pose.
+
+What depends only on the map (the fetch positions and weights, the valid pixels, the
+distribution of the sub-pixel positions for the noise gain) is made once in
+:class:`Resampler` and reused for every frame resampled through it. The kernel is
+separable; its weights over the raw pixels along one axis are :func:`kernel_weights`.
 """
 
 from __future__ import annotations
@@ -27,13 +33,16 @@ __all__ = [
     "Resampler",
     "half_pixel_filter",
     "kernel_weights",
+    "spline_weights",
     "upsample2",
 ]
 
 #: Half the length of the half-pixel filter: it reads the raw pixels ``n - 5 .. n + 6``.
 HALF_TAPS = 6
-#: The raw pixels below and above the floor of a source position that the kernel reads.
-REACH = (HALF_TAPS - 1, HALF_TAPS)
+#: The raw pixels below and above the floor ``n`` of a source position that the kernel
+#: reads: the spline reads the doubled grid from ``2n - 1`` to ``2n + 3``, the half-pixel
+#: filter 5 pixels below and 6 above.
+REACH = (HALF_TAPS, HALF_TAPS + 1)
 # The band (rad/px) over which the half-pixel filter is fitted: the lattice frequencies the
 # fit uses (up to the third harmonic at 9 px per period, 2.1 rad/px). 12 taps hold it to
 # 1.5e-3 up to 2.1 rad/px; beyond the band the filter rolls off.
@@ -69,6 +78,24 @@ def half_pixel_filter(half: int = HALF_TAPS, band: float = _BAND) -> np.ndarray:
     return np.concatenate([c[::-1], c])
 
 
+def spline_weights(f):
+    """The cubic B-spline's weights of the samples ``k - 1 .. k + 2`` at ``k + f``.
+
+    Parameters
+    ----------
+    f : array_like
+        Fractions in [0, 1), in samples.
+
+    Returns
+    -------
+    numpy.ndarray (..., 4)
+        Non-negative weights summing to 1.
+    """
+    f = np.asarray(f, float)
+    g = 1.0 - f
+    return np.stack([g**3 / 6.0, 2.0 / 3.0 - f**2 + f**3 / 2.0, 2.0 / 3.0 - g**2 + g**3 / 2.0, f**3 / 6.0], axis=-1)
+
+
 _H = half_pixel_filter()
 _H32 = _H.astype(np.float32)
 # taps of the kernel's 1-D weights, from the source's floor
@@ -90,9 +117,10 @@ def upsample2(img: np.ndarray) -> np.ndarray:
     """
     H, W = img.shape
     U = np.empty((H, 2, 2 * W), np.float32)
-    ix = cv2.filter2D(img, -1, _H32[None, :], anchor=(REACH[0], 0), borderType=cv2.BORDER_REPLICATE)
-    iy = cv2.filter2D(img, -1, _H32[:, None], anchor=(0, REACH[0]), borderType=cv2.BORDER_REPLICATE)
-    ixy = cv2.filter2D(ix, -1, _H32[:, None], anchor=(0, REACH[0]), borderType=cv2.BORDER_REPLICATE)
+    a = HALF_TAPS - 1  # the anchor: the half-pixel filter reads n - 5 .. n + 6
+    ix = cv2.filter2D(img, -1, _H32[None, :], anchor=(a, 0), borderType=cv2.BORDER_REPLICATE)
+    iy = cv2.filter2D(img, -1, _H32[:, None], anchor=(0, a), borderType=cv2.BORDER_REPLICATE)
+    ixy = cv2.filter2D(ix, -1, _H32[:, None], anchor=(0, a), borderType=cv2.BORDER_REPLICATE)
     # even rows: a raw row and its half-pixel samples interleaved; odd rows: the same half a
     # pixel down
     for a, pair in ((0, [img, ix]), (1, [iy, ixy])):
@@ -104,7 +132,7 @@ def upsample2(img: np.ndarray) -> np.ndarray:
 
 
 def kernel_weights(s) -> np.ndarray:
-    """The kernel's weights over the raw pixels ``n - 5 .. n + 6`` for source positions
+    """The kernel's weights over the raw pixels ``n - 6 .. n + 7`` for source positions
     ``n + s`` along one axis.
 
     Parameters
@@ -114,17 +142,43 @@ def kernel_weights(s) -> np.ndarray:
 
     Returns
     -------
-    numpy.ndarray (N, 12)
-        Weights; each row sums to the half-pixel filter's DC gain (1 within 1e-3) or 1.
+    numpy.ndarray (N, 14)
+        Weights; each row sums to 1 within 1e-3 (the half-pixel filter's gain at zero
+        frequency).
     """
     s = np.asarray(s, float).ravel()
-    lo = s < 0.5
-    f = np.where(lo, 2.0 * s, 2.0 * s - 1.0)
-    w = np.where(lo, f, 1.0 - f)[:, None] * _H[None, :]
-    i0 = REACH[0]  # the column of the raw pixel n
-    w[:, i0] += np.where(lo, 1.0 - f, 0.0)
-    w[:, i0 + 1] += np.where(lo, 0.0, f)
-    return w
+    k = np.floor(2.0 * s).astype(int)  # the doubled-grid sample at or below 2 s: 0 or 1
+    ws = spline_weights(2.0 * s - k)
+    # a doubled-grid sample 2 m is the pixel m, 2 m + 1 the half-pixel filter's output at m
+    # (pixels m - 5 .. m + 6)
+    lo = REACH[0]
+    P = np.zeros((len(s), len(_TAPS)))
+    rows = np.arange(len(s))
+    for q in range(4):
+        j = k - 1 + q
+        even = j % 2 == 0
+        P[rows[even], j[even] // 2 + lo] += ws[even, q]
+        m = (j[~even] - 1) // 2
+        for t in range(2 * HALF_TAPS):
+            P[rows[~even], m + t - (HALF_TAPS - 1) + lo] += ws[~even, q] * _H[t]
+    return P
+
+
+def _fetches(m2):
+    """The two bilinear reads along one axis that make the cubic B-spline at the doubled-grid
+    positions ``m2`` (float64): ``(weight, position)`` of the samples ``k - 1, k`` and of
+    ``k + 1, k + 2`` (``k`` the floor), float32. The weights of :func:`spline_weights`,
+    written out in float32 (1e-7 of a sample: the positions are float32 anyway)."""
+    k = np.floor(m2)
+    f = (m2 - k).astype(np.float32)
+    g = 1.0 - f
+    f2 = f * f
+    w1 = (2.0 / 3.0) - f2 + 0.5 * f2 * f
+    w3 = f2 * f * (1.0 / 6.0)
+    ga = g * g * g * (1.0 / 6.0) + w1  # >= 1/6
+    gb = 1.0 - ga
+    k32 = k.astype(np.float32)
+    return (ga, k32 + (w1 / ga - 1.0)), (gb, k32 + (w3 / gb + 1.0))
 
 
 class Resampler:
@@ -143,14 +197,14 @@ class Resampler:
             raise ValueError(f"the source maps must be two arrays of one 2-D shape (got {mx.shape}, {my.shape})")
         H, W = mx.shape
         self.shape = (H, W)
-        # (rounded to float32, then doubled: the same numbers as doubled, then rounded)
-        self.maps = tuple(np.multiply(m.astype(np.float32), np.float32(2.0)) for m in (mx, my))
-        # the kernel reads the raw pixels n - 5 to n + 6 along each axis, n the floor of the
-        # position the interpolation is given (float32, half the doubled map's: exact), so
-        # n >= 5 and n <= W - 7 are the doubled position >= 10 and < 2 (W - 6)
-        mx2, my2 = self.maps
-        self.valid = ((mx2 >= 2 * REACH[0]) & (mx2 < 2 * (W - REACH[1])) & (my2 >= 2 * REACH[0])
-                      & (my2 < 2 * (H - REACH[1])))
+        self.maps = ((2.0 * mx).astype(np.float32), (2.0 * my).astype(np.float32))
+        # the spline's four bilinear reads: their positions on the doubled grid and weights
+        fx, fy = _fetches(2.0 * mx), _fetches(2.0 * my)
+        self._reads = [(px, py, gx * gy) for gx, px in fx for gy, py in fy]
+        # the floors of the positions the interpolation is given (float32), which the kernel
+        # reads from n - 6 to n + 7 along each axis
+        fx, fy = (np.floor(m * np.float32(0.5)) for m in self.maps)
+        self.valid = (fx >= REACH[0]) & (fx <= W - 1 - REACH[1]) & (fy >= REACH[0]) & (fy <= H - 1 - REACH[1])
         self._floor = None  # the floors as maps, made when a mask first needs them
         # the joint distribution of the sub-pixel positions over the valid pixels, from every
         # other row and column (a smooth map: the same to ~1e-3), and the kernel's weights at
@@ -171,12 +225,17 @@ class Resampler:
         """The image at the source positions, (H, W) float32."""
         if img32.shape != self.shape:
             raise ValueError(f"the image is {img32.shape}, the resampling maps {self.shape}")
-        return cv2.remap(upsample2(np.ascontiguousarray(img32, np.float32)), *self.maps, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE)
+        U = upsample2(np.ascontiguousarray(img32, np.float32))
+        out = np.zeros(self.shape, np.float32)
+        part = np.empty(self.shape, np.float32)
+        for px, py, g in self._reads:
+            cv2.remap(U, px, py, cv2.INTER_LINEAR, dst=part, borderMode=cv2.BORDER_REPLICATE)
+            cv2.accumulateProduct(part, g, out)
+        return out
 
     def touched(self, mask: np.ndarray) -> np.ndarray:
         """The output pixels whose kernel reads a True pixel of ``mask`` (H, W) bool."""
-        # the mask grown by the kernel's reach (anchor: offsets -5 .. +6), read at the floors
+        # the mask grown by the kernel's reach (anchor: offsets -6 .. +7), read at the floors
         grown = cv2.dilate(mask.astype(np.uint8), np.ones((sum(REACH) + 1,) * 2, np.uint8),
                            anchor=(REACH[0], REACH[0]), borderType=cv2.BORDER_CONSTANT, borderValue=0)
         if self._floor is None:
