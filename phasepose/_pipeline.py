@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ._aliasing import aliased_harmonics, with_alias_bound
 from ._errors import PatternNotFoundError
 from ._geometry import (
     local_pose,
@@ -623,6 +624,13 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
             complete = False  # collides with a lower order already kept
         else:
             kept.append(j)
+    # a harmonic whose sampled frequency an order left out shares (docs/method.md, "Commensurate periods")
+    sub = cands[kept]
+    aliased = aliased_harmonics(cand[sub], omega[sub], amp[sub], sigma, min_sep, fit.carrier_matrix(),
+                                (cand, omega, amp, sigma))
+    if np.any(aliased):
+        complete = False
+        kept = [k for k, a in zip(kept, aliased) if not a]
     keep = cands[kept].tolist()
     info = amp[keep] ** 2 * np.sum(cand[keep] ** 2, axis=1)  # position information ~ a^2 |n|^2
     rank = np.argsort(-info[2:]) + 2
@@ -637,6 +645,12 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
 # 5. Fit the whole field --------------------------------------------------------------------------
 
 
+def _candidates(crop: CropFit):
+    """The candidate orders, their frequencies and amplitudes on the crop (:func:`candidate_amplitudes`)."""
+    return (CANDIDATE_ORDERS, CANDIDATE_ORDERS @ crop.fit.carrier_matrix(), *candidate_amplitudes(crop))
+
+
+@with_alias_bound(_candidates)
 def fit_field(prep: Prepared, crop: CropFit, model: LatticeModel, *, weighting: str, weights=None,
               masked_image=None, field: str = "auto") -> LatticeFit:
     """Fit ``model`` to the whole prepared region, from the crop fit.

@@ -8,12 +8,14 @@ Modules, each with one job:
 - :mod:`.hessian`: gradient, Hessian and covariance; :mod:`.newton`: Newton's terms;
 - :mod:`.fit`: the iteration and :func:`fit_lattice`;
 - :mod:`.binned`: the whole-field fit's start from a binned copy;
-- :mod:`.affine`: the two-carrier (affine lattice) fit.
+- :mod:`.affine`: the two-carrier (affine lattice) fit;
+- :mod:`.bias`: the first-order bias of a fit by content it does not model.
 
 The measurement stages use only the names listed here.
 """
 
 from .affine import AffineCarrierFit, fit_affine_carriers
+from .bias import unmodelled_bias
 from .binned import aliases_apart, binned_start
 from .fit import WEIGHTINGS, LatticeFit, carrier_snr, fit_lattice, sample_start
 from .model import (
@@ -48,5 +50,6 @@ __all__ = [
     "residual_curvature",
     "residual_rows",
     "sample_start",
+    "unmodelled_bias",
     "wrap_frequencies",
 ]
