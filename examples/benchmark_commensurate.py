@@ -96,47 +96,66 @@ def run_worker(path, args):
 
 
 def summarise(results):
-    """{(kind, ppp, theta): (worst z, its err nm, its sigma nm, refused, frames)}."""
+    """{(kind, noise, ppp, theta): (worst z, its err nm, its sigma nm, refused, frames, mean sigma nm)}."""
     table = {}
     for r in results:
-        key = (r["kind"], round(r["ppp"], 4), r["theta"])
-        z, e, s, nref, n = table.get(key, (0.0, 0.0, 0.0, 0, 0))
+        key = (r["kind"], r["noise"], round(r["ppp"], 4), r["theta"])
+        z, e, s, nref, n, ssum = table.get(key, (0.0, 0.0, 0.0, 0, 0, 0.0))
         n += 1
         if "refused" in r:
             nref += 1
         else:
             err, sig = np.abs(r["err_nm"]), np.asarray(r["sigma_nm"])
+            ssum += float(np.mean(sig))
             k = int(np.argmax(err / sig))
-            if err[k] / sig[k] > z:
+            if err[k] / sig[k] >= z:
                 z, e, s = float(err[k] / sig[k]), float(err[k]), float(sig[k])
-        table[key] = (z, e, s, nref, n)
-    return table
+        table[key] = (z, e, s, nref, n, ssum)
+    return {k: (*v[:5], v[5] / max(v[4] - v[3], 1)) for k, v in table.items()}
 
 
 def cell(v):
-    z, e, s, nref, n = v
-    txt = f"{z:6.1f} ({e:5.2f}/{s:5.3f})"
-    return txt + (f" {nref}/{n} refused" if nref else "")
+    z, e, s, nref, n, _ = v
+    if nref == n:
+        return "refused"
+    txt = f"{z:.1f} ({e:.2f}/{s:.3f})"
+    return txt + (f", {nref}/{n} refused" if nref else "")
 
 
 def section_map(args):
     print("## 1. Centre error / stated sigma (error nm / sigma nm), worst frame of each cell")
-    print(f"   {args.positions} positions x (noisy, noise-free) per cell; 512 x 512 px, 9 um period, default optics\n")
+    print(f"   {args.positions} positions per cell; 512 x 512 px, 9 um period, default optics")
     mine = summarise(run_worker(ROOT, args))
     ref = summarise(run_worker(Path(args.reference).resolve(), args)) if args.reference else None
     for kind in ("periodic", "coded"):
-        for label, table in (("this checkout", mine), (f"reference {args.reference}", ref)):
-            if table is None:
-                continue
-            print(f"\n### {kind}, {label}\n")
-            thetas = sorted({k[2] for k in table if k[0] == kind})
+        for noise in (True, False):
+            keys = [k for k in mine if k[0] == kind and k[1] == noise]
+            thetas = sorted({k[3] for k in keys})
+            print(f"\n### {kind}, {'default sensor noise' if noise else 'noise-free'}"
+                  + (f": this checkout <- reference {args.reference}" if ref else "") + "\n")
             print("| px/period | " + " | ".join(f"theta {t:g}" for t in thetas) + " |")
             print("|---|" + "---|" * len(thetas))
-            for ppp in sorted({k[1] for k in table if k[0] == kind}):
-                print(f"| {ppp:.3f} | " + " | ".join(cell(table[(kind, ppp, t)]) for t in thetas) + " |")
-        worst = max(v[0] for k, v in mine.items() if k[0] == kind)
-        print(f"\n{kind}: largest |error| / sigma, this checkout: {worst:.2f}"
-              + (f"; reference: {max(v[0] for k, v in ref.items() if k[0] == kind):.2f}" if ref else ""))
+            for ppp in sorted({k[2] for k in keys}):
+                cells = []
+                for t in thetas:
+                    key = (kind, noise, ppp, t)
+                    cells.append(cell(mine[key]) + (" <- " + cell(ref[key]) if ref else ""))
+                print(f"| {ppp:.3f} | " + " | ".join(cells) + " |")
+            worst = max(mine[k][0] for k in keys)
+            sig = [mine[k][2] for k in keys if mine[k][3] < mine[k][4]]
+            print(f"\nlargest |error| / sigma: {worst:.2f}"
+                  + (f" (reference {max(ref[k][0] for k in keys):.2f})" if ref else ""))
+            print(f"sigma (worst frames) from {min(sig):.3f} to {max(sig):.3f} nm")
+            if ref:
+                # mean sigma per cell, this / reference: where the period is 0.05 px or more
+                # from commensurate, or the lattice turned by 1e-2 rad; and everywhere
+                both = [k for k in keys if mine[k][3] == 0 and ref[k][3] == 0 and ref[k][5] > 0]
+                far = [k for k in both if k[3] >= 1e-2 or min(abs(k[2] - b) for b in BASES) >= 0.05]
+                for label, ks in (("away from commensurate", far), ("all cells", both)):
+                    g = [mine[k][5] / ref[k][5] for k in ks]
+                    if g:
+                        print(f"mean sigma this / reference, {label}: median {np.median(g):.3f}, "
+                              f"{min(g):.3f} to {max(g):.3f} ({len(g)} cells)")
 
 
 def section_cause(args):
@@ -181,14 +200,14 @@ def section_cause(args):
                     for sign in (1, -1):
                         d = wrap_frequencies(w0[i] - sign * w0[j])
                         bins = math.hypot(*d) * 512 / (2 * np.pi)
-                        a_i, a_j = measured[i], measured[j]
-                        if bins < 2 and max(abs(a_i), abs(a_j)) > 1e-3 * fit.amps[0] and min(
-                                abs(a_i), abs(a_j)) > 1e-4 * fit.amps[0] and abs(orders[i]).max() <= 7:
+                        big, small = sorted((abs(measured[i]), abs(measured[j])), reverse=True)
+                        if bins < 2 and big > 0.05 * fit.amps[0] and small > 2e-3 * fit.amps[0]:
                             seen.add((i, j))
-                            print(f"  {tuple(orders[i])} ~ {'' if sign > 0 else '-'}{tuple(orders[j])}: "
-                                  f"{bins:.2f} bins apart at +0.01 px; amplitude / fundamental "
-                                  f"{a_i / fit.amps[0]:+.4f} (model {predicted[i] / fit.amps[0]:+.4f}), "
-                                  f"{a_j / fit.amps[0]:+.4f} (model {predicted[j] / fit.amps[0]:+.4f})")
+                            o_i, o_j = tuple(int(v) for v in orders[i]), tuple(int(v) for v in orders[j])
+                            print(f"  {o_i} ~ {'' if sign > 0 else '-'}{o_j}: {bins:.2f} bins apart at +0.01 px; "
+                                  f"amplitude / fundamental {measured[i] / fit.amps[0]:+.4f} (model "
+                                  f"{predicted[i] / fit.amps[0]:+.4f}), {measured[j] / fit.amps[0]:+.4f} (model "
+                                  f"{predicted[j] / fit.amps[0]:+.4f})")
             ok = np.abs(measured) > 1e-3 * fit.amps[0]
             ratio = np.abs(measured[ok] / np.where(predicted[ok] == 0, np.nan, predicted[ok]))
             print(f"  measured / model over the {int(ok.sum())} orders above 1e-3 of the fundamental: "
