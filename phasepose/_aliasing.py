@@ -47,6 +47,7 @@ __all__ = [
     "amplitude_model",
     "clean_amplitude_model",
     "commensurate",
+    "harmonics_seen",
     "predicted_amplitudes",
     "with_alias_bound",
 ]
@@ -200,6 +201,50 @@ def _near_pairs(w_a, w_b, bins_per_rad) -> np.ndarray:
     return d
 
 
+def _clean(orders, omega, min_sep: float, carriers) -> np.ndarray:
+    """Which measured orders no order of less than twice theirs aliases onto, away from the
+    Nyquist frequency (:func:`clean_amplitude_model`); the fundamentals always."""
+    orders, omega = np.asarray(orders), np.asarray(omega, float)
+    ext = alias_orders()
+    d = _near_pairs(omega, ext @ np.asarray(carriers, float), (1.0, 1.0))  # (M, K)
+    itself = np.all(orders[:, None, :] == ext[None], axis=2) | np.all(orders[:, None, :] == -ext[None], axis=2)
+    comparable = np.hypot(*ext.T)[None, :] < 2 * np.hypot(*orders.T)[:, None]
+    clean = ~np.any((d < min_sep) & comparable & ~itself, axis=1)
+    clean &= np.hypot(*wrap_frequencies(2 * omega).T) >= min_sep
+    clean[:2] = True
+    return clean
+
+
+def harmonics_seen(candidates, min_sep: float, carriers) -> bool:
+    """Whether the measured amplitudes leave room for the square dots' harmonics.
+
+    False where an order of 3 or more is measured clean of aliases (:func:`_clean`) and
+    none such is significant (4 sigma and 1e-3 of the fundamentals): a cosine lattice, or
+    a blur that leaves no harmonic, has none to alias, and the amplitude model (square
+    dots) would invent them. True where one is, or where none can be measured clean (a
+    grid so commensurate that every such order is aliased).
+
+    Parameters
+    ----------
+    candidates : (orders, omega, amps, sigma)
+        As for :func:`clean_amplitude_model`.
+    min_sep : float
+        Distance (rad/px) below which two wrapped frequencies are taken as one.
+    carriers : numpy.ndarray (2, 2)
+        The carrier vectors as rows, rad/px.
+
+    Returns
+    -------
+    bool
+    """
+    orders, omega, amps, sigma = candidates
+    orders, amps = np.asarray(orders), np.abs(np.asarray(amps, float))
+    high = _clean(orders, omega, min_sep, carriers) & (np.max(np.abs(orders), axis=1) >= 3)
+    if not np.any(high):
+        return True
+    return bool(np.any(high & (amps >= 4.0 * sigma) & (amps >= 1e-3 * float(np.max(amps[:2])))))
+
+
 def clean_amplitude_model(candidates, min_sep: float, carriers, targets=None) -> tuple[float, float, float]:
     """:func:`amplitude_model` fitted to the measured orders that no comparable order aliases onto.
 
@@ -230,14 +275,8 @@ def clean_amplitude_model(candidates, min_sep: float, carriers, targets=None) ->
         As :func:`amplitude_model`.
     """
     orders, omega, amps, sigma = candidates
+    clean = _clean(orders, omega, min_sep, carriers)
     orders, omega = np.asarray(orders), np.asarray(omega, float)
-    ext = alias_orders()
-    d = _near_pairs(omega, ext @ np.asarray(carriers, float), (1.0, 1.0))  # (M, K)
-    itself = np.all(orders[:, None, :] == ext[None], axis=2) | np.all(orders[:, None, :] == -ext[None], axis=2)
-    comparable = np.hypot(*ext.T)[None, :] < 2 * np.hypot(*orders.T)[:, None]
-    clean = ~np.any((d < min_sep) & comparable & ~itself, axis=1)
-    clean &= np.hypot(*wrap_frequencies(2 * omega).T) >= min_sep
-    clean[:2] = True
     return amplitude_model(orders[clean], omega[clean], np.asarray(amps)[clean], sigma, targets)
 
 
@@ -264,7 +303,8 @@ def aliased_harmonics(orders, omega, amps, sigma: float, min_sep: float, carrier
     Returns
     -------
     numpy.ndarray (M,) of bool
-        True for a harmonic (never a fundamental) to leave out: an order up to
+        True for a harmonic (never a fundamental) to leave out (none where
+        :func:`harmonics_seen` is False): an order up to
         :data:`ALIAS_ORDER` not selected, whose predicted amplitude is significant (at least
         4 sigma and 1e-4 of the fundamentals), lies within ``min_sep`` of it. (The measured
         projection of such an order cannot tell: it is that of the harmonic it aliases onto.)
@@ -275,7 +315,7 @@ def aliased_harmonics(orders, omega, amps, sigma: float, min_sep: float, carrier
     w_ext = ext @ np.asarray(carriers, float)
     close = _near_pairs(np.asarray(omega, float), w_ext, (1.0, 1.0)) < min_sep  # (M, K)
     close[:2] = False
-    if np.any(close):
+    if np.any(close) and harmonics_seen(candidates, min_sep, carriers):
         cols = np.flatnonzero(close.any(axis=0))
         params = clean_amplitude_model(candidates, min_sep, carriers, (ext[cols], w_ext[cols]))
         a_ext = np.abs(predicted_amplitudes(params, ext[cols], w_ext[cols], amps))
@@ -440,6 +480,8 @@ def _bounded(fit_field, candidate_amplitudes, prep, crop, model, options):
     weights = options.get("weights")
     weights = prep.weights if weights is None else weights
     candidates = candidate_amplitudes(crop)
+    if not harmonics_seen(candidates, np.pi / min(crop.shape), crop.fit.carrier_matrix()):
+        return fit
 
     def bound(f):
         same = len(f.orders) == len(model.orders) and np.array_equal(f.orders, model.orders)
