@@ -52,10 +52,11 @@ __all__ = [
     "with_alias_bound",
 ]
 
-#: Highest order per axis whose alias is looked for. Beyond, the pixel box and the optics
-#: leave less than 1e-4 of the fundamental at any period of 3 px or more and any blur of
-#: the model's fit (the box alone gives 1 / (pi n)^2 ~ 6e-4 at order 13 of a 3 px lattice,
-#: the square dot's 1 / (pi n) another 0.03).
+#: Highest order per axis whose alias is looked for. Order 14 of square dots of half the
+#: period, under a Gaussian blur of 0.3 px or more, is below 1e-6 of the fundamental at 3
+#: to 6 px per period and below 1e-3 at 9 to 12 px (the default optics blur 9 um lattices
+#: by 0.27 px at 6 px per period, 0.55 px at 12); without any blur it reaches 1e-2, which
+#: the bound does not count.
 ALIAS_ORDER = 13
 #: Aliases farther than this from a modelled component (in frequency bins of the fitted
 #: field, ``2 pi / side`` rad/px) are not counted: there the component sums of the field
@@ -304,18 +305,30 @@ def aliased_harmonics(orders, omega, amps, sigma: float, min_sep: float, carrier
     -------
     numpy.ndarray (M,) of bool
         True for a harmonic (never a fundamental) to leave out (none where
-        :func:`harmonics_seen` is False): an order up to
+        :func:`harmonics_seen` is False): on a commensurate grid (:func:`commensurate`
+        of the crop), a harmonic within ``2 min_sep`` of a lower order selected or its
+        conjugate; and one within ``min_sep`` of an order up to
         :data:`ALIAS_ORDER` not selected, whose predicted amplitude is significant (at least
         4 sigma and 1e-4 of the fundamentals), lies within ``min_sep`` of it. (The measured
         projection of such an order cannot tell: it is that of the harmonic it aliases onto.)
     """
     orders = np.asarray(orders)
+    if not harmonics_seen(candidates, min_sep, carriers):
+        return np.zeros(len(orders), bool)
+    # on a commensurate grid, within a crop bin of a lower order (or its conjugate): the
+    # fit's large-field Hessian, which takes the components as orthogonal, does not
+    # converge to their joint optimum
+    omega = np.asarray(omega, float)
     out = np.zeros(len(orders), bool)
+    if commensurate(carriers, (round(np.pi / min_sep),) * 2):
+        d = _near_pairs(omega, omega, (1.0, 1.0))
+        lower = np.hypot(*orders.T)[None, :] < np.hypot(*orders.T)[:, None]
+        out = np.any((d < 2 * min_sep) & lower, axis=1)
     ext = _unmodelled(orders)
     w_ext = ext @ np.asarray(carriers, float)
-    close = _near_pairs(np.asarray(omega, float), w_ext, (1.0, 1.0)) < min_sep  # (M, K)
+    close = _near_pairs(omega, w_ext, (1.0, 1.0)) < min_sep  # (M, K)
     close[:2] = False
-    if np.any(close) and harmonics_seen(candidates, min_sep, carriers):
+    if np.any(close):
         cols = np.flatnonzero(close.any(axis=0))
         params = clean_amplitude_model(candidates, min_sep, carriers, (ext[cols], w_ext[cols]))
         a_ext = np.abs(predicted_amplitudes(params, ext[cols], w_ext[cols], amps))
