@@ -313,13 +313,11 @@ def aliased_harmonics(orders, omega, amps, sigma: float, min_sep: float, carrier
         projection of such an order cannot tell: it is that of the harmonic it aliases onto.)
     """
     orders = np.asarray(orders)
-    if not harmonics_seen(candidates, min_sep, carriers):
-        return np.zeros(len(orders), bool)
+    omega = np.asarray(omega, float)
+    out = np.zeros(len(orders), bool)
     # on a commensurate grid, within a crop bin of a lower order (or its conjugate): the
     # fit's large-field Hessian, which takes the components as orthogonal, does not
     # converge to their joint optimum
-    omega = np.asarray(omega, float)
-    out = np.zeros(len(orders), bool)
     if commensurate(carriers, (round(np.pi / min_sep),) * 2):
         d = _near_pairs(omega, omega, (1.0, 1.0))
         lower = np.hypot(*orders.T)[None, :] < np.hypot(*orders.T)[:, None]
@@ -328,6 +326,9 @@ def aliased_harmonics(orders, omega, amps, sigma: float, min_sep: float, carrier
     w_ext = ext @ np.asarray(carriers, float)
     close = _near_pairs(omega, w_ext, (1.0, 1.0)) < min_sep  # (M, K)
     close[:2] = False
+    out[:2] = False
+    if not (np.any(close) or np.any(out)) or not harmonics_seen(candidates, min_sep, carriers):
+        return np.zeros(len(orders), bool)
     if np.any(close):
         cols = np.flatnonzero(close.any(axis=0))
         params = clean_amplitude_model(candidates, min_sep, carriers, (ext[cols], w_ext[cols]))
