@@ -36,7 +36,7 @@ def _z(m, periodic=True):
     return np.abs(d) / np.array([m.sigma_center_u_um, m.sigma_center_v_um]), np.abs(d)
 
 
-# Before: 229, 88, 29 and 148 sigma (5 to 18 nm) on these frames. 4 sigma: a per-axis
+# Without the handling: 229, 88, 29 and 148 sigma (5 to 18 nm) on these frames. 4 sigma: a per-axis
 # noise excursion beyond it has probability 6e-5, and the frames are seeded.
 @pytest.mark.parametrize("ppp, theta", [(9.0, 0.0), (9.01, 0.0), (9.0, 1e-3), (12.0, 0.0), (6.0, 0.0),
                                         (6.002, 1e-4)])
