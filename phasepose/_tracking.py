@@ -63,10 +63,10 @@ import numpy as np
 from ._coded import absolute_measurement, decode_stages, fine_fit
 from ._errors import MeasurementError
 from ._lattice import Grid, LatticeFit, component_bases, component_sums, sample_start
-from ._lens import Stage, lens_called_for
+from ._lens import Stage, decoding_holds, lens_called_for
 from ._measure import check_options, measure, measure_options
 from ._measurement import Measurement
-from ._megarena import Decoded, cell_indices, missing_dot_weights, node_fit, read_cells, read_window
+from ._megarena import Decoded, cell_indices, missing_dot_weights, node_fit, read_cells
 from ._patterns import MegarenaPattern
 from ._periodic import periodic_measurement, periodic_stages
 from ._pipeline import (
@@ -97,9 +97,6 @@ _MAX_EDGE_TURN = 0.5
 # Largest growth of the residual rms over the previous frame's (noise and contrast drift
 # slowly; a poor fit or another scene does not).
 _MAX_RESIDUAL_GROWTH = 1.25
-# Coded targets: largest share of the read cells whose presence may disagree with the
-# carried-over decoding (a cell shifted by one period disagrees on most missing dots).
-_MAX_CELL_MISMATCH = 0.01
 # A harmonic set is kept from frame to frame while none of its decisions is a close call:
 # every harmonic kept at _KEEP_MARGIN crop standard deviations or more (the threshold is 4;
 # an amplitude moves by about one from frame to frame), every other candidate under
@@ -368,16 +365,8 @@ def _track_coded(image, pattern: MegarenaPattern, state: TrackState, o: dict) ->
     window = crop_window(prep, period)
     crop_cells = read_cells(prep, nodes, *window, frac, dark=dark)
     # The carried-over decoding must still hold: the cells read (before the image is masked
-    # in place) show the dots it predicts. Those of the crop do when it spans twice the code
-    # depth (a position of the code is unique over that many cells along each axis), else
-    # those of the code window.
-    cells = crop_cells
-    if min(r.stop - r.start for r in window) < 2 * pattern.code_depth * period:
-        cells = read_cells(prep, nodes, *read_window(prep.img.shape, period, pattern.code_depth), frac, dark=dark)
-    read = np.isfinite(cells.score)
-    expected = pattern.dot_present(*decoded.dot_indices(cells.m1, cells.m2))
-    mismatch = int(np.count_nonzero(read & ((cells.score >= 0.5) != expected)))
-    if not read.any() or mismatch > _MAX_CELL_MISMATCH * int(read.sum()):
+    # in place) show the dots it predicts (the check of phasepose._lens.decoding_holds).
+    if not decoding_holds(prep, nodes, crop_cells, window, pattern, decoded):
         raise _Fallback("decoding changed")
     H, W = prep.img.shape
     m1, m2 = cell_indices(prep, nodes, slice(0, H), slice(0, W))
