@@ -60,6 +60,7 @@ from ._pipeline import (
     pose_covariance_matrix,
     pose_measurement,
     prepare_image,
+    remove_fixed_harmonics,
     select_harmonics,
 )
 
@@ -423,7 +424,7 @@ def fine_fit(stages: CodedStages, *, weighting: str, min_snr: float, field: str 
     prep, crop, model, fit, w = stages.prep, stages.crop, stages.model, stages.fit, stages.weights
     # the prepared image is not needed any more: mask it in place (saves a copy of the field)
     masked = prep.img
-    masked *= w
+    remove_fixed_harmonics(masked, w, prep, crop, model)  # the harmonics not fitted, estimated on the crop
     fine = fit_field(prep, crop, model, weighting=weighting, weights=w, masked_image=masked, field=field)
     if not fine.converged and crop.shape == prep.img.shape and crop.fit.converged:
         # The crop is the whole field (a small image): where the lattice is not rigid over it

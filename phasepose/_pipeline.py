@@ -19,9 +19,9 @@ The method is described in ``docs/method.md``.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
-import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -46,10 +46,12 @@ from ._lattice import (
     edge_taper,
     fit_lattice,
     phase_identifiable,
+    synthesis_factors,
     wrap_frequencies,
 )
 from ._measurement import DecodingInfo, FieldModel, Measurement
 from ._spectrum import CarrierEstimate, find_carriers
+from ._threads import split_rows
 from ._validate import as_grey_image, region_weights, saturation_level
 
 __all__ = [
@@ -72,6 +74,8 @@ __all__ = [
     "LatticeModel",
     "candidate_amplitudes",
     "select_harmonics",
+    "MASKED_CANDIDATE_ORDERS",
+    "remove_fixed_harmonics",
     "fit_field",
     "MIN_COHERENCE",
     "MIN_CROP_PERIODS",
@@ -124,12 +128,58 @@ _CANDIDATES = [(1, 1), (1, -1), (2, 0), (0, 2), (2, 1), (1, 2), (2, -1), (1, -2)
 #: The orders that :func:`select_harmonics` considers, the fundamentals first (read-only).
 CANDIDATE_ORDERS = np.array(_FUNDAMENTALS + _CANDIDATES)
 CANDIDATE_ORDERS.setflags(write=False)
+
+
+def _orders_up_to(top: int) -> np.ndarray:
+    """:data:`CANDIDATE_ORDERS`, then every other order with ``n1^2 + n2^2 <= top^2 + 1`` (one
+    of each +-pair), lowest first."""
+    known = {tuple(int(v) for v in o) for o in CANDIDATE_ORDERS}
+    more = [(a, b) for a in range(top + 1) for b in range(-top, top + 1)
+            if (a > 0 or b > 0) and (a, b) not in known and a * a + b * b <= top * top + 1]
+    more.sort(key=lambda o: (max(abs(o[0]), abs(o[1])), abs(o[0]) + abs(o[1]), -o[0], -o[1]))
+    out = np.array([tuple(o) for o in CANDIDATE_ORDERS] + more)
+    out.setflags(write=False)
+    return out
+
+
+# On a masked field (the missing dots of a coded target) the components are no longer
+# orthogonal over the pixels: the mask's spectrum (the code's rows and columns of missing
+# cells) spreads every component over a band of frequencies, and a harmonic aliased within
+# that band of a fitted one biases the fit by an amount that changes with the view (rows of
+# missing cells entering and leaving the field together). The harmonics of a masked crop are
+# therefore estimated up to a higher order, by least squares, and those not fitted are taken
+# out of the field before its fit (select_harmonics, remove_fixed_harmonics).
+_MASKED_TOP_ORDER = 9
+#: The orders that :func:`select_harmonics` estimates on a masked crop (read-only):
+#: :data:`CANDIDATE_ORDERS` first, then every other order with ``|n|^2 <= 82`` (the optics
+#: and the pixels attenuate the harmonics alike in every direction).
+MASKED_CANDIDATE_ORDERS = _orders_up_to(_MASKED_TOP_ORDER)
+# Least masked share of a crop for that (a few dusty pixels are not a mask whose spectrum
+# matters).
+_MIN_MASKED_SHARE = 0.05
+# Jacobi iterations of the amplitudes on a masked crop, and the projected amplitude (in
+# sigmas) from which a candidate is iterated (below it, its own projection is kept).
+_AMPLITUDE_ITERATIONS = 4
+_JACOBI_SNR = 3.0
+# Largest change of every amplitude in an iteration (in sigmas) after which the iterations
+# stop early: the next one changes them by that times the contraction (the leakage, a few %),
+# nothing beside the significance threshold of 4 sigma. (Noise-free frames, whose sigma is
+# the rounding floor, take every iteration.)
+_CONVERGED = 0.01
+# Largest change of an amplitude in the last Jacobi iteration, as a share of it (plus its
+# sigma), for its estimate to be trusted as a fixed component: an estimate that still
+# oscillates by a fifth of itself takes out most of its harmonic; where the leakage is a
+# tenth of a fundamental (a lattice turned at a period close to a whole number of pixels)
+# spurious ones move by more than themselves.
+_SETTLED = 0.5
 # Most components modelled (fundamentals included): beyond, the least informative (~ a^2
 # |n|^2) are dropped and the edge taper keeps them from biasing the fit. Below that, every
 # significant harmonic is kept: leaving out weak ones costs more in bias than it saves in
 # time.
 _MAX_COMPONENTS = 20
 _MIN_INFO_SHARE = 0.0
+# Bytes of a block of fixed harmonics synthesised at a time (a few hundred kB: in cache).
+_FIXED_BLOCK_BYTES = 256 * 1024
 # Largest share of saturated pixels accepted.
 _MAX_SATURATED = 0.25
 # Fields of at least this many pixels start their fit on a 2 x 2 binned copy
@@ -543,36 +593,148 @@ class LatticeModel:
         Their starting amplitudes (grey levels).
     complete : bool
         Nothing significant left out: the whole-field fit then needs no edge taper.
+    fixed_orders : numpy.ndarray of int, shape (F, 2), or None
+        Significant harmonics of a masked field that are not fitted: their estimate on the
+        crop is taken out of the field before its fit (:func:`remove_fixed_harmonics`).
+        None: not estimated (then :func:`remove_fixed_harmonics` estimates them on a
+        masked crop).
+    fixed_amps : numpy.ndarray, shape (F,), or None
+        Their amplitudes at the crop fit's phases (grey levels).
     """
 
     orders: np.ndarray
     amps: np.ndarray
     complete: bool
+    fixed_orders: np.ndarray | None = None
+    fixed_amps: np.ndarray | None = None
 
 
-def candidate_amplitudes(crop: CropFit) -> tuple[np.ndarray, float]:
-    """The amplitudes of the :data:`CANDIDATE_ORDERS` on the crop, as :func:`select_harmonics` judges them.
+def _masked(crop: CropFit) -> bool:
+    """Whether the crop is masked enough for the masked selection (:data:`MASKED_CANDIDATE_ORDERS`)."""
+    return crop.weights is not None and 1.0 - float(np.mean(crop.weights)) >= _MIN_MASKED_SHARE
+
+
+def _apart(wrapped: np.ndarray, min_sep: float, first=()) -> list[int]:
+    """Indices of frequencies (lowest first) that are each at least ``min_sep`` from those
+    taken before them and from their conjugates; ``first`` are taken whatever they are."""
+    near = alias_separations(wrapped) < min_sep
+    taken = list(first)
+    blocked = near[taken].any(axis=0) if taken else np.zeros(len(wrapped), dtype=bool)
+    blocked[taken] = True
+    for j in range(len(wrapped)):
+        if not blocked[j]:
+            taken.append(j)
+            blocked |= near[j]
+    return taken
+
+
+def candidate_amplitudes(crop: CropFit, orders: np.ndarray = CANDIDATE_ORDERS) -> tuple[np.ndarray, float]:
+    """The amplitudes of candidate orders on the crop, as :func:`select_harmonics` judges them.
 
     Parameters
     ----------
     crop : CropFit
+    orders : numpy.ndarray of int (K, 2)
+        The orders (default :data:`CANDIDATE_ORDERS`), the fundamentals first.
 
     Returns
     -------
-    amps : numpy.ndarray (len(CANDIDATE_ORDERS),)
-        Signed amplitudes by tapered projection at the crop fit's phases (grey levels).
+    amps : numpy.ndarray (K,)
+        Signed amplitudes at the crop fit's phases (grey levels): by tapered projection,
+        and on a masked crop by least squares (:func:`_masked_amplitudes`).
     sigma : float
         Their standard uncertainty under the crop fit's noise level (grey levels).
     """
-    fit, cand, xi = crop.fit, CANDIDATE_ORDERS, crop.xi
-    grid = Grid(xi[0], xi[1], crop.weights, crop.taper)
+    if _masked(crop):
+        amps, _, sigma = _masked_projections(crop, orders)
+        return amps, sigma
+    amps, sigma, _ = _projections(crop, orders)
+    return amps, sigma
+
+
+def _projections(crop: CropFit, orders, bases=None) -> tuple[np.ndarray, float, Grid]:
+    """The tapered projections of the crop on ``orders`` as amplitudes, their sigma, and the
+    grid (``bases``: the orders' factors over it, if already made)."""
+    fit, cand, xi = crop.fit, np.asarray(orders), crop.xi
+    grid = Grid(xi[0], xi[1], crop.weights, crop.taper) if bases is None else bases.grid
+    if bases is None:
+        bases = component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers)
     # The image is mean-subtracted (and weighted): the tapered projection is the amplitude of
     # each order. Untapered, the leakage of the strong components (~a / (pi * bins away))
     # made absent orders look significant.
-    S = component_sums(crop.image, cand @ fit.phi, component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers))
+    S = component_sums(crop.image, cand @ fit.phi, bases)
     m1, m2 = grid.moments[0, 0], grid.moments2[0, 0]  # sums of t and t^2 over the pixels
     # the noise alone: a large misfit from the harmonics not yet modelled must not hide them
-    return S.real / (0.5 * m1), noise_rms(fit) * math.sqrt(2.0 * m2) / m1
+    return S.real / (0.5 * m1), noise_rms(fit) * math.sqrt(2.0 * m2) / m1, grid
+
+
+def _masked_projections(crop: CropFit, orders) -> tuple[np.ndarray, np.ndarray, float]:
+    """The least-squares amplitudes of ``orders`` on a masked crop (:func:`_masked_amplitudes`),
+    whether each settled, and their sigma."""
+    fit, cand = crop.fit, np.asarray(orders)
+    grid = Grid(crop.xi[0], crop.xi[1], crop.weights, crop.taper)
+    bases = component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers)
+    amps, sigma, _ = _projections(crop, cand, bases)
+    amps, settled = _masked_amplitudes(crop, grid, cand, amps, sigma, bases)
+    return amps, settled, sigma
+
+
+def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.ndarray, sigma: float,
+                       bases=None) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares amplitudes of the candidates on a masked crop, from their projections
+    (``bases``: the candidates' factors over ``grid``, if already made).
+
+    Under a large mask the projections are not orthogonal: the mask's spectrum spreads each
+    component, and a strong one leaks into the projection of a weak one a few tenths of a
+    radian per pixel away by a few % of its amplitude, enough to hide a fifth-order harmonic.
+    Jacobi iterations give the least-squares amplitudes: the model of the significant
+    candidates (those within half a frequency bin of a lower one cannot be told from it and
+    are left out) is subtracted and every candidate's projection of the residual added to
+    its amplitude; the contraction is that leakage. A candidate that the leakage hid at
+    first is taken into the model once it shows.
+    """
+    fit = crop.fit
+    omega = component_frequencies(cand, fit.kappa, fit.theta) if fit.carriers is None else cand @ fit.carriers
+    wrapped = wrap_frequencies(omega)
+    min_sep = math.pi / min(crop.shape)
+    if bases is None:
+        bases = component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers)
+    M = bases.M
+    # The factors with the taper applied once (component_sums applies a grid's taper on
+    # every call), and the model's factors taken from them: the same numbers.
+    plain = Grid(grid.xi_x, grid.xi_y, None)
+    tapered = type(bases)(bases.col_cs * grid.tx[:, None], bases.row_cs * grid.ty[:, None], plain)
+    Phi = cand @ fit.phi
+    a_ref = float(np.max(np.abs(amps[:2])))
+    w, m1 = crop.weights, grid.moments[0, 0]
+    a0 = float(np.sum(crop.image)) / float(grid.n)
+    est = amps.copy()  # the model's amplitudes (in the model) or the residual's projection (not)
+    prev, last = est, None
+    chosen: dict[bytes, np.ndarray] = {}  # the strong set is mostly the same from one iteration to the next
+    for _ in range(_AMPLITUDE_ITERATIONS):
+        strong = (np.abs(est) >= _JACOBI_SNR * sigma) & (np.abs(est) >= 1e-4 * a_ref)
+        strong[:2] = True
+        idx = np.flatnonzero(strong)
+        key = idx.tobytes()
+        if key not in chosen:
+            chosen[key] = idx[_apart(wrapped[idx], min_sep, first=(0, 1))]
+        idx = chosen[key]
+        if last is not None and np.array_equal(idx, last) and np.max(np.abs(est - prev)) <= _CONVERGED * sigma:
+            break  # the same model, and the next iteration would move no estimate by more
+        prev, last = est, idx
+        a = np.zeros(len(cand))
+        a[idx] = est[idx]
+        cs = np.concatenate([idx, M + idx])
+        sub = type(bases)(bases.col_cs[:, cs], bases.row_cs[:, cs], grid)
+        left, right_t = synthesis_factors(a0, a[idx], Phi[idx], sub)
+        residual = crop.image - (left @ right_t) * w
+        est = a + component_sums(residual, Phi, tapered).real / (0.5 * m1)
+        a0 += float(np.sum(residual)) / float(grid.n)
+    # Where the leakage is large (near-integer periods, turned lattices: up to a tenth of a
+    # fundamental's amplitude in a weak harmonic's projection) the iterations contract
+    # slowly and the last estimates are still moving: those are not trusted.
+    settled = np.abs(est - prev) <= _SETTLED * np.abs(est) + sigma
+    return est, settled
 
 
 def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
@@ -583,7 +745,10 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
     identified and which do not alias onto a lower order already kept, at most
     ``_MAX_COMPONENTS`` in all (the most informative, ~ a^2 |n|^2). The model is complete
     when nothing significant is left out, and nothing significant sits at the highest
-    candidate orders, beyond which more may hide.
+    candidate orders, beyond which more may hide. On a masked crop (the missing dots of a
+    coded target) the amplitudes are least-squares ones, and the significant harmonics up
+    to order :data:`_MASKED_TOP_ORDER` that are not kept, but can be told apart from those
+    that are, are returned as fixed components (:func:`remove_fixed_harmonics`).
 
     Parameters
     ----------
@@ -598,10 +763,16 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
     fit = crop.fit
     if not harmonics:
         return LatticeModel(fit.orders[:2], fit.amps[:2], False)
-    cand = CANDIDATE_ORDERS
+    masked = _masked(crop)
+    every = MASKED_CANDIDATE_ORDERS if masked else CANDIDATE_ORDERS
     n_side = min(crop.shape)
-    omega = component_frequencies(cand, fit.kappa, fit.theta) if fit.carriers is None else cand @ fit.carriers
-    amp, sigma = candidate_amplitudes(crop)
+    omega_all = component_frequencies(every, fit.kappa, fit.theta) if fit.carriers is None else every @ fit.carriers
+    if masked:
+        amp_all, settled, sigma = _masked_projections(crop, every)
+    else:
+        amp_all, sigma, _ = _projections(crop, every)
+    K = len(CANDIDATE_ORDERS)
+    cand, omega, amp = every[:K], omega_all[:K], amp_all[:K]
     complete = True
     min_sep = 2 * np.pi * 0.5 / n_side  # half a bin: closer aliases cannot be told apart
     wrapped = wrap_frequencies(omega)
@@ -631,7 +802,88 @@ def select_harmonics(crop: CropFit, *, harmonics: bool) -> LatticeModel:
     if len(chosen) < len(keep) - 2:
         complete = False
     keep = [0, 1] + sorted(np.array(keep)[chosen].tolist())
-    return LatticeModel(cand[keep], amp[keep], complete)
+    model = LatticeModel(cand[keep], amp[keep], complete)
+    if masked:
+        model.fixed_orders, model.fixed_amps = _fixed_harmonics(every, omega_all, amp_all, sigma, keep, min_sep,
+                                                                settled)
+    return model
+
+
+def _fixed_for(crop: CropFit, orders: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The fixed components of a masked crop for a model of ``orders`` chosen elsewhere (the
+    selection of an earlier frame): as :func:`select_harmonics` finds them."""
+    fit, every = crop.fit, MASKED_CANDIDATE_ORDERS
+    omega = component_frequencies(every, fit.kappa, fit.theta) if fit.carriers is None else every @ fit.carriers
+    amps, settled, sigma = _masked_projections(crop, every)
+    index = {tuple(int(v) for v in o): k for k, o in enumerate(every)}
+    keep = [index[(int(a), int(b))] if (int(a), int(b)) in index else index[(-int(a), -int(b))] for a, b in orders
+            if (int(a), int(b)) in index or (-int(a), -int(b)) in index]
+    return _fixed_harmonics(every, omega, amps, sigma, keep, math.pi / min(crop.shape), settled)
+
+
+def _fixed_harmonics(every, omega, amp, sigma: float, keep, min_sep: float, settled):
+    """The significant identifiable candidates whose estimate settled, not in ``keep`` and
+    apart from every kept one and from each other (lowest orders first): orders and
+    amplitudes."""
+    wrapped = wrap_frequencies(omega)
+    a_ref = float(np.max(np.abs(amp[:2])))
+    ok = (np.abs(amp) >= 4.0 * sigma) & (np.abs(amp) >= 1e-4 * a_ref) & phase_identifiable(wrapped, min_sep) & settled
+    ok[keep] = False
+    idx = np.concatenate([np.asarray(keep, dtype=int), np.flatnonzero(ok)])
+    taken = _apart(wrapped[idx], min_sep, first=range(len(keep)))
+    fixed = idx[[t for t in taken if t >= len(keep)]]
+    return every[fixed], amp[fixed]
+
+
+def remove_fixed_harmonics(image: np.ndarray, weights: np.ndarray | None, prep: Prepared, crop: CropFit,
+                           model: LatticeModel) -> None:
+    """Subtract the model's fixed components (at the crop fit's phases) from an image and mask
+    it: ``image = (image - fixed) * weights``, in place (one pass over the pixels).
+
+    On a masked field the fit's components are not orthogonal to the harmonics it leaves out
+    (:func:`_masked_amplitudes`): a harmonic aliased within the band of the mask's spectrum
+    of a fitted one biases the fit, by an amount that changes from view to view with the
+    rows of missing cells in the field. Taken out at their crop estimate, they no longer do.
+
+    Parameters
+    ----------
+    image : numpy.ndarray (H, W) float32
+        The prepared image (or it times ``weights``: the same result); changed in place.
+    weights : numpy.ndarray (H, W) or None
+        The 0/1 weights of the fit (None: none).
+    prep : Prepared
+    crop : CropFit
+        The crop whose fit's phases and carriers place the components.
+    model : LatticeModel
+        Its fixed components; where they were not estimated (None) and the crop is masked,
+        those of the crop for the model's orders.
+    """
+    orders, amps = model.fixed_orders, model.fixed_amps
+    if orders is None and _masked(crop):
+        orders, amps = _fixed_for(crop, model.orders)
+    if orders is None or len(orders) == 0:
+        if weights is not None:
+            image *= weights
+        return
+    fit = crop.fit
+    grid = Grid(prep.xi[0], prep.xi[1], None)
+    bases = component_bases(orders, fit.kappa, fit.theta, grid, fit.carriers)
+    left, right_t = synthesis_factors(0.0, amps, orders @ fit.phi, bases)
+    left, right_t = left[:, :-1], right_t[:-1]  # (the mean level's term: nil)
+    W = image.shape[1]
+    rows = max(8, _FIXED_BLOCK_BYTES // (4 * max(W, 1)))  # a block of the model stays in cache
+
+    def work(r_start, r_stop):  # the rows of one thread, by blocks, with its own buffer
+        buf = np.empty((min(rows, r_stop - r_start), W), dtype=np.float32)
+        for r0 in range(r_start, r_stop, rows):
+            r1 = min(r_stop, r0 + rows)
+            block, part = buf[:r1 - r0], image[r0:r1]
+            np.matmul(left[r0:r1], right_t, out=block)
+            part -= block
+            if weights is not None:
+                part *= weights[r0:r1]
+
+    split_rows(work, image.shape[0], W, align=rows)
 
 
 # 5. Fit the whole field --------------------------------------------------------------------------

@@ -8,8 +8,8 @@ fundamentals at the previous carriers; from there the stages of
 :mod:`phasepose._pipeline` run as in the single-frame path, each made cheaper by what the
 previous frame left:
 
-- while the harmonic set is kept (below), the central crop is not fitted but sampled
-  (:func:`phasepose._lattice.sample_start`): at the previous frame's wavenumber and
+- on a periodic target, while the harmonic set is kept (below), the central crop is not
+  fitted but sampled (:func:`phasepose._lattice.sample_start`): at the previous frame's wavenumber and
   direction, its phases, amplitudes and mean level by projection, and this frame's noise
   level and variance model from the crop's noise sample there, where a crop fit of one
   cheap pass samples them too (its step is not needed: the whole-field fit starts from a
@@ -19,7 +19,9 @@ previous frame left:
   the crop fit (which estimates this frame's noise and variance model) starts with the
   previous crop fit's contraction and noise level, and so takes one cheap pass;
 - on a coded target the crop is masked as the single-frame path masks it (by the cells
-  read in the crop), so that it judges the harmonics alike;
+  read in the crop), so that it judges the harmonics alike, and always fitted: the
+  harmonics taken out of its masked field before the whole-field fit are placed at the
+  crop fit's phases and carriers (:func:`phasepose._pipeline.remove_fixed_harmonics`);
 - the harmonic set is kept from frame to frame while none of its decisions is a close call
   (every harmonic kept far above the significance threshold, every other candidate far
   below, the carriers where the aliasing was judged), else selected on the frame's crop;
@@ -66,7 +68,14 @@ from ._lattice import Grid, LatticeFit, component_bases, component_sums, sample_
 from ._lens import Stage, lens_called_for
 from ._measure import check_options, measure, measure_options
 from ._measurement import Measurement
-from ._megarena import Decoded, cell_indices, missing_dot_weights, node_fit, read_cells, read_window
+from ._megarena import (
+    Decoded,
+    cell_indices,
+    missing_dot_weights,
+    node_fit,
+    read_cells,
+    read_window,
+)
 from ._patterns import MegarenaPattern
 from ._periodic import periodic_measurement, periodic_stages
 from ._pipeline import (
@@ -81,6 +90,7 @@ from ._pipeline import (
     fit_field,
     noise_rms,
     prepare_image,
+    remove_fixed_harmonics,
     select_harmonics,
 )
 from ._threads import limited_blas
@@ -236,23 +246,22 @@ def _start(prep: Prepared, state: TrackState) -> LatticeFit:
     return dataclasses.replace(state.fit, phi=_continued(_phase_estimate(prep, state.fit), state.fit))
 
 
-def _sampled_crop(prep: Prepared, state: TrackState, o: dict, phi=None, crop_weights=None) -> CropFit | None:
+def _sampled_crop(prep: Prepared, state: TrackState, o: dict) -> CropFit | None:
     """The crop of a tracked frame without a fit: at the previous frame's wavenumber and
-    direction, the phases (unless given: ``phi``, rad), amplitudes and mean level by
-    projection, and this frame's noise level and variance model from the noise sample
-    there (:func:`phasepose._lattice.sample_start`), where a crop fit of one cheap pass
-    samples them too. None when the last crop's geometry does not carry over (another
+    direction, the phases, amplitudes and mean level by projection, and this frame's noise
+    level and variance model from the noise sample there
+    (:func:`phasepose._lattice.sample_start`), where a crop fit of one cheap pass samples
+    them too. None when the last crop's geometry does not carry over (another
     window)."""
     g, prev = state.crop, state.fit
     if g is None or crop_window(prep, 2 * math.pi / prev.kappa) != g.window:
         return None
     rs, cs = g.window
-    sub_w = crop_weights if crop_weights is not None else (None if prep.weights is None else prep.weights[rs, cs])
+    sub_w = None if prep.weights is None else prep.weights[rs, cs]
     sub = prep.img[rs, cs] if sub_w is None else prep.img[rs, cs] * sub_w
-    fit = sample_start(sub, g.xi, sub_w, kappa=prev.kappa, theta=prev.theta, orders=g.orders, phi=phi, taper=g.taper,
+    fit = sample_start(sub, g.xi, sub_w, kappa=prev.kappa, theta=prev.theta, orders=g.orders, taper=g.taper,
                        estimate_variance=o["weighting"] == "auto")
-    if phi is None:
-        fit.phi = _continued(fit.phi, prev)
+    fit.phi = _continued(fit.phi, prev)
     if state.contraction is not None:  # for the whole-field fit's start, as a crop fit of one pass carries it
         fit.contraction = state.contraction
     return CropFit(fit, g.window, sub, sub_w, g.xi, g.taper, g.taper_px)
@@ -383,13 +392,16 @@ def _track_coded(image, pattern: MegarenaPattern, state: TrackState, o: dict) ->
     m1, m2 = cell_indices(prep, nodes, slice(0, H), slice(0, W))
     w = missing_dot_weights(prep, nodes, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
     w_crop = missing_dot_weights(prep, nodes, crop_cells.m1, crop_cells.m2, crop_cells.score >= 0.5, window=window)
-    crop = _sampled_crop(prep, state, o, phi=start.phi, crop_weights=w_crop) if _kept(state) is not None else None
-    if crop is None:
-        crop = _fit_tracked_crop(prep, start, state, o, crop_weights=w_crop, window=window)
-        _check_tracked(crop.fit, start, state.fit, _half_width(prep), o["min_snr"], residual=False)
+    # The crop is fitted, not sampled, even where the harmonic set is kept: the fixed
+    # harmonics taken out of the masked field (remove_fixed_harmonics) are placed at the crop
+    # fit's phases and carriers, n times their error at order n; at the sampled crop's (the
+    # previous carriers, projected phases) they moved the pose by up to 0.4 sigma from the
+    # single-frame result.
+    crop = _fit_tracked_crop(prep, start, state, o, crop_weights=w_crop, window=window)
+    _check_tracked(crop.fit, start, state.fit, _half_width(prep), o["min_snr"], residual=False)
     model, kept = _harmonics(crop, state, o["harmonics"])
-    masked = prep.img
-    masked *= w  # the prepared image is not needed any more (as in the single-frame path)
+    masked = prep.img  # the prepared image is not needed any more (as in the single-frame path)
+    remove_fixed_harmonics(masked, w, prep, crop, model)  # masked, the fixed harmonics out, as single frames
     fit = fit_field(prep, crop, model, weighting=o["weighting"], weights=w, masked_image=masked, field=o["field"])
     _check_tracked(fit, start, state.fit, _half_width(prep), o["min_snr"])
     m = absolute_measurement(fit, pattern, decoded)

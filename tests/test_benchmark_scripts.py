@@ -53,3 +53,12 @@ def test_benchmark_robot_setup_runs():
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     for marker in ("named case (middle, theta = 0): right", "random views:", "time per measure"):
         assert marker in proc.stdout, marker
+
+
+@pytest.mark.slow
+def test_benchmark_view_error_runs():
+    # two views at 6.43 px per period (~10 s on an idle machine)
+    proc = subprocess.run([sys.executable, str(EXAMPLES / "benchmark_view_error.py"), "--periods", "6.43",
+                           "--thetas", "0.3", "--views", "2"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "| 6.43 | 0.3 |" in proc.stdout and "largest noise-free error" in proc.stdout

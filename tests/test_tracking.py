@@ -109,19 +109,17 @@ def _single_frame_orders(image, pattern):
 def test_tracked_frames_model_the_single_frame_harmonics(pattern, start, shape):
     # Periodic: every harmonic kept is far above the threshold and every other candidate far
     # below, so the set is kept from frame to frame (no selection per frame). Coded: the
-    # renders have close calls (harmonics near the threshold, the cap on components), so each
-    # frame selects its own, on a crop masked as the single-frame path masks it.
+    # masked crop's least-squares amplitudes leave no close call on these renders either, so
+    # the set is kept too; a frame that selects its own does so on a crop masked as the
+    # single-frame path masks it.
     frames, _ = _moving(pattern, start, 5, shape, seed=8)
     state = None
     for k, f in enumerate(frames):
         _, state, tracked = measure_tracked(f, pattern, state)
         assert tracked == (k > 0)
         np.testing.assert_array_equal(state.fit.orders, _single_frame_orders(f, pattern))
-        if pattern is PERIODIC:
-            assert state.selection is not None
-            np.testing.assert_array_equal(state.selection.orders, state.fit.orders)
-        else:
-            assert state.selection is None
+        assert state.selection is not None
+        np.testing.assert_array_equal(state.selection.orders, state.fit.orders)
 
 
 def test_a_kept_harmonic_set_is_selected_afresh_when_the_carriers_drift():

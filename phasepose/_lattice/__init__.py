@@ -23,6 +23,7 @@ from .model import (
     component_frequencies,
     edge_taper,
     phase_identifiable,
+    synthesis_factors,
     wrap_frequencies,
 )
 from .newton import newton_step, residual_curvature
@@ -48,5 +49,6 @@ __all__ = [
     "residual_curvature",
     "residual_rows",
     "sample_start",
+    "synthesis_factors",
     "wrap_frequencies",
 ]
