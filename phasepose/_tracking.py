@@ -19,7 +19,8 @@ previous frame left:
   the crop fit (which estimates this frame's noise and variance model) starts with the
   previous crop fit's contraction and noise level, and so takes one cheap pass;
 - on a coded target the crop is masked as the single-frame path masks it (by the cells
-  read in the crop), so that it judges the harmonics alike, and always fitted: the
+  read in the crop), so that it judges the harmonics alike, and always fitted to
+  convergence, as the single-frame crop fit is (from the previous frame's fit): the
   harmonics taken out of its masked field before the whole-field fit are placed at the
   crop fit's phases and carriers (:func:`phasepose._pipeline.remove_fixed_harmonics`);
 - the harmonic set is kept from frame to frame while none of its decisions is a close call
@@ -392,12 +393,14 @@ def _track_coded(image, pattern: MegarenaPattern, state: TrackState, o: dict) ->
     m1, m2 = cell_indices(prep, nodes, slice(0, H), slice(0, W))
     w = missing_dot_weights(prep, nodes, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
     w_crop = missing_dot_weights(prep, nodes, crop_cells.m1, crop_cells.m2, crop_cells.score >= 0.5, window=window)
-    # The crop is fitted, not sampled, even where the harmonic set is kept: the fixed
-    # harmonics taken out of the masked field (remove_fixed_harmonics) are placed at the crop
-    # fit's phases and carriers, n times their error at order n; at the sampled crop's (the
-    # previous carriers, projected phases) they moved the pose by up to 0.4 sigma from the
-    # single-frame result.
-    crop = _fit_tracked_crop(prep, start, state, o, crop_weights=w_crop, window=window)
+    # The crop is fitted to convergence, as in the single-frame path, even where the harmonic
+    # set is kept: the fixed harmonics taken out of the masked field (remove_fixed_harmonics)
+    # are placed at the crop fit's phases and carriers, n times their error at order n (up
+    # to 9). At the sampled crop's (previous carriers, projected phases) they moved the pose
+    # by up to 0.4 sigma from the single-frame result, after one cheap pass of the crop fit
+    # by 0.3 sigma on 2048 x 2048 frames (examples/benchmark_stack.py).
+    crop = fit_crop(prep, start.kappa, start.theta, harmonics=o["harmonics"], weighting=o["weighting"],
+                    phi=start.phi, crop_weights=w_crop, window=window)
     _check_tracked(crop.fit, start, state.fit, _half_width(prep), o["min_snr"], residual=False)
     model, kept = _harmonics(crop, state, o["harmonics"])
     masked = prep.img  # the prepared image is not needed any more (as in the single-frame path)
