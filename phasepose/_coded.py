@@ -53,6 +53,7 @@ from ._pipeline import (
     affine_crop,
     affine_supported,
     check_fit,
+    field_taper,
     fit_crop,
     fit_field,
     locate_carriers,
@@ -424,8 +425,9 @@ def fine_fit(stages: CodedStages, *, weighting: str, min_snr: float, field: str 
     prep, crop, model, fit, w = stages.prep, stages.crop, stages.model, stages.fit, stages.weights
     # the prepared image is not needed any more: mask it in place (saves a copy of the field)
     masked = prep.img
-    remove_fixed_harmonics(masked, w, prep, crop, model)  # the harmonics not fitted, estimated on the crop
-    fine = fit_field(prep, crop, model, weighting=weighting, weights=w, masked_image=masked, field=field)
+    # the harmonics not fitted, estimated on the crop, taken out; the mask's moments summed in that pass
+    grid = remove_fixed_harmonics(masked, w, prep, crop, model, field_taper(prep, crop, model))
+    fine = fit_field(prep, crop, model, weighting=weighting, weights=w, masked_image=masked, field=field, grid=grid)
     if not fine.converged and crop.shape == prep.img.shape and crop.fit.converged:
         # The crop is the whole field (a small image): where the lattice is not rigid over it
         # (axes not perpendicular, a pixel size that varies), the untapered field fit can

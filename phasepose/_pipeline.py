@@ -45,6 +45,7 @@ from ._lattice import (
     component_sums,
     edge_taper,
     fit_lattice,
+    mask_columns,
     phase_identifiable,
     synthesis_factors,
     wrap_frequencies,
@@ -76,6 +77,7 @@ __all__ = [
     "select_harmonics",
     "MASKED_CANDIDATE_ORDERS",
     "remove_fixed_harmonics",
+    "field_taper",
     "fit_field",
     "MIN_COHERENCE",
     "MIN_CROP_PERIODS",
@@ -165,7 +167,7 @@ _JACOBI_SNR = 3.0
 # stop early: the next one changes them by that times the contraction (the leakage, a few %),
 # nothing beside the significance threshold of 4 sigma. (Noise-free frames, whose sigma is
 # the rounding floor, take every iteration.)
-_CONVERGED = 0.01
+_CONVERGED = 0.2
 # Largest change of an amplitude in the last Jacobi iteration, as a share of it (plus its
 # sigma), for its estimate to be trusted as a fixed component: an estimate that still
 # oscillates by a fifth of itself takes out most of its harmonic; where the leakage is a
@@ -674,15 +676,40 @@ def _masked_projections(crop: CropFit, orders) -> tuple[np.ndarray, np.ndarray, 
     fit, cand = crop.fit, np.asarray(orders)
     grid = Grid(crop.xi[0], crop.xi[1], crop.weights, crop.taper)
     bases = component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers)
-    amps, sigma, _ = _projections(crop, cand, bases)
-    amps, settled = _masked_amplitudes(crop, grid, cand, amps, sigma, bases)
+    project = _amplitude_projector(bases, grid, cand @ fit.phi)
+    sigma = noise_rms(fit) * math.sqrt(2.0 * grid.moments2[0, 0]) / grid.moments[0, 0]  # as _projections
+    amps, settled = _masked_amplitudes(crop, grid, cand, None, sigma, bases, project)
     return amps, settled, sigma
 
 
+def _amplitude_projector(bases, grid: Grid, Phi: np.ndarray):
+    """The amplitudes by tapered projection (as :func:`_projections`) of crop-sized images on
+    the components of ``bases`` at phases ``Phi``, as a function of the image.
+
+    The taper is applied to the factors once and the column factors cast to float32 once:
+    the Jacobi iterations of :func:`_masked_amplitudes` project the crop's residual on
+    every candidate several times.
+    """
+    K = bases.M
+    cols32 = (bases.col_cs * grid.tx[:, None]).astype(np.float32)  # (W, 2K): tx [cos, sin] of wx x
+    rows = bases.row_cs * grid.ty[:, None]  # (H, 2K): ty [cos, sin] of wy y
+    swapped = np.concatenate([rows[:, K:], rows[:, :K]], axis=1)
+    rot = np.exp(1j * np.asarray(Phi)) / (0.5 * grid.moments[0, 0])
+
+    def project(D: np.ndarray) -> np.ndarray:
+        Z = (D @ cols32).astype(float)  # per row: [sum D cos wx x, sum D sin wx x]
+        # sum over rows of (cy + i sy)(C + i S), from the products of like and of swapped halves
+        like, cross = np.einsum("rk,rk->k", rows, Z), np.einsum("rk,rk->k", swapped, Z)
+        return (rot * ((like[:K] - like[K:]) + 1j * (cross[:K] + cross[K:]))).real
+
+    return project
+
+
 def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.ndarray, sigma: float,
-                       bases=None) -> tuple[np.ndarray, np.ndarray]:
+                       bases=None, project=None) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares amplitudes of the candidates on a masked crop, from their projections
-    (``bases``: the candidates' factors over ``grid``, if already made).
+    (``bases``: the candidates' factors over ``grid``, and ``project`` their
+    :func:`_amplitude_projector`, if already made).
 
     Under a large mask the projections are not orthogonal: the mask's spectrum spreads each
     component, and a strong one leaks into the projection of a weak one a few tenths of a
@@ -691,7 +718,10 @@ def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.nda
     candidates (those within half a frequency bin of a lower one cannot be told from it and
     are left out) is subtracted and every candidate's projection of the residual added to
     its amplitude; the contraction is that leakage. A candidate that the leakage hid at
-    first is taken into the model once it shows.
+    first is taken into the model once it shows. ``amps`` None: they start from the crop
+    fit's own components (fitted under the mask: the strongest leakage, the fundamentals'
+    and first cross terms', is out of the first projections) and the projections of its
+    residual.
     """
     fit = crop.fit
     omega = component_frequencies(cand, fit.kappa, fit.theta) if fit.carriers is None else cand @ fit.carriers
@@ -700,14 +730,26 @@ def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.nda
     if bases is None:
         bases = component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers)
     M = bases.M
-    # The factors with the taper applied once (component_sums applies a grid's taper on
-    # every call), and the model's factors taken from them: the same numbers.
-    plain = Grid(grid.xi_x, grid.xi_y, None)
-    tapered = type(bases)(bases.col_cs * grid.tx[:, None], bases.row_cs * grid.ty[:, None], plain)
     Phi = cand @ fit.phi
+    if project is None:
+        project = _amplitude_projector(bases, grid, Phi)
+    w = crop.weights
+    if amps is None:
+        # the crop fit's orders among the candidates (the fundamentals and first cross terms)
+        where = [np.flatnonzero(np.all(cand == o, axis=1)) for o in fit.orders]
+        found = [k for k, at in enumerate(where) if len(at)]
+        own = np.array([where[k][0] for k in found], dtype=int)
+        start = np.zeros(len(cand))
+        start[own] = fit.amps[found]
+        cs = np.concatenate([own, M + own])
+        left, right_t = synthesis_factors(fit.a0, start[own], Phi[own],
+                                          type(bases)(bases.col_cs[:, cs], bases.row_cs[:, cs], grid))
+        residual = crop.image - (left @ right_t) * w
+        amps = start + project(residual)
+        a0 = fit.a0 + float(np.sum(residual)) / float(grid.n)
+    else:
+        a0 = float(np.sum(crop.image)) / float(grid.n)
     a_ref = float(np.max(np.abs(amps[:2])))
-    w, m1 = crop.weights, grid.moments[0, 0]
-    a0 = float(np.sum(crop.image)) / float(grid.n)
     est = amps.copy()  # the model's amplitudes (in the model) or the residual's projection (not)
     prev, last = est, None
     chosen: dict[bytes, np.ndarray] = {}  # the strong set is mostly the same from one iteration to the next
@@ -728,7 +770,7 @@ def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.nda
         sub = type(bases)(bases.col_cs[:, cs], bases.row_cs[:, cs], grid)
         left, right_t = synthesis_factors(a0, a[idx], Phi[idx], sub)
         residual = crop.image - (left @ right_t) * w
-        est = a + component_sums(residual, Phi, tapered).real / (0.5 * m1)
+        est = a + project(residual)
         a0 += float(np.sum(residual)) / float(grid.n)
     # Where the leakage is large (near-integer periods, turned lattices: up to a tenth of a
     # fundamental's amplitude in a weak harmonic's projection) the iterations contract
@@ -836,9 +878,10 @@ def _fixed_harmonics(every, omega, amp, sigma: float, keep, min_sep: float, sett
 
 
 def remove_fixed_harmonics(image: np.ndarray, weights: np.ndarray | None, prep: Prepared, crop: CropFit,
-                           model: LatticeModel) -> None:
+                           model: LatticeModel, taper=None) -> Grid | None:
     """Subtract the model's fixed components (at the crop fit's phases) from an image and mask
-    it: ``image = (image - fixed) * weights``, in place (one pass over the pixels).
+    it: ``image = (image - fixed) * weights``, in place, in one pass over the pixels that
+    also sums the mask's moments for the grid of the field's fit.
 
     On a masked field the fit's components are not orthogonal to the harmonics it leaves out
     (:func:`_masked_amplitudes`): a harmonic aliased within the band of the mask's spectrum
@@ -857,40 +900,73 @@ def remove_fixed_harmonics(image: np.ndarray, weights: np.ndarray | None, prep: 
     model : LatticeModel
         Its fixed components; where they were not estimated (None) and the crop is masked,
         those of the crop for the model's orders.
+    taper : (tx (W,), ty (H,)) or None
+        The taper of the field's fit (:func:`field_taper`).
+
+    Returns
+    -------
+    Grid or None
+        The grid of the field's fit (``prep.xi``, ``weights``, ``taper``), the mask's
+        moments summed in this pass; None without ``weights``.
     """
     orders, amps = model.fixed_orders, model.fixed_amps
     if orders is None and _masked(crop):
         orders, amps = _fixed_for(crop, model.orders)
-    if orders is None or len(orders) == 0:
-        if weights is not None:
-            image *= weights
-        return
-    fit = crop.fit
-    grid = Grid(prep.xi[0], prep.xi[1], None)
-    bases = component_bases(orders, fit.kappa, fit.theta, grid, fit.carriers)
-    left, right_t = synthesis_factors(0.0, amps, orders @ fit.phi, bases)
-    left, right_t = left[:, :-1], right_t[:-1]  # (the mean level's term: nil)
-    W = image.shape[1]
+    fixed = orders is not None and len(orders) > 0
+    if not fixed and weights is None:
+        return None
+    if fixed:
+        fit = crop.fit
+        bases = component_bases(orders, fit.kappa, fit.theta, Grid(prep.xi[0], prep.xi[1], None), fit.carriers)
+        left, right_t = synthesis_factors(0.0, amps, orders @ fit.phi, bases)
+        left, right_t = left[:, :-1], right_t[:-1]  # (the mean level's term: nil)
+    H, W = image.shape
+    cols = None if weights is None else mask_columns(prep.xi[0], taper)
+    moment_rows = None if weights is None else np.empty((H, cols.shape[1]), dtype=np.float32)
     rows = max(8, _FIXED_BLOCK_BYTES // (4 * max(W, 1)))  # a block of the model stays in cache
 
     def work(r_start, r_stop):  # the rows of one thread, by blocks, with its own buffer
-        buf = np.empty((min(rows, r_stop - r_start), W), dtype=np.float32)
+        buf = np.empty((min(rows, r_stop - r_start), W), dtype=np.float32) if fixed else None
         for r0 in range(r_start, r_stop, rows):
             r1 = min(r_stop, r0 + rows)
-            block, part = buf[:r1 - r0], image[r0:r1]
-            np.matmul(left[r0:r1], right_t, out=block)
-            part -= block
+            part = image[r0:r1]
+            if fixed:
+                block = buf[:r1 - r0]
+                np.matmul(left[r0:r1], right_t, out=block)
+                part -= block
             if weights is not None:
                 part *= weights[r0:r1]
+                np.matmul(weights[r0:r1], cols, out=moment_rows[r0:r1])  # the block is in cache
 
-    split_rows(work, image.shape[0], W, align=rows)
+    split_rows(work, H, W, align=rows)
+    return None if weights is None else Grid(prep.xi[0], prep.xi[1], weights, taper, rows=moment_rows)
+
+
+def field_taper(prep: Prepared, crop: CropFit, model: LatticeModel):
+    """The edge taper of the fit of ``model`` to the whole region (:func:`fit_field`): none
+    when the model is complete, else one of the crop's taper width (px).
+
+    Parameters
+    ----------
+    prep : Prepared
+    crop : CropFit
+    model : LatticeModel
+
+    Returns
+    -------
+    (tx (W,), ty (H,)) or None
+    """
+    if model.complete:
+        return None
+    H, W = prep.img.shape
+    return edge_taper(W, crop.taper_px), edge_taper(H, crop.taper_px)
 
 
 # 5. Fit the whole field --------------------------------------------------------------------------
 
 
 def fit_field(prep: Prepared, crop: CropFit, model: LatticeModel, *, weighting: str, weights=None,
-              masked_image=None, field: str = "auto") -> LatticeFit:
+              masked_image=None, field: str = "auto", grid: Grid | None = None) -> LatticeFit:
     """Fit ``model`` to the whole prepared region, from the crop fit.
 
     Parameters
@@ -911,6 +987,9 @@ def fit_field(prep: Prepared, crop: CropFit, model: LatticeModel, *, weighting: 
         with the crop's, or the rigid fit does not hold over the region (below) and the
         affine one does. A crop fit that is affine already (:func:`affine_crop`) is
         carried on affine.
+    grid : Grid, optional
+        The grid of the region under ``weights`` with the rigid fit's taper
+        (:func:`field_taper`), if made already (:func:`remove_fixed_harmonics`).
 
     Returns
     -------
@@ -934,7 +1013,7 @@ def fit_field(prep: Prepared, crop: CropFit, model: LatticeModel, *, weighting: 
         if affine is not None:
             affine.score, affine.strain = crop.fit.score, crop.fit.strain
             return affine
-    rigid = _rigid_field(prep, crop, model, weighting, weights, masked_image)
+    rigid = _rigid_field(prep, crop, model, weighting, weights, masked_image, grid)
     if field == "rigid":
         return rigid if rigid is not None else _grown_fit(prep, crop, model, weighting, weights, masked_image)
     if rigid is not None and not affine_supported(rigid, prep.xi):
@@ -949,10 +1028,10 @@ def fit_field(prep: Prepared, crop: CropFit, model: LatticeModel, *, weighting: 
 
 
 def _rigid_field(prep: Prepared, crop: CropFit, model: LatticeModel, weighting: str, weights,
-                 masked_image) -> LatticeFit | None:
+                 masked_image, grid: Grid | None = None) -> LatticeFit | None:
     """The rigid fit of the whole region (:func:`fit_field`); None when it does not hold
     there (not converged, or not in agreement with the crop's)."""
-    field = _fit_whole(prep, crop, model, weighting, weights, masked_image)
+    field = _fit_whole(prep, crop, model, weighting, weights, masked_image, grid)
     if not field.converged and not _same_orders(model, crop.fit):
         # The fit's Hessian takes the components as orthogonal. Harmonics aliased to within
         # a bin of another component are far from it, and the iterations can diverge (e.g. a
@@ -962,7 +1041,7 @@ def _rigid_field(prep: Prepared, crop: CropFit, model: LatticeModel, weighting: 
         log.info("the fit with %d components did not converge; fitting the crop's %d instead",
                  len(model.orders), len(fit.orders))
         field = _fit_whole(prep, crop, LatticeModel(fit.orders, fit.amps, False), weighting, weights,
-                           masked_image)
+                           masked_image, grid)
     if (field.converged and agrees_with(field, crop.fit)) or crop.shape == prep.img.shape:
         return field
     return None
@@ -1124,8 +1203,9 @@ def _same_orders(model: LatticeModel, fit: LatticeFit) -> bool:
 
 
 def _fit_whole(prep: Prepared, crop: CropFit, model: LatticeModel, weighting: str, weights,
-               masked_image) -> LatticeFit:
-    """One fit of ``model`` to the whole region (:func:`fit_field`)."""
+               masked_image, grid: Grid | None = None) -> LatticeFit:
+    """One fit of ``model`` to the whole region (:func:`fit_field`; ``grid``: its grid, if
+    made already)."""
     fit = crop.fit
     w_all = prep.weights if weights is None else weights
     if masked_image is not None:
@@ -1152,11 +1232,20 @@ def _fit_whole(prep: Prepared, crop: CropFit, model: LatticeModel, weighting: st
             first_final = True
     # Unless the model is complete the edges are tapered: the leakage of unmodelled
     # harmonics then no longer biases the fit.
-    taper = None if model.complete else (edge_taper(W, taper_px), edge_taper(H, taper_px))
+    taper = field_taper(prep, crop, model)
+    if grid is not None and not (grid.weights is w_all and _same_taper(grid.taper, taper)):
+        grid = None  # made for another mask or taper
     return fit_lattice(img, prep.xi, w_all, orders=model.orders, noise_var=noise_var, variance=fit.variance,
                        weighting=weighting, contraction=contraction, first_final=first_final,
-                       taper=taper,
+                       taper=taper, grid=grid,
                        **start)
+
+
+def _same_taper(a, b) -> bool:
+    """Whether two separable tapers (or None) are the same."""
+    if a is None or b is None:
+        return a is None and b is None
+    return all(np.array_equal(x, y) for x, y in zip(a, b))
 
 
 # 6. Check the fit --------------------------------------------------------------------------------

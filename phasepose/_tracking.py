@@ -87,6 +87,7 @@ from ._pipeline import (
     candidate_amplitudes,
     check_fit,
     crop_window,
+    field_taper,
     fit_crop,
     fit_field,
     noise_rms,
@@ -404,8 +405,10 @@ def _track_coded(image, pattern: MegarenaPattern, state: TrackState, o: dict) ->
     _check_tracked(crop.fit, start, state.fit, _half_width(prep), o["min_snr"], residual=False)
     model, kept = _harmonics(crop, state, o["harmonics"])
     masked = prep.img  # the prepared image is not needed any more (as in the single-frame path)
-    remove_fixed_harmonics(masked, w, prep, crop, model)  # masked, the fixed harmonics out, as single frames
-    fit = fit_field(prep, crop, model, weighting=o["weighting"], weights=w, masked_image=masked, field=o["field"])
+    # masked, the fixed harmonics out, as single frames
+    grid = remove_fixed_harmonics(masked, w, prep, crop, model, field_taper(prep, crop, model))
+    fit = fit_field(prep, crop, model, weighting=o["weighting"], weights=w, masked_image=masked, field=o["field"],
+                    grid=grid)
     _check_tracked(fit, start, state.fit, _half_width(prep), o["min_snr"])
     m = absolute_measurement(fit, pattern, decoded)
     return m, _next_state(fit, prep, decoded, crop, state, _kept_selection(crop, model, fit, kept, o["harmonics"]))

@@ -114,23 +114,31 @@ def test_fixed_harmonics_are_removed_exactly():
 
 
 def test_amplitude_iterations_stop_early_only_where_converged(monkeypatch):
-    # On a noisy crop the iterations stop once one moves no amplitude by _CONVERGED sigma
-    # (0.01): what the skipped ones would add is that times the contraction (a few %), so
-    # the early estimates equal the full iterations' within 0.01 sigma, and decide alike.
+    # On a noisy crop the iterations stop once one keeps the model and moves no amplitude by
+    # _CONVERGED sigma (0.2): the next one would move them by that times the contraction
+    # (the leakage: successive changes measured in a ratio of at most 0.16), 0.03 sigma,
+    # nothing beside the significance threshold of 4 sigma. So the early estimates equal the
+    # full iterations' within that (measured: at most 0.004 sigma on 8 px renders), and
+    # decide alike.
     from phasepose import _pipeline
 
-    # 8 px per period, turned by 0.9 rad (the speed benchmark's view): its crop's iterations
-    # converge in three (the 6.43 px views above take all four)
+    # 8 px per period, turned by 0.9 rad (the speed benchmark's view): 4 projections of the
+    # crop instead of 5 (1 + _AMPLITUDE_ITERATIONS)
     cam = synth.Camera(shape=(512, 512), pixel_size_um=P / 8)
     img = synth.render(PATTERN, pose_looking_at(0.42 * PATTERN.size_um, 0.58 * PATTERN.size_um, 0.9), cam, rng=5)
     crop = decode_stages(img, PATTERN, **OPTIONS).crop
     calls = []
-    sums = _pipeline.component_sums
-    monkeypatch.setattr(_pipeline, "component_sums", lambda *a: calls.append(1) or sums(*a))
+    projector = _pipeline._amplitude_projector
+
+    def counted(*args):
+        project = projector(*args)
+        return lambda D: calls.append(1) or project(D)
+
+    monkeypatch.setattr(_pipeline, "_amplitude_projector", counted)
     early, settled, sigma = _pipeline._masked_projections(crop, MASKED_CANDIDATE_ORDERS)
     n_early = len(calls)
     monkeypatch.setattr(_pipeline, "_CONVERGED", 0.0)
     full, settled_full, _ = _pipeline._masked_projections(crop, MASKED_CANDIDATE_ORDERS)
     assert n_early < len(calls) - n_early  # it stopped early
-    assert np.max(np.abs(early - full)) <= 0.01 * sigma
+    assert np.max(np.abs(early - full)) <= 0.03 * sigma
     assert np.array_equal(settled, settled_full)

@@ -614,6 +614,7 @@ def fit_lattice(
     first_final: bool = False,
     field: str = "rigid",
     carriers: np.ndarray | None = None,
+    grid: model.Grid | None = None,
 ) -> LatticeFit:
     """Gauss-Newton fit of the lattice model to ``image`` (float32, mean-subtracted preferred).
 
@@ -692,6 +693,10 @@ def fit_lattice(
     carriers : ndarray (2, 2) or None
         ``field="affine"``: the starting carrier vectors (rows, rad/px), e.g. of an
         affine fit of a smaller region; None: those of ``kappa`` and ``theta``.
+    grid : Grid or None
+        The :class:`~phasepose._lattice.model.Grid` of ``grid_xi``, ``weights`` and
+        ``taper``, if already made (e.g. with the mask's moments summed in a pass over the
+        mask that the caller made anyway); None: made here.
 
     Returns
     -------
@@ -707,7 +712,8 @@ def fit_lattice(
                        noise_tol=noise_tol, contraction=contraction, finish=finish, sample_noise=sample_noise,
                        first_final=first_final, field=field)
     orders = np.asarray(orders, dtype=int)
-    grid = model.Grid(grid_xi[0], grid_xi[1], weights, taper)
+    if grid is None:
+        grid = model.Grid(grid_xi[0], grid_xi[1], weights, taper)
     fit = _Iteration.start(image, grid, orders, kappa=kappa, theta=theta, phi=phi, amps=amps, a0=a0,
                            noise_var=noise_var, variance=variance, options=options, carriers=carriers)
     while fit.iterations < options.max_iter:

@@ -26,7 +26,7 @@ from .._threads import split_rows
 
 __all__ = ["Grid", "Bases", "component_bases", "component_frequencies", "carrier_matrix", "wrap_frequencies",
            "alias_separations", "phase_identifiable", "edge_taper", "synthesis_factors", "phase_rotation",
-           "phase_bins", "CELL_BINS", "cell_trig", "model_minimum"]
+           "phase_bins", "CELL_BINS", "cell_trig", "model_minimum", "mask_columns"]
 
 
 def component_frequencies(orders: np.ndarray, kappa: float, theta: float) -> np.ndarray:
@@ -161,6 +161,29 @@ def _powers(x: np.ndarray) -> np.ndarray:
     return out
 
 
+def mask_columns(xi_x: np.ndarray, taper=None) -> np.ndarray:
+    """The columns whose products with the rows of a mask give the moments of :class:`Grid`.
+
+    Parameters
+    ----------
+    xi_x : ndarray (W,)
+        Column coordinates relative to the image centre, px.
+    taper : (tx (W,), ty (H,)) or None
+        As for :class:`Grid`.
+
+    Returns
+    -------
+    ndarray (W, 4) or (W, 7) float32
+        ``1`` and ``tx x^a`` (``a = 0, 1, 2``), then ``tx^2 x^a`` with a taper (px^a).
+    """
+    xi_x = np.asarray(xi_x).astype(float)
+    W = xi_x.size
+    tx = np.ones(W) if taper is None else np.asarray(taper[0], float)
+    tapers = [tx] if taper is None else [tx, tx**2]
+    cols = [np.ones(W)] + [t * xi_x**a for t in tapers for a in range(3)]
+    return np.stack(cols, axis=1).astype(np.float32)
+
+
 class Grid:
     """Pixel coordinates of a field, its weights and the weight moments the Hessian needs.
 
@@ -177,6 +200,9 @@ class Grid:
         The mask (None: every pixel counts).
     taper : (tx (W,), ty (H,)) or None
         Separable taper of the columns and rows (:func:`edge_taper`), or None.
+    rows : ndarray (H, C) float32, optional
+        ``weights @ mask_columns(xi_x, taper)``, if a pass over the mask made them already
+        (:func:`mask_columns`); else this makes that pass.
 
     Attributes
     ----------
@@ -191,7 +217,7 @@ class Grid:
         there is no taper.
     """
 
-    def __init__(self, xi_x: np.ndarray, xi_y: np.ndarray, weights: np.ndarray | None, taper=None):
+    def __init__(self, xi_x: np.ndarray, xi_y: np.ndarray, weights: np.ndarray | None, taper=None, rows=None):
         self.xi_x = xi_x.astype(float)
         self.xi_y = xi_y.astype(float)
         self.half_width = float(np.abs(self.xi_x).max())  # px: the lever arm of a rotation
@@ -211,17 +237,17 @@ class Grid:
                 moments.append(self._moments(lambda a, b, sx=sx, sy=sy: sx[a] * sy[b]))
         else:
             # one pass over the mask for its count and the moments with every taper:
-            # T[i, j] = sum_rows row_i (w @ cols)_j
-            cols = [np.ones(W)] + [t[0] * self.xi_x**a for t in tapers for a in range(3)]
-            Z = np.empty((H, len(cols)), dtype=np.float32)
-            C = np.stack(cols, axis=1).astype(np.float32)
-            split_rows(lambda r0, r1: np.matmul(weights[r0:r1], C, out=Z[r0:r1]), H, W)
-            Z = Z.astype(float)
+            # T[i, j] = sum_rows row_i (w @ cols)_j (unless a pass of the caller's made them)
+            if rows is None:
+                C = mask_columns(self.xi_x, taper)
+                rows = np.empty((H, C.shape[1]), dtype=np.float32)
+                split_rows(lambda r0, r1: np.matmul(weights[r0:r1], C, out=rows[r0:r1]), H, W)
+            Z = rows.astype(float)
             self.n = float(Z[:, 0].sum())
             moments = []
             for k, t in enumerate(tapers):
-                rows = np.stack([t[1] * self.xi_y**b for b in range(3)], axis=1)  # (H, 3)
-                T = rows.T @ Z[:, 1 + 3 * k:4 + 3 * k]  # T[b, a] = sum w ty y^b tx x^a
+                ys = np.stack([t[1] * self.xi_y**b for b in range(3)], axis=1)  # (H, 3)
+                T = ys.T @ Z[:, 1 + 3 * k:4 + 3 * k]  # T[b, a] = sum w ty y^b tx x^a
                 moments.append(self._moments(lambda a, b, T=T: T[b, a]))
         self.moments = moments[0]
         self.moments2 = moments[-1]
