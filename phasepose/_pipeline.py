@@ -163,10 +163,12 @@ _MIN_MASKED_SHARE = 0.05
 # sigmas) from which a candidate is iterated (below it, its own projection is kept).
 _AMPLITUDE_ITERATIONS = 4
 _JACOBI_SNR = 3.0
-# Largest change of every amplitude in an iteration (in sigmas) after which the iterations
-# stop early: the next one changes them by that times the contraction (the leakage, a few %),
-# nothing beside the significance threshold of 4 sigma. (Noise-free frames, whose sigma is
-# the rounding floor, take every iteration.)
+# Largest change of every amplitude in an iteration (in sigmas), the model kept, after which
+# the iterations stop early: the next one changes them by that times the contraction (the
+# leakage: at most 0.15 measured on the crops of examples/benchmark_view_error.py and of
+# the 2048^2 render of examples/benchmark_decoding.py), 0.03 sigma, nothing beside the
+# significance threshold of 4 sigma. (Noise-free frames, whose sigma is the misfit of the
+# crop fit, mostly take every iteration.)
 _CONVERGED = 0.2
 # Largest change of an amplitude in the last Jacobi iteration, as a share of it (plus its
 # sigma), for its estimate to be trusted as a fixed component: an estimate that still

@@ -116,7 +116,7 @@ def test_fixed_harmonics_are_removed_exactly():
 def test_amplitude_iterations_stop_early_only_where_converged(monkeypatch):
     # On a noisy crop the iterations stop once one keeps the model and moves no amplitude by
     # _CONVERGED sigma (0.2): the next one would move them by that times the contraction
-    # (the leakage: successive changes measured in a ratio of at most 0.16), 0.03 sigma,
+    # (the leakage: successive changes measured in a ratio of at most 0.15), 0.03 sigma,
     # nothing beside the significance threshold of 4 sigma. So the early estimates equal the
     # full iterations' within that (measured: at most 0.004 sigma on 8 px renders), and
     # decide alike.
