@@ -64,6 +64,7 @@ from ._pipeline import (
     remove_fixed_harmonics,
     select_harmonics,
 )
+from ._threads import run_aside
 
 __all__ = ["CodedStages", "absolute_measurement", "decode_stages", "fine_fit", "measure_coded", "phase_change"]
 
@@ -339,8 +340,10 @@ def _code_readings(prep: Prepared, pattern: MegarenaPattern, crop: CropFit, pola
         # edges of a field that is not affine (a lens's distortion) can read worse
         crops = [affine] + (crops if field == "auto" else [])
     for crop in crops:
-        model = select_harmonics(crop, harmonics=harmonics)
         check_fit(crop.fit, min_snr)
+        # the harmonic selection is needed only after decoding: it runs aside while the cells
+        # are read and decoded (nothing changes the crop meanwhile)
+        model = run_aside(select_harmonics, crop, harmonics=harmonics)
         nodes = node_fit(crop.fit, polarity)
         cells = read_cells(prep, nodes, *read_window(prep.img.shape, 2 * math.pi / crop.fit.kappa,
                                                      pattern.code_depth), frac, dark=polarity == "dark")
@@ -369,6 +372,7 @@ def _decoded_stages(prep: Prepared, pattern: MegarenaPattern, polarity: str, rea
             if item is None:
                 raise
     fit = crop.fit
+    model = model.result()
     if polarity == "dark":
         decoded = dataclasses.replace(decoded, polarity=polarity)
 

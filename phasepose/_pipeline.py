@@ -618,10 +618,12 @@ def _masked(crop: CropFit) -> bool:
     return crop.weights is not None and 1.0 - float(np.mean(crop.weights)) >= _MIN_MASKED_SHARE
 
 
-def _apart(wrapped: np.ndarray, min_sep: float, first=()) -> list[int]:
+def _apart(wrapped: np.ndarray, min_sep: float, first=(), near=None) -> list[int]:
     """Indices of frequencies (lowest first) that are each at least ``min_sep`` from those
-    taken before them and from their conjugates; ``first`` are taken whatever they are."""
-    near = alias_separations(wrapped) < min_sep
+    taken before them and from their conjugates; ``first`` are taken whatever they are
+    (``near``: ``alias_separations(wrapped) < min_sep``, if made already)."""
+    if near is None:
+        near = alias_separations(wrapped) < min_sep
     taken = list(first)
     blocked = near[taken].any(axis=0) if taken else np.zeros(len(wrapped), dtype=bool)
     blocked[taken] = True
@@ -674,14 +676,42 @@ def _projections(crop: CropFit, orders, bases=None) -> tuple[np.ndarray, float, 
 
 def _masked_projections(crop: CropFit, orders) -> tuple[np.ndarray, np.ndarray, float]:
     """The least-squares amplitudes of ``orders`` on a masked crop (:func:`_masked_amplitudes`),
-    whether each settled, and their sigma."""
+    whether each settled, and their sigma.
+
+    A lattice of dots half a period wide (the Megarena target's) has the half-wave symmetry
+    ``g(psi + pi) = 1 - g(psi)`` along each axis, which blur and pixel integration keep: its
+    harmonics with an even index (other than 0) vanish. Where no candidate of
+    :data:`CANDIDATE_ORDERS` with an even index is significant enough to enter the model of
+    the iterations, those beyond order 5 with one (86 of the 130
+    :data:`MASKED_CANDIDATE_ORDERS`) are not estimated (amplitude 0, not settled): for dots
+    of a width off half the period by ``d`` periods, the harmonics with an even index ``2m``
+    scale as ``sin(2 pi m d) / (2 pi m)``, about ``d`` at every ``m``, times the optics' and
+    pixels' attenuation, which grows with the order; those beyond order 5 are then smaller
+    than the ones up to it, which are not significant. Otherwise every order is estimated.
+    """
     fit, cand = crop.fit, np.asarray(orders)
     grid = Grid(crop.xi[0], crop.xi[1], crop.weights, crop.taper)
+    sigma = noise_rms(fit) * math.sqrt(2.0 * grid.moments2[0, 0]) / grid.moments[0, 0]  # as _projections
+    even = np.any((cand % 2 == 0) & (cand != 0), axis=1)
+    low = np.any(np.all(cand[:, None, :] == CANDIDATE_ORDERS[None], axis=2), axis=1)
+    half = low | ~even
+    if not half.all():
+        amps_h, settled_h = _least_squares(crop, grid, cand[half], sigma)
+        threshold = max(_JACOBI_SNR * sigma, 1e-4 * float(np.max(np.abs(amps_h[:2]))))  # as the iterations'
+        if not np.any(np.abs(amps_h[even[half]]) >= threshold):
+            amps, settled = np.zeros(len(cand)), np.zeros(len(cand), dtype=bool)
+            amps[half], settled[half] = amps_h, settled_h
+            return amps, settled, sigma
+    amps, settled = _least_squares(crop, grid, cand, sigma)
+    return amps, settled, sigma
+
+
+def _least_squares(crop: CropFit, grid: Grid, cand: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_masked_amplitudes` of the orders ``cand`` (the fundamentals first) on the crop."""
+    fit = crop.fit
     bases = component_bases(cand, fit.kappa, fit.theta, grid, fit.carriers)
     project = _amplitude_projector(bases, grid, cand @ fit.phi)
-    sigma = noise_rms(fit) * math.sqrt(2.0 * grid.moments2[0, 0]) / grid.moments[0, 0]  # as _projections
-    amps, settled = _masked_amplitudes(crop, grid, cand, None, sigma, bases, project)
-    return amps, settled, sigma
+    return _masked_amplitudes(crop, grid, cand, None, sigma, bases, project)
 
 
 def _amplitude_projector(bases, grid: Grid, Phi: np.ndarray):
@@ -693,16 +723,18 @@ def _amplitude_projector(bases, grid: Grid, Phi: np.ndarray):
     every candidate several times.
     """
     K = bases.M
-    cols32 = (bases.col_cs * grid.tx[:, None]).astype(np.float32)  # (W, 2K): tx [cos, sin] of wx x
-    rows = bases.row_cs * grid.ty[:, None]  # (H, 2K): ty [cos, sin] of wy y
-    swapped = np.concatenate([rows[:, K:], rows[:, :K]], axis=1)
-    rot = np.exp(1j * np.asarray(Phi)) / (0.5 * grid.moments[0, 0])
+    cols32 = np.multiply(bases.col_cs, grid.tx[:, None], dtype=np.float32)  # (W, 2K): tx [cos, sin] of wx x
+    cy, sy = bases.row_cs[:, :K] * grid.ty[:, None], bases.row_cs[:, K:] * grid.ty[:, None]  # ty [cos, sin] wy y
+    scale = 0.5 * grid.moments[0, 0]
+    c_phi, s_phi = np.cos(Phi) / scale, np.sin(Phi) / scale
 
     def project(D: np.ndarray) -> np.ndarray:
-        Z = (D @ cols32).astype(float)  # per row: [sum D cos wx x, sum D sin wx x]
-        # sum over rows of (cy + i sy)(C + i S), from the products of like and of swapped halves
-        like, cross = np.einsum("rk,rk->k", rows, Z), np.einsum("rk,rk->k", swapped, Z)
-        return (rot * ((like[:K] - like[K:]) + 1j * (cross[:K] + cross[K:]))).real
+        Z = np.matmul(D, cols32).astype(float)  # per row: [C, S] = [sum D cos wx x, sum D sin wx x]
+        C, S = Z[:, :K], Z[:, K:]
+        # Re e^{i Phi} sum_rows (cy + i sy)(C + i S)
+        re = np.einsum("rk,rk->k", cy, C) - np.einsum("rk,rk->k", sy, S)
+        im = np.einsum("rk,rk->k", sy, C) + np.einsum("rk,rk->k", cy, S)
+        return c_phi * re - s_phi * im
 
     return project
 
@@ -755,13 +787,22 @@ def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.nda
     est = amps.copy()  # the model's amplitudes (in the model) or the residual's projection (not)
     prev, last = est, None
     chosen: dict[bytes, np.ndarray] = {}  # the strong set is mostly the same from one iteration to the next
+    near_first = None  # the pairs of the first strong set: later ones are mostly within it
+    residual = np.empty_like(crop.image)
     for _ in range(_AMPLITUDE_ITERATIONS):
         strong = (np.abs(est) >= _JACOBI_SNR * sigma) & (np.abs(est) >= 1e-4 * a_ref)
         strong[:2] = True
         idx = np.flatnonzero(strong)
         key = idx.tobytes()
         if key not in chosen:
-            chosen[key] = idx[_apart(wrapped[idx], min_sep, first=(0, 1))]
+            if near_first is None:
+                near_first = (idx, alias_separations(wrapped[idx]) < min_sep)
+            base, near = near_first
+            at = np.searchsorted(base, idx)
+            within = at < len(base)
+            within[within] = base[at[within]] == idx[within]
+            sub_near = near[np.ix_(at, at)] if within.all() else None
+            chosen[key] = idx[_apart(wrapped[idx], min_sep, first=(0, 1), near=sub_near)]
         idx = chosen[key]
         if last is not None and np.array_equal(idx, last) and np.max(np.abs(est - prev)) <= _CONVERGED * sigma:
             break  # the same model, and the next iteration would move no estimate by more
@@ -771,7 +812,9 @@ def _masked_amplitudes(crop: CropFit, grid: Grid, cand: np.ndarray, amps: np.nda
         cs = np.concatenate([idx, M + idx])
         sub = type(bases)(bases.col_cs[:, cs], bases.row_cs[:, cs], grid)
         left, right_t = synthesis_factors(a0, a[idx], Phi[idx], sub)
-        residual = crop.image - (left @ right_t) * w
+        np.matmul(left, right_t, out=residual)
+        residual *= w
+        np.subtract(crop.image, residual, out=residual)
         est = a + project(residual)
         a0 += float(np.sum(residual)) / float(grid.n)
     # Where the leakage is large (near-integer periods, turned lattices: up to a tenth of a

@@ -18,7 +18,7 @@ import threading
 
 from threadpoolctl import ThreadpoolController
 
-__all__ = ["BLAS_THREADS", "PASS_THREADS", "limited_blas", "set_pass_threads", "split_rows"]
+__all__ = ["BLAS_THREADS", "PASS_THREADS", "limited_blas", "run_aside", "set_pass_threads", "split_rows"]
 
 #: BLAS threads during :func:`phasepose.measure` (None: leave the library's own setting).
 BLAS_THREADS: int | None = 1
@@ -113,6 +113,34 @@ def _executor() -> concurrent.futures.ThreadPoolExecutor:
             _pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1),
                                                           thread_name_prefix="phasepose-pass")
         return _pool
+
+
+def run_aside(fun, *args, **kwargs) -> concurrent.futures.Future:
+    """Start ``fun(*args, **kwargs)`` in a pass thread, to overlap work of the calling thread.
+
+    With ``PASS_THREADS`` 1 (the worker processes of batch jobs) it runs here, at once. The
+    caller must not change what ``fun`` reads until it has its result.
+
+    Parameters
+    ----------
+    fun : callable
+        The work: it must not wait for the calling thread.
+    *args, **kwargs
+        Its arguments.
+
+    Returns
+    -------
+    concurrent.futures.Future
+        Its result (or exception).
+    """
+    if int(PASS_THREADS) <= 1:
+        done: concurrent.futures.Future = concurrent.futures.Future()
+        try:
+            done.set_result(fun(*args, **kwargs))
+        except Exception as err:  # noqa: BLE001 - handed to the caller with the future, as the pool would
+            done.set_exception(err)
+        return done
+    return _executor().submit(fun, *args, **kwargs)
 
 
 def split_rows(work, n_rows: int, row_size: int, align: int = 1) -> None:
