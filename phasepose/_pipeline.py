@@ -681,13 +681,14 @@ def _masked_projections(crop: CropFit, orders) -> tuple[np.ndarray, np.ndarray, 
     A lattice of dots half a period wide (the Megarena target's) has the half-wave symmetry
     ``g(psi + pi) = 1 - g(psi)`` along each axis, which blur and pixel integration keep: its
     harmonics with an even index (other than 0) vanish. Where no candidate of
-    :data:`CANDIDATE_ORDERS` with an even index is significant enough to enter the model of
-    the iterations, those beyond order 5 with one (86 of the 130
-    :data:`MASKED_CANDIDATE_ORDERS`) are not estimated (amplitude 0, not settled): for dots
-    of a width off half the period by ``d`` periods, the harmonics with an even index ``2m``
-    scale as ``sin(2 pi m d) / (2 pi m)``, about ``d`` at every ``m``, times the optics' and
-    pixels' attenuation, which grows with the order; those beyond order 5 are then smaller
-    than the ones up to it, which are not significant. Otherwise every order is estimated.
+    :data:`CANDIDATE_ORDERS` (the orders up to 5 that the model may fit, 20 of them with an
+    even index) with an even index is significant enough to enter the model of the
+    iterations, the other orders with one (68 of the 130 :data:`MASKED_CANDIDATE_ORDERS`)
+    are not estimated (amplitude 0, not settled): for dots of a width off half the period by
+    ``d`` periods, the harmonics with an even index ``2m`` scale as ``sin(2 pi m d) / (2 pi
+    m)``, about ``d`` at every ``m``, times the optics' and pixels' attenuation, which grows
+    with the order; those left out are then no larger than the ones estimated, which are not
+    significant. Otherwise every order is estimated.
     """
     fit, cand = crop.fit, np.asarray(orders)
     grid = Grid(crop.xi[0], crop.xi[1], crop.weights, crop.taper)

@@ -16,11 +16,13 @@ from conftest import pose_looking_at
 import phasepose
 import synth
 from phasepose._coded import decode_stages
+from phasepose._lattice import Grid
 from phasepose._pipeline import (
     CANDIDATE_ORDERS,
     MASKED_CANDIDATE_ORDERS,
     LatticeModel,
     candidate_amplitudes,
+    field_taper,
     prepare_image,
     remove_fixed_harmonics,
     select_harmonics,
@@ -107,10 +109,17 @@ def test_fixed_harmonics_are_removed_exactly():
     w = s.weights
     image = (truth * w).astype(np.float32)
     model = LatticeModel(s.model.orders, s.model.amps, False, orders, amps)
-    remove_fixed_harmonics(image, w, s.prep, s.crop, model)
+    taper = field_taper(s.prep, s.crop, model)
+    grid = remove_fixed_harmonics(image, w, s.prep, s.crop, model, taper)
     # float32 synthesis of values up to 4.75 grey levels: ~1e-6 relative
     assert np.max(np.abs(image)) < 1e-4
     assert np.all(image[w == 0] == 0)
+    # the mask's moments, summed in the same pass, are the grid's own (float32 sums of rows
+    # of up to 448 products, in other blocks: ~1e-7 relative)
+    own = Grid(s.prep.xi[0], s.prep.xi[1], w, taper)
+    assert grid.weights is w and grid.n == own.n
+    np.testing.assert_allclose(grid.moments, own.moments, rtol=1e-6, atol=1e-6 * own.moments[0, 0])
+    np.testing.assert_allclose(grid.moments2, own.moments2, rtol=1e-6, atol=1e-6 * own.moments2[0, 0])
 
 
 def test_amplitude_iterations_stop_early_only_where_converged(monkeypatch):
@@ -142,3 +151,49 @@ def test_amplitude_iterations_stop_early_only_where_converged(monkeypatch):
     assert n_early < len(calls) - n_early  # it stopped early
     assert np.max(np.abs(early - full)) <= 0.03 * sigma
     assert np.array_equal(settled, settled_full)
+
+
+def test_even_harmonics_beyond_the_candidate_orders_are_left_out_only_for_dots_half_a_period_wide():
+    # Dots half a period wide: the half-wave symmetry makes every harmonic with an even index
+    # nil, so those beyond CANDIDATE_ORDERS are not estimated; the full least squares (the oracle)
+    # finds none of them significant, and the same amplitudes for the others within what
+    # the early stop of the iterations leaves (0.03 sigma, as above).
+    from phasepose import _pipeline
+
+    orders = MASKED_CANDIDATE_ORDERS
+    even = np.any((orders % 2 == 0) & (orders != 0), axis=1)
+    beyond = even & (np.arange(len(orders)) >= len(CANDIDATE_ORDERS))  # (CANDIDATE_ORDERS come first)
+    assert np.count_nonzero(beyond) == 68
+    cam = synth.Camera(shape=(512, 512), pixel_size_um=P / 8)
+    for seed, theta in [(5, 0.9), (6, 0.0)]:
+        img = synth.render(PATTERN, pose_looking_at(0.42 * PATTERN.size_um, 0.58 * PATTERN.size_um, theta), cam,
+                           rng=seed)
+        crop = decode_stages(img, PATTERN, **OPTIONS).crop
+        amps, settled, sigma = _pipeline._masked_projections(crop, orders)
+        assert np.all(amps[beyond] == 0) and not np.any(settled[beyond])
+        grid = Grid(crop.xi[0], crop.xi[1], crop.weights, crop.taper)
+        full, _ = _pipeline._least_squares(crop, grid, orders, sigma)
+        assert np.max(np.abs(full[beyond])) < 3.0 * sigma  # below the iterations' threshold (_JACOBI_SNR)
+        assert np.max(np.abs(full[~beyond] - amps[~beyond])) <= 0.03 * sigma
+    # Dots of 0.4 period: (2, 0) is significant, and every candidate is estimated.
+    wide = phasepose.MegarenaPattern(P, 12, dot_size_um=0.4 * P)
+    c, theta = VIEWS[0]
+    img = synth.render_with_expected(wide, pose_looking_at(*c, theta), CAMERA, noise=False)[1]
+    crop = decode_stages(img, wide, **OPTIONS).crop
+    amps, _, sigma = _pipeline._masked_projections(crop, orders)
+    assert abs(amps[np.flatnonzero(np.all(orders == (2, 0), axis=1))[0]]) > 100 * sigma
+    assert np.count_nonzero(amps[beyond]) == np.count_nonzero(beyond)
+
+
+def test_run_aside_runs_in_place_with_one_pass_thread(monkeypatch):
+    from phasepose import _threads
+
+    monkeypatch.setattr(_threads, "PASS_THREADS", 1)
+    caller = []
+    done = _threads.run_aside(lambda: caller.append(__import__("threading").get_ident()) or 7)
+    assert done.done() and done.result() == 7 and caller == [__import__("threading").get_ident()]
+    failed = _threads.run_aside(lambda: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        failed.result()
+    monkeypatch.setattr(_threads, "PASS_THREADS", 2)
+    assert _threads.run_aside(lambda: 3).result() == 3
