@@ -53,6 +53,7 @@ from ._pipeline import (
     affine_crop,
     affine_supported,
     check_fit,
+    field_taper,
     fit_crop,
     fit_field,
     locate_carriers,
@@ -60,8 +61,10 @@ from ._pipeline import (
     pose_covariance_matrix,
     pose_measurement,
     prepare_image,
+    remove_fixed_harmonics,
     select_harmonics,
 )
+from ._threads import run_aside
 
 __all__ = ["CodedStages", "absolute_measurement", "decode_stages", "fine_fit", "measure_coded", "phase_change"]
 
@@ -337,8 +340,10 @@ def _code_readings(prep: Prepared, pattern: MegarenaPattern, crop: CropFit, pola
         # edges of a field that is not affine (a lens's distortion) can read worse
         crops = [affine] + (crops if field == "auto" else [])
     for crop in crops:
-        model = select_harmonics(crop, harmonics=harmonics)
         check_fit(crop.fit, min_snr)
+        # the harmonic selection is needed only after decoding: it runs aside while the cells
+        # are read and decoded (nothing changes the crop meanwhile)
+        model = run_aside(select_harmonics, crop, harmonics=harmonics)
         nodes = node_fit(crop.fit, polarity)
         cells = read_cells(prep, nodes, *read_window(prep.img.shape, 2 * math.pi / crop.fit.kappa,
                                                      pattern.code_depth), frac, dark=polarity == "dark")
@@ -367,6 +372,7 @@ def _decoded_stages(prep: Prepared, pattern: MegarenaPattern, polarity: str, rea
             if item is None:
                 raise
     fit = crop.fit
+    model = model.result()
     if polarity == "dark":
         decoded = dataclasses.replace(decoded, polarity=polarity)
 
@@ -423,8 +429,9 @@ def fine_fit(stages: CodedStages, *, weighting: str, min_snr: float, field: str 
     prep, crop, model, fit, w = stages.prep, stages.crop, stages.model, stages.fit, stages.weights
     # the prepared image is not needed any more: mask it in place (saves a copy of the field)
     masked = prep.img
-    masked *= w
-    fine = fit_field(prep, crop, model, weighting=weighting, weights=w, masked_image=masked, field=field)
+    # the harmonics not fitted, estimated on the crop, taken out; the mask's moments summed in that pass
+    grid = remove_fixed_harmonics(masked, w, prep, crop, model, field_taper(prep, crop, model))
+    fine = fit_field(prep, crop, model, weighting=weighting, weights=w, masked_image=masked, field=field, grid=grid)
     if not fine.converged and crop.shape == prep.img.shape and crop.fit.converged:
         # The crop is the whole field (a small image): where the lattice is not rigid over it
         # (axes not perpendicular, a pixel size that varies), the untapered field fit can

@@ -24,7 +24,9 @@ from .model import (
     component_bases,
     component_frequencies,
     edge_taper,
+    mask_columns,
     phase_identifiable,
+    synthesis_factors,
     wrap_frequencies,
 )
 from .newton import newton_step, residual_curvature
@@ -45,11 +47,13 @@ __all__ = [
     "edge_taper",
     "fit_affine_carriers",
     "fit_lattice",
+    "mask_columns",
     "newton_step",
     "phase_identifiable",
     "residual_curvature",
     "residual_rows",
     "sample_start",
+    "synthesis_factors",
     "unmodelled_bias",
     "wrap_frequencies",
 ]
