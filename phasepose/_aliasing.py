@@ -386,7 +386,7 @@ def alias_bias(fit, xi, weights, taper_px, candidates, min_sep: float) -> np.nda
         A converged fit, rigid or affine.
     xi : (numpy.ndarray, numpy.ndarray)
         Pixel coordinates of its columns and rows, px.
-    weights : numpy.ndarray (H, W) float32 of 0/1, or None
+    weights : numpy.ndarray (H, W) of 0/1 (float32 or uint8), or None
         Its mask.
     taper_px : float or None
         Width of its edge taper, px (None: untapered).

@@ -89,7 +89,7 @@ def fit_affine_carriers(
     noise_var : float
         Pixel noise variance (grey levels^2) for the covariance, e.g. the lattice fit's
         ``noise_rms ** 2``.
-    mask : ndarray (H, W) float32 of 0/1, or None
+    mask : ndarray (H, W) of 0/1 (float32 or uint8), or None
         Pixels to leave out (0), e.g. the cells of a coded target's missing dots: their
         pattern follows the code and would bias the carriers.
     window : (wx (W,), wy (H,)) or None

@@ -80,6 +80,15 @@ def _bin2(a: np.ndarray) -> np.ndarray:
     return cv2.resize(a[: 2 * (H // 2), : 2 * (W // 2)], (W // 2, H // 2), interpolation=cv2.INTER_AREA)
 
 
+def _whole_blocks(weights: np.ndarray) -> np.ndarray:
+    """1 (float32) where all four pixels of a 2 x 2 block have weight 1 (0/1 weights of any
+    dtype; a trailing odd row or column is left out, as by :func:`_bin2`)."""
+    H, W = weights.shape
+    w = weights[: 2 * (H // 2), : 2 * (W // 2)]
+    corners = (w[0::2, 0::2], w[0::2, 1::2], w[1::2, 0::2], w[1::2, 1::2])
+    return (np.minimum.reduce(corners) > 0).astype(np.float32)
+
+
 def binned_start(image: np.ndarray, weights: np.ndarray | None, xi, *, orders, amps, a0: float, kappa: float,
                  theta: float, phi, noise_var: float, taper_px: float | None,
                  contraction: float | None, carriers=None) -> tuple[LatticeFit, np.ndarray] | None:
@@ -89,7 +98,7 @@ def binned_start(image: np.ndarray, weights: np.ndarray | None, xi, *, orders, a
     ----------
     image : ndarray (H, W) float32
         Mean-subtracted, zero where ``weights`` are.
-    weights : ndarray (H, W) float32 of 0/1, or None
+    weights : ndarray (H, W) of 0/1 (float32 or uint8), or None
         A block counts only when all four of its pixels do.
     xi : (xi_x (W,), xi_y (H,))
         Pixel coordinates relative to the image centre (px).
@@ -129,7 +138,7 @@ def binned_start(image: np.ndarray, weights: np.ndarray | None, xi, *, orders, a
     wb = None
     if weights is not None:
         # whole blocks only: a partly masked block is not a block mean of the model
-        wb = (_bin2(weights) > 1.0 - 1e-6).astype(np.float32)
+        wb = _whole_blocks(weights)
         binned *= wb
     xi_b = tuple(0.5 * (x[0:2 * n:2] + x[1:2 * n:2]) for x, n in zip(xi, (Wb, Hb)))
     taper = None if taper_px is None else (edge_taper(Wb, 0.5 * taper_px), edge_taper(Hb, 0.5 * taper_px))

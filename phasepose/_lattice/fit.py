@@ -624,7 +624,7 @@ def fit_lattice(
         The image (grey levels), zero where ``weights`` are.
     grid_xi : (xi_x (W,), xi_y (H,))
         Pixel coordinates of the columns and rows relative to the full image's centre, px.
-    weights : ndarray (H, W) float32 of 0/1, or None
+    weights : ndarray (H, W) of 0/1 (float32 or uint8), or None
         The mask (None: all pixels).
     kappa, theta : float
         Starting wavenumber (rad/px) and carrier direction (rad); must be within the basin

@@ -196,7 +196,7 @@ class Grid:
         Column coordinates relative to the image centre, px.
     xi_y : ndarray (H,)
         Row coordinates relative to the image centre, px.
-    weights : ndarray (H, W) float32 of 0/1, or None
+    weights : ndarray (H, W) of 0/1 (float32 or uint8), or None
         The mask (None: every pixel counts).
     taper : (tx (W,), ty (H,)) or None
         Separable taper of the columns and rows (:func:`edge_taper`), or None.

@@ -40,7 +40,7 @@ def residual_rows(image, weights, left, right_t, cols_t, variance, mu_min: float
     ----------
     image : ndarray (H, W) float32
         The image (grey levels), zero where ``weights`` are.
-    weights : ndarray (H, W) float32 of 0/1, or None
+    weights : ndarray (H, W) of 0/1 (float32 or uint8), or None
         The mask (None: all pixels).
     left, right_t : ndarray (H, K) and (K, W) float32
         The model's factors (:func:`phasepose._lattice.model.synthesis_factors`).

@@ -291,9 +291,11 @@ def missing_dot_weights(prep: Prepared, fit: LatticeFit, m1, m2, present: np.nda
 
     Returns
     -------
-    numpy.ndarray of float32
+    numpy.ndarray of uint8
         0 on the pixels of cells without a dot and where the prepared weights are 0, 1
-        elsewhere (cells outside those given included).
+        elsewhere (cells outside those given included). One byte a pixel: the whole
+        field's weights live as long as its fit, beside the prepared image, and a float32
+        copy would take four times the memory (products with them are exact either way).
     """
     rows, cols = window if window is not None else (slice(0, prep.img.shape[0]), slice(0, prep.img.shape[1]))
     H, W = rows.stop - rows.start, cols.stop - cols.start
@@ -307,10 +309,10 @@ def missing_dot_weights(prep: Prepared, fit: LatticeFit, m1, m2, present: np.nda
     else:  # the cell coordinates (psi / 2 pi - m0) as an affine function of the pixel
         K = fit.carriers
         A = np.column_stack([K / (2 * math.pi), (K @ [x0, y0] + fit.phi) / (2 * math.pi) - [m1[0], m2[0]]])
-    src = present.astype(np.float32)
+    src = present.astype(np.uint8)
     # nearest cell centre (cv2 rounds to nearest); outside the sampled cells: keep
     w = cv2.warpAffine(src, A, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                       borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=1)
     if prep.weights is not None:
-        w *= prep.weights[rows, cols]
+        w &= prep.weights[rows, cols] > 0
     return w
