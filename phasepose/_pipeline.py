@@ -51,6 +51,7 @@ from ._lattice import (
     synthesis_factors,
     wrap_frequencies,
 )
+from ._lattice.passes import BLOCK_BYTES
 from ._measurement import DecodingInfo, FieldModel, Measurement
 from ._spectrum import CarrierEstimate, find_carriers
 from ._threads import split_rows
@@ -183,8 +184,6 @@ _SETTLED = 0.5
 # time.
 _MAX_COMPONENTS = 20
 _MIN_INFO_SHARE = 0.0
-# Bytes of a block of fixed harmonics synthesised at a time (a few hundred kB: in cache).
-_FIXED_BLOCK_BYTES = 256 * 1024
 # Largest share of saturated pixels accepted.
 _MAX_SATURATED = 0.25
 # Fields of at least this many pixels start their fit on a 2 x 2 binned copy
@@ -977,7 +976,7 @@ def remove_fixed_harmonics(image: np.ndarray, weights: np.ndarray | None, prep: 
     H, W = image.shape
     cols = None if weights is None else mask_columns(prep.xi[0], taper)
     moment_rows = None if weights is None else np.empty((H, cols.shape[1]), dtype=np.float32)
-    rows = max(8, _FIXED_BLOCK_BYTES // (4 * max(W, 1)))  # a block of the model stays in cache
+    rows = max(8, BLOCK_BYTES // (4 * max(W, 1)))  # as the fit's passes do
 
     def work(r_start, r_stop):  # the rows of one thread, by blocks, with its own buffer
         buf = np.empty((min(rows, r_stop - r_start), W), dtype=np.float32) if fixed else None

@@ -79,7 +79,7 @@ def test_model_rows_closed_form_equals_the_projection_of_the_synthesised_model()
 @pytest.mark.parametrize("n_threads", [1, 3])
 def test_residual_rows_by_blocks_and_threads_equal_the_direct_formula(monkeypatch, n_threads):
     s = _setup(H=300, W=200)
-    monkeypatch.setattr(passes, "_BLOCK_BYTES", 8 * 200 * 4)  # blocks of 8 rows: many blocks
+    monkeypatch.setattr(passes, "BLOCK_BYTES", 8 * 200 * 4)  # blocks of 8 rows: many blocks
     monkeypatch.setattr(threads, "PASS_THREADS", n_threads)
     monkeypatch.setattr(threads, "_MIN_PIXELS_PER_THREAD", 1000)  # shared even at this size
     left, right_t = model.synthesis_factors(s["a0"], s["amps"], s["Phi"], s["bases"])

@@ -23,9 +23,13 @@ from .model import Bases, Grid, phase_rotation, synthesis_factors
 __all__ = ["residual_rows", "tapered_rows", "reduce_rows", "curvature_sums", "image_rows", "component_sums",
            "residual_projection"]
 
-# Rows per block of the synthesising pass: blocks of about 256 kB stay in the L2 cache, and
-# no image-sized temporaries are made (each would cost its page faults on first touch).
-_BLOCK_BYTES = 256 * 1024
+# Bytes of a block of rows of the synthesising pass (of each of its two buffers). No
+# image-sized temporaries are made (each would cost its page faults on first touch). The
+# block is large: each of the pass's threads takes the interpreter lock back once per numpy
+# call, and with blocks of 256 kB those hand-overs cost a sixth of a 2048 x 2048 coded
+# frame's measurement (56 instead of 48 ms; 2 MB, the L2 cache of a core here, and 4 MB
+# measure the same).
+BLOCK_BYTES = 2 * 1024 * 1024
 
 
 def residual_rows(image, weights, left, right_t, cols_t, variance, mu_min: float):
@@ -60,7 +64,7 @@ def residual_rows(image, weights, left, right_t, cols_t, variance, mu_min: float
         What ``Z`` must be multiplied by.
     """
     H, W = image.shape
-    rows = max(8, _BLOCK_BYTES // (4 * W))
+    rows = max(8, BLOCK_BYTES // (4 * W))
     factor, shift, clip = 1.0, None, None
     if variance is not None:
         alpha, beta, floor = variance
