@@ -9,7 +9,9 @@ is that of the pattern point at the image centre (``center_um``, nm) and of ``th
 (urad) against the truth. The same views rendered with the camera's noise (synth's default
 sensor: shot and read noise, 12-bit) give the reported sigma, the unit of the last columns;
 the plain lattice of the same period, views and camera (no missing dots) separates the
-missing dots' share of the error from the rest. Rows: the turn of the first view, 0 (lattice
+missing dots' share of the error from the rest. The reference column measures the same
+noise-free coded views with the harmonics under the mask left in the field (the fit's own
+components only; ``--no-reference`` skips it). Rows: the turn of the first view, 0 (lattice
 rows along the pixel rows, where the rows of missing dots enter and leave the field
 together) and 0.3 rad.
 
@@ -22,12 +24,15 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import math
 import time
 
 import numpy as np
 
 import phasepose
+import phasepose._coded
 import synth
 
 P_UM = 9.0
@@ -61,21 +66,48 @@ def errors(m, c, theta, periodic):
     return np.r_[d * 1e3, dth * 1e6]
 
 
-def run_row(period_px, theta0, n_views, seed):
+@contextlib.contextmanager
+def harmonics_left_in_field():
+    """The coded fine fit with no fixed harmonics taken out of the masked field (the reference)."""
+    remove = phasepose._coded.remove_fixed_harmonics
+
+    def mask_only(image, weights, prep, crop, model, taper=None):
+        none = dataclasses.replace(model, fixed_orders=np.zeros((0, 2), int), fixed_amps=np.zeros(0))
+        return remove(image, weights, prep, crop, none, taper)
+
+    phasepose._coded.remove_fixed_harmonics = mask_only
+    try:
+        yield
+    finally:
+        phasepose._coded.remove_fixed_harmonics = remove
+
+
+def run_row(period_px, theta0, n_views, seed, reference=True):
     shape = (round(VIEW_PERIODS * period_px),) * 2
     cam = synth.Camera(shape=shape, pixel_size_um=P_UM / period_px)
     coded, plain = phasepose.MegarenaPattern(P_UM, 12), phasepose.PeriodicPattern(P_UM)
     rng = np.random.default_rng(seed)
-    out = {"coded": [], "plain": [], "noisy": [], "sigma": []}
+    out = {"coded": [], "plain": [], "noisy": [], "sigma": [], "reference": []}
     for c, th in views(n_views, theta0, rng):
         pose = pose_looking_at(*c, th)
         for key, pat in (("coded", coded), ("plain", plain)):
             img = synth.render_with_expected(pat, pose, cam, noise=False)[1]
             out[key].append(errors(phasepose.measure(img, pat), c, th, key == "plain"))
+            if key == "coded" and reference:
+                with harmonics_left_in_field():
+                    out["reference"].append(errors(phasepose.measure(img, pat), c, th, False))
         m = phasepose.measure(synth.render(coded, pose, cam, rng=rng), coded)
         out["noisy"].append(errors(m, c, th, False))
         out["sigma"].append([m.sigma_center_u_um * 1e3, m.sigma_center_v_um * 1e3, m.sigma_theta_rad * 1e6])
     return {k: np.array(v) for k, v in out.items()}
+
+
+def reference_cell(ref, sig) -> str:
+    """The reference's largest centre error (nm) and it over the centre's sigma, or '-'."""
+    if len(ref) == 0:
+        return "-"
+    worst = float(np.max(np.abs(ref[:, :2])))
+    return f"{worst:.4f} ({float(np.max(np.abs(ref[:, :2]) / sig[:2])):.2f})"
 
 
 def main(argv=None) -> int:
@@ -85,6 +117,8 @@ def main(argv=None) -> int:
     p.add_argument("--thetas", type=float, nargs="+", default=[0.0, 0.3], help="turn of the first view, rad")
     p.add_argument("--views", type=int, default=16)
     p.add_argument("--seed", type=int, default=2026)
+    p.add_argument("--no-reference", dest="reference", action="store_false",
+                   help="skip the reference (harmonics under the mask left in the field)")
     a = p.parse_args(argv)
     if a.quick:
         a.periods, a.views = [6.43, 9.0], 6
@@ -93,14 +127,14 @@ def main(argv=None) -> int:
           "sigma: mean reported by the noisy frames")
     head = ("| px/period | turn, rad | coded centre, nm (sd / max) | coded theta, urad (sd / max) | "
             "plain centre / theta, max | sigma centre, nm / theta, urad | coded max / sigma, centre / theta "
-            "| noisy error / sigma, rms |")
+            "| noisy error / sigma, rms | reference: coded centre max, nm (/ sigma) |")
     print(head)
-    print("|" + "---|" * 8)
+    print("|" + "---|" * 9)
     worst = 0.0
     for period in a.periods:
         for theta0 in a.thetas:
             t0 = time.perf_counter()
-            r = run_row(period, theta0, a.views, a.seed)
+            r = run_row(period, theta0, a.views, a.seed, a.reference)
             e, pl, sig = r["coded"], r["plain"], r["sigma"].mean(axis=0)
             ec = e[:, :2].ravel()
             ratio_c = np.max(np.abs(e[:, :2]) / sig[:2])
@@ -111,7 +145,8 @@ def main(argv=None) -> int:
                   f"{e[:, 2].std():.4f} / {np.max(np.abs(e[:, 2])):.4f} | "
                   f"{np.max(np.abs(pl[:, :2])):.4f} / {np.max(np.abs(pl[:, 2])):.4f} | "
                   f"{np.mean(sig[:2]):.3f} / {sig[2]:.3f} | {ratio_c:.3f} / {ratio_t:.3f} | "
-                  f"{math.sqrt(np.mean(z[:, :2] ** 2)):.2f} / {math.sqrt(np.mean(z[:, 2] ** 2)):.2f} |"
+                  f"{math.sqrt(np.mean(z[:, :2] ** 2)):.2f} / {math.sqrt(np.mean(z[:, 2] ** 2)):.2f} | "
+                  f"{reference_cell(r['reference'], sig)} |"
                   f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
     print(f"largest noise-free error of the coded target: {worst:.3f} of its sigma")
     return 0

@@ -41,10 +41,10 @@ def noise_free(c, theta):
     return synth.render_with_expected(PATTERN, pose_looking_at(*c, theta), CAMERA, noise=False)[1]
 
 
-# Views near the target's middle dot, lattice rows along the pixel rows: the fit that
-# modelled up to 20 harmonics and left the others in the masked field was off by 0.065,
-# 0.066, 0.095, 0.082 and 0.181 nm at these (0.5 to 1.4 of the sigma of the camera's noise,
-# 0.128 nm); they now are by at most 0.005 nm.
+# Views near the target's middle dot, lattice rows along the pixel rows. With the harmonics
+# under the mask left in the field (the reference of examples/benchmark_view_error.py) the
+# fit is off by 0.065, 0.024, 0.038, 0.021 and 0.031 nm at these (up to half the sigma of the
+# camera's noise, 0.128 nm); with them taken out, by at most 0.0015 nm.
 VIEWS = [((18432.45, 18432.27), 2e-6), ((18432.9, 18432.54), 4e-6), ((18434.29, 18436.01), 1.51e-5),
          ((18437.6, 18440.9), 6.5e-6), ((18438.3, 18435.78), 2.8e-5)]
 
@@ -53,7 +53,8 @@ VIEWS = [((18432.45, 18432.27), 2e-6), ((18432.9, 18432.54), 4e-6), ((18434.29, 
 def test_noise_free_fine_pose_does_not_move_with_the_view(c, theta):
     m = phasepose.measure(noise_free(c, theta), PATTERN)
     err_nm = (np.asarray(m.center_um) - c) * 1e3
-    # 0.02 nm is 0.16 sigma, four times the largest error measured at these views
+    # 0.02 nm is 0.16 sigma: below the error of every one of these views with the harmonics
+    # left in, 13 times the largest with them taken out
     assert np.max(np.abs(err_nm)) < 0.02, err_nm
     assert abs(m.theta_rad - theta) < 0.02e-6  # measured below 0.002 urad (sigma 0.51 urad)
 
