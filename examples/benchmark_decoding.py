@@ -468,6 +468,15 @@ def precision(args, pool):
 
 # ----------------------------------------------------------------------------- 3. speed
 
+def minor_faults() -> float:
+    """The process's minor page faults so far (NaN where the platform does not count them)."""
+    try:
+        import resource
+    except ImportError:
+        return math.nan
+    return float(resource.getrusage(resource.RUSAGE_SELF).ru_minflt)
+
+
 def speed(args):
     side = args.speed_side
     say(f"\n== 3. Speed: measure on the same {side}x{side} render, coded vs periodic, median of {args.reps} "
@@ -491,6 +500,14 @@ def speed(args):
     mc, mp = float(np.median(tc)), float(np.median(tp))
     say(f"coded {mc * 1e3:.0f} ms (min {min(tc) * 1e3:.0f}), periodic {mp * 1e3:.0f} ms (min {min(tp) * 1e3:.0f}); "
         f"ratio {mc / mp:.2f} (target <= 2); decoded index ({m.decoding.row_index}, {m.decoding.col_index})")
+    # back to back, as in a stack: what a frame leaves to the allocator shows in the next one's page faults
+    tb, faults = [], minor_faults()
+    for _ in range(args.reps):
+        t = time.perf_counter()
+        phasepose.measure(img, pat)
+        tb.append(time.perf_counter() - t)
+    faults = (minor_faults() - faults) / args.reps
+    say(f"coded back to back: {float(np.median(tb)) * 1e3:.0f} ms, {faults:.0f} minor page faults a frame")
     if mc / mp > 2 or args.profile:
         for name, p in (("coded", pat), ("periodic", per)):
             pr = cProfile.Profile()
