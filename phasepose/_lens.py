@@ -316,18 +316,20 @@ def _lens_affine_grid(k1, k2, center, radius, prism, A, b, xs, ys) -> np.ndarray
     f += k1
     f *= r2
     f += 1.0
-    lx = f * dx[None, :]
+    # in place on three grid-sized buffers besides the result (r2, f, ly; a fourth for a
+    # prism): f becomes lx, r2 the scratch once the prism has read it
     ly = f * dy[:, None]
+    lx = np.multiply(f, dx[None, :], out=f)
     lx += cx
     ly += cy
     if prism[0] or prism[1]:
         lx += (radius * float(prism[0])) * r2
-        ly += (radius * float(prism[1])) * r2
+        ly += np.multiply(r2, radius * float(prism[1]), out=r2)
     A = np.asarray(A, float)
     out = np.empty((len(ys), len(xs), 2))
     for i in (0, 1):
         np.multiply(lx, A[i, 0], out=out[..., i])
-        out[..., i] += A[i, 1] * ly
+        out[..., i] += np.multiply(ly, A[i, 1], out=r2)
         out[..., i] += float(b[i])
     return out
 

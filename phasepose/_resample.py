@@ -117,17 +117,23 @@ def upsample2(img: np.ndarray) -> np.ndarray:
     """
     H, W = img.shape
     U = np.empty((H, 2, 2 * W), np.float32)
-    a = HALF_TAPS - 1  # the anchor: the half-pixel filter reads n - 5 .. n + 6
-    ix = cv2.filter2D(img, -1, _H32[None, :], anchor=(a, 0), borderType=cv2.BORDER_REPLICATE)
-    iy = cv2.filter2D(img, -1, _H32[:, None], anchor=(0, a), borderType=cv2.BORDER_REPLICATE)
-    ixy = cv2.filter2D(ix, -1, _H32[:, None], anchor=(0, a), borderType=cv2.BORDER_REPLICATE)
-    # even rows: a raw row and its half-pixel samples interleaved; odd rows: the same half a
-    # pixel down
-    for a, pair in ((0, [img, ix]), (1, [iy, ixy])):
+
+    def half(src, axis, dst=None):  # the half-pixel filter's outputs (it reads n - 5 .. n + 6)
+        taps, anchor = (_H32[None, :], (HALF_TAPS - 1, 0)) if axis else (_H32[:, None], (0, HALF_TAPS - 1))
+        return cv2.filter2D(src, -1, taps, dst=dst, anchor=anchor, borderType=cv2.BORDER_REPLICATE)
+
+    def interleave(a, pair):  # the row pairs a (0: even rows, 1: odd) of U, two images interleaved
         view = U[:, a, :].reshape(H, W, 2)
         out = cv2.merge(pair, dst=view)
         if not np.shares_memory(out, U):  # OpenCV made its own array instead of the strided view
             view[...] = out
+
+    # even rows: a raw row and its half-pixel samples interleaved; odd rows: the same half a
+    # pixel down (two image-sized buffers: ix's is free for iy once merged)
+    ix = half(img, 1)
+    ixy = half(ix, 0)
+    interleave(0, [img, ix])
+    interleave(1, [half(img, 0, dst=ix), ixy])
     return U.reshape(2 * H, 2 * W)
 
 
@@ -164,21 +170,48 @@ def kernel_weights(s) -> np.ndarray:
     return P
 
 
-def _fetches(m2):
+# Pixels per block of the per-pixel part of :class:`Resampler`'s construction: its scratch
+# (~1.5 MB) is made once and reused, so building a resampler touches little memory beyond
+# the arrays it keeps (image-sized temporaries would be fresh pages from the allocator for
+# every map, and the lens path makes a map per iteration).
+_BLOCK = 1 << 14
+# float32 constants of the spline's weights: the values numpy's float32 arithmetic makes of
+# the Python floats
+_F32 = np.float32
+_TWO_THIRDS, _SIXTH, _HALF = _F32(2.0 / 3.0), _F32(1.0 / 6.0), _F32(0.5)
+
+
+def _fetches(m2, k, scratch, pa, pb):
     """The two bilinear reads along one axis that make the cubic B-spline at the doubled-grid
-    positions ``m2`` (float64): ``(weight, position)`` of the samples ``k - 1, k`` and of
-    ``k + 1, k + 2`` (``k`` the floor), float32. The weights of :func:`spline_weights`,
-    written out in float32 (1e-7 of a sample: the positions are float32 anyway)."""
-    k = np.floor(m2)
-    f = (m2 - k).astype(np.float32)
-    g = 1.0 - f
-    f2 = f * f
-    w1 = (2.0 / 3.0) - f2 + 0.5 * f2 * f
-    w3 = f2 * f * (1.0 / 6.0)
-    ga = g * g * g * (1.0 / 6.0) + w1  # >= 1/6
-    gb = 1.0 - ga
-    k32 = k.astype(np.float32)
-    return (ga, k32 + (w1 / ga - 1.0)), (gb, k32 + (w3 / gb + 1.0))
+    positions ``m2`` (n,) float64: the positions ``pa``, ``pb`` (written, (n,) float32) of the
+    samples ``k - 1, k`` and of ``k + 1, k + 2`` (``k`` the floor) and their weights ``(ga,
+    gb)`` (returned: views of ``scratch``, (9, n) float32; ``k``: (n,) float64 scratch). The
+    weights of :func:`spline_weights`, written out in float32 (1e-7 of a sample: the
+    positions are float32 anyway), in place, operation for operation as in the comments."""
+    k32, f, g, f2, w1, w3, t, ga, gb = scratch
+    np.floor(m2, out=k)
+    np.subtract(m2, k, out=f, casting="same_kind")  # f = float32(m2 - k)
+    np.subtract(1.0, f, out=g)  # g = 1 - f
+    np.multiply(f, f, out=f2)
+    np.subtract(_TWO_THIRDS, f2, out=w1)  # w1 = (2/3 - f2) + (0.5 f2) f
+    np.multiply(f2, _HALF, out=t)
+    t *= f
+    w1 += t
+    np.multiply(f2, f, out=w3)  # w3 = (f2 f) / 6
+    w3 *= _SIXTH
+    np.multiply(g, g, out=ga)  # ga = ((g g) g) / 6 + w1, >= 1/6
+    ga *= g
+    ga *= _SIXTH
+    ga += w1
+    np.subtract(1.0, ga, out=gb)  # gb = 1 - ga
+    np.copyto(k32, k, casting="same_kind")  # k32 = float32(k)
+    np.divide(w1, ga, out=pa)  # pa = k32 + (w1 / ga - 1)
+    pa -= 1.0
+    pa += k32
+    np.divide(w3, gb, out=pb)  # pb = k32 + (w3 / gb + 1)
+    pb += 1.0
+    pb += k32
+    return ga, gb
 
 
 class Resampler:
@@ -197,23 +230,50 @@ class Resampler:
             raise ValueError(f"the source maps must be two arrays of one 2-D shape (got {mx.shape}, {my.shape})")
         H, W = mx.shape
         self.shape = (H, W)
-        self.maps = ((2.0 * mx).astype(np.float32), (2.0 * my).astype(np.float32))
-        # the spline's four bilinear reads: their positions on the doubled grid and weights
-        fx, fy = _fetches(2.0 * mx), _fetches(2.0 * my)
-        self._reads = [(px, py, gx * gy) for gx, px in fx for gy, py in fy]
-        # the floors of the positions the interpolation is given (float32), which the kernel
-        # reads from n - 6 to n + 7 along each axis
-        fx, fy = (np.floor(m * np.float32(0.5)) for m in self.maps)
-        self.valid = (fx >= REACH[0]) & (fx <= W - 1 - REACH[1]) & (fy >= REACH[0]) & (fy <= H - 1 - REACH[1])
+        # per pixel, a block at a time: the positions on the doubled grid (float32); the
+        # spline's four bilinear reads, their positions on the doubled grid and weights; the
+        # valid pixels, those where the floor of the position the interpolation is given
+        # (float32) leaves the kernel's reach, n - 6 to n + 7 along each axis, in the image
+        self.maps = (np.empty((H, W), _F32), np.empty((H, W), _F32))
+        pos = [[np.empty((H, W), _F32) for _ in range(2)] for _ in range(2)]  # axis, read
+        gains = [np.empty((H, W), _F32) for _ in range(4)]
+        self.valid = np.empty((H, W), bool)
+        src = (mx.reshape(-1), my.reshape(-1))
+        maps = [m.reshape(-1) for m in self.maps]
+        pos_flat = [[p.reshape(-1) for p in axis] for axis in pos]
+        gains_flat = [g.reshape(-1) for g in gains]
+        valid = self.valid.reshape(-1)
+        n = max(min(_BLOCK, H * W), 1)
+        m2, k, h, inside = np.empty(n), np.empty(n), np.empty(n, _F32), np.empty(n, bool)
+        scratch = np.empty((2, 9, n), _F32)
+        for i0 in range(0, H * W, n):
+            b = slice(i0, min(i0 + n, H * W))
+            m = b.stop - b.start
+            reads = []
+            for a, size in ((0, W), (1, H)):
+                np.multiply(src[a][b], 2.0, out=m2[:m])
+                np.copyto(maps[a][b], m2[:m], casting="same_kind")
+                reads.append(_fetches(m2[:m], k[:m], scratch[a, :, :m], *(p[b] for p in pos_flat[a])))
+                fl = np.floor(np.multiply(maps[a][b], _HALF, out=h[:m]), out=h[:m])
+                ok = np.greater_equal(fl, REACH[0], out=inside[:m])
+                ok &= fl <= size - 1 - REACH[1]
+                if a:
+                    valid[b] &= ok
+                else:
+                    valid[b] = ok
+            for j, (gx, gy) in enumerate((gx, gy) for gx in reads[0] for gy in reads[1]):
+                np.multiply(gx, gy, out=gains_flat[j][b])
+        self._reads = [(pos[0][i], pos[1][j], gains[2 * i + j]) for i in range(2) for j in range(2)]
         self._floor = None  # the floors as maps, made when a mask first needs them
         # the joint distribution of the sub-pixel positions over the valid pixels, from every
         # other row and column (a smooth map: the same to ~1e-3), and the kernel's weights at
         # each bin's mean position along each axis
         sub = (slice(None, None, 2), slice(None, None, 2))
         v = self.valid[sub]
-        half = [m[sub] * np.float32(0.5) for m in self.maps]
-        sx, sy = ((h - np.floor(h))[v].astype(float) for h in half)
-        bx, by = (np.minimum((s * _GAIN_BINS).astype(int), _GAIN_BINS - 1) for s in (sx, sy))
+        # (float32 fractions: their bins, scaled by a power of two, are exact, and bincount
+        # sums its weights in float64)
+        sx, sy = (_fraction(m[sub] * _HALF)[v] for m in self.maps)
+        bx, by = (_bins(s) for s in (sx, sy))
         hist = np.bincount(bx * _GAIN_BINS + by, minlength=_GAIN_BINS**2).reshape(_GAIN_BINS, _GAIN_BINS)
         self._hist = hist / max(hist.sum(), 1)
         self._weights = [kernel_weights(np.bincount(b, weights=s, minlength=_GAIN_BINS)
@@ -239,7 +299,7 @@ class Resampler:
         grown = cv2.dilate(mask.astype(np.uint8), np.ones((sum(REACH) + 1,) * 2, np.uint8),
                            anchor=(REACH[0], REACH[0]), borderType=cv2.BORDER_CONSTANT, borderValue=0)
         if self._floor is None:
-            self._floor = tuple(np.floor(m * np.float32(0.5)) for m in self.maps)
+            self._floor = tuple(np.floor(h, out=h) for h in (m * _HALF for m in self.maps))
         return cv2.remap(grown, *self._floor, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE) > 0
 
     def window(self, roi, max_trim: int = 16):
@@ -329,6 +389,17 @@ class Resampler:
         ratios = power / var
         info = np.asarray(info, float)
         return float(np.sum(info * ratios) / np.sum(info))
+
+
+def _fraction(h):
+    """``h - floor(h)``, in place."""
+    return np.subtract(h, np.floor(h), out=h)
+
+
+def _bins(s):
+    """The gain histogram's bins of the sub-pixel positions ``s`` (float32, [0, 1])."""
+    b = (s * _F32(_GAIN_BINS)).astype(np.intp)
+    return np.minimum(b, _GAIN_BINS - 1, out=b)
 
 
 def _valid_window(valid, roi, max_trim: int):

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import phasepose
+from phasepose import _resample
 from phasepose._calibration import half_diagonal
 from phasepose._lens import FieldMap, remap_maps
 from phasepose._resample import (
@@ -241,6 +242,52 @@ def test_spline_weights():
     # why its phase error is of fifth order
     d = np.arange(-1, 3)[None, :] - f[:, None]
     assert np.allclose(np.sum(w * d, axis=1), 0.0) and np.allclose(np.sum(w * d**3, axis=1), 0.0)
+
+
+def test_construction_is_the_per_pixel_arithmetic_on_whole_arrays():
+    # Resampler makes its per-pixel arrays a block of pixels at a time, in place. The oracle:
+    # the float32 arithmetic of the spline's reads written on whole arrays, bit for bit, over
+    # a map of several blocks and a partial one, its sources inside, near and beyond the
+    # kernel's reach of the edges; and, to float32 rounding, the spline's own weights.
+    H, W = 97, 701
+    assert H * W > 4 * _resample._BLOCK and H * W % _resample._BLOCK
+    rng = np.random.default_rng(5)
+    mx, my = rng.uniform(-10.0, W + 10.0, (H, W)), rng.uniform(-10.0, H + 10.0, (H, W))
+    rs = Resampler(mx, my)
+    fetches = []
+    for m in (mx, my):
+        m2 = 2.0 * m
+        k = np.floor(m2)
+        f = (m2 - k).astype(np.float32)
+        g = 1.0 - f
+        w1 = (2.0 / 3.0) - f * f + 0.5 * (f * f) * f
+        w3 = (f * f) * f * (1.0 / 6.0)
+        ga = g * g * g * (1.0 / 6.0) + w1
+        gb = 1.0 - ga
+        k32 = k.astype(np.float32)
+        fetches.append([(ga, k32 + (w1 / ga - 1.0)), (gb, k32 + ((w3 / gb) + 1.0))])
+        # the two reads against the spline's weights (float64) of the samples k - 1 .. k + 2:
+        # float32 rounding of weights ~1 (6e-8) and of positions up to 1422 (6e-5)
+        w = spline_weights(m2 - k)
+        assert np.abs(ga - (w[..., 0] + w[..., 1])).max() < 1e-6
+        assert np.abs(k32 + (w1 / ga - 1.0) - (k - 1.0 + w[..., 1] / (w[..., 0] + w[..., 1]))).max() < 2e-4
+    expected = [(px, py, gx * gy) for gx, px in fetches[0] for gy, py in fetches[1]]
+    for got, want in zip(rs._reads, expected, strict=True):
+        for a, b in zip(got, want, strict=True):
+            assert a.dtype == np.float32 and np.array_equal(a, b)
+    maps = [(2.0 * m).astype(np.float32) for m in (mx, my)]
+    assert all(np.array_equal(a, b) for a, b in zip(rs.maps, maps, strict=True))
+    fx, fy = (np.floor(m * np.float32(0.5)) for m in maps)
+    valid = (fx >= REACH[0]) & (fx <= W - 1 - REACH[1]) & (fy >= REACH[0]) & (fy <= H - 1 - REACH[1])
+    assert np.array_equal(rs.valid, valid) and 0.5 < valid.mean() < 0.9
+    # the gain's histogram of the sub-pixel positions, every other row and column
+    sx, sy = ((h - np.floor(h))[valid[::2, ::2]].astype(float) for h in (m[::2, ::2] * np.float32(0.5) for m in maps))
+    bx, by = (np.minimum((s * 64).astype(int), 63) for s in (sx, sy))
+    hist = np.bincount(bx * 64 + by, minlength=64 * 64).reshape(64, 64)
+    assert np.array_equal(rs._hist, hist / hist.sum())
+    for got, b, s in zip(rs._weights, (bx, by), (sx, sy), strict=True):
+        mean = np.bincount(b, weights=s, minlength=64) / np.maximum(np.bincount(b, minlength=64), 1)
+        assert np.array_equal(got, kernel_weights(mean))
 
 
 def test_pose_through_a_thin_prism():
