@@ -339,11 +339,14 @@ def _code_readings(prep: Prepared, pattern: MegarenaPattern, crop: CropFit, pola
         # with "auto", the rigid crop stays the fallback: the affine one extrapolated to the
         # edges of a field that is not affine (a lens's distortion) can read worse
         crops = [affine] + (crops if field == "auto" else [])
+    # The harmonics are selected on the crop the fine fit starts from: the affine one where
+    # there is one, whichever crop's cells decode (_decoded_stages). The selection is needed
+    # only after decoding: it runs aside while the cells are read and decoded (nothing
+    # changes the crops meanwhile).
+    affine_model = None if affine is None else run_aside(select_harmonics, affine, harmonics=harmonics)
     for crop in crops:
         check_fit(crop.fit, min_snr)
-        # the harmonic selection is needed only after decoding: it runs aside while the cells
-        # are read and decoded (nothing changes the crop meanwhile)
-        model = run_aside(select_harmonics, crop, harmonics=harmonics)
+        model = affine_model if affine_model is not None else run_aside(select_harmonics, crop, harmonics=harmonics)
         nodes = node_fit(crop.fit, polarity)
         cells = read_cells(prep, nodes, *read_window(prep.img.shape, 2 * math.pi / crop.fit.kappa,
                                                      pattern.code_depth), frac, dark=polarity == "dark")
@@ -380,9 +383,10 @@ def _decoded_stages(prep: Prepared, pattern: MegarenaPattern, polarity: str, rea
     H, W = prep.img.shape
     m1, m2 = cell_indices(prep, nodes, slice(0, H), slice(0, W))  # every cell of the field
     w = missing_dot_weights(prep, nodes, m1, m2, pattern.dot_present(*decoded.dot_indices(m1, m2)))
-    # the fine fit starts from the affine crop where there is one (the field calls for it)
-    if affine is not None and crop is not affine:
-        crop, model = affine, select_harmonics(affine, harmonics=harmonics)
+    # the fine fit starts from the affine crop where there is one (the field calls for it),
+    # whose harmonics ``model`` holds then (_code_readings)
+    if affine is not None:
+        crop = affine
     return CodedStages(prep, crop, model, fit, decoded, w)
 
 
