@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ._aliasing import aliased_harmonics, with_alias_bound
+from ._aliasing import aliased_harmonics, commensurate, with_alias_bound
 from ._errors import PatternNotFoundError
 from ._geometry import (
     local_pose,
@@ -965,7 +965,12 @@ def remove_fixed_harmonics(image: np.ndarray, weights: np.ndarray | None, prep: 
     orders, amps = model.fixed_orders, model.fixed_amps
     if orders is None and _masked(crop):
         orders, amps = _fixed_for(crop, model.orders)
-    fixed = orders is not None and len(orders) > 0
+    # Where the period is commensurate with the pixel grid the harmonics share sampled
+    # frequencies over the field: their crop estimates hold the components they alias onto,
+    # and the fit's alias bound (phasepose._aliasing) counts them as left in the field. They
+    # stay in (examples/benchmark_commensurate.py: taken out, they put a noise-free coded
+    # 512 px frame at 6.02 px per period 47 nm off, at 6 sigmas).
+    fixed = orders is not None and len(orders) > 0 and not commensurate(crop.fit.carrier_matrix(), image.shape)
     if not fixed and weights is None:
         return None
     if fixed:

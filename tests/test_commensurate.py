@@ -51,6 +51,23 @@ def test_coded_target_at_a_whole_pixel_period_is_within_its_sigma():
     assert np.all(z <= 4.0), z
 
 
+def test_a_coded_target_keeps_its_harmonics_in_a_commensurate_field():
+    # 6.02 px per period, turned by 1e-4 rad, noise-free (a frame of
+    # examples/benchmark_commensurate.py): with the harmonics under the mask taken out at
+    # their crop estimates, which hold the components they alias onto, this frame is 47 nm
+    # off at 6.0 sigmas; left in the field, 4.9 nm at 1.2 sigmas.
+    coded = phasepose.MegarenaPattern(period_um=P_UM, code_depth=8)
+    rng = np.random.default_rng(1001)
+    p0 = (3000.0 + rng.uniform(0, P_UM), 2000.0 + rng.uniform(0, P_UM))
+    theta = 1e-4
+    c, s = math.cos(theta), math.sin(theta)
+    pose = (-(c * p0[0] - s * p0[1]), -(s * p0[0] + c * p0[1]), theta)
+    cam = synth.Camera(shape=(512, 512), pixel_size_um=P_UM / 6.02)
+    m = phasepose.measure(synth.render(coded, pose, cam, rng=1, noise=False), coded)
+    d = np.abs(np.asarray(m.center_um) - p0)
+    assert np.all(d / np.array([m.sigma_center_u_um, m.sigma_center_v_um]) <= 4.0), d
+
+
 def test_an_alias_onto_the_carriers_is_in_the_sigma():
     # at 6 px per period order 5 lands on the fundamental's conjugate: not identifiable,
     # bounded. The bound must cover the error and say so by a sigma far above the noise's
