@@ -382,14 +382,9 @@ def alias_bias(fit, xi, weights, taper_px, candidates, min_sep: float) -> np.nda
 
     Parameters
     ----------
-    fit : LatticeFit
-        A converged fit, rigid or affine.
-    xi : (numpy.ndarray, numpy.ndarray)
-        Pixel coordinates of its columns and rows, px.
-    weights : numpy.ndarray (H, W) of 0/1 (float32 or uint8), or None
-        Its mask.
-    taper_px : float or None
-        Width of its edge taper, px (None: untapered).
+    fit, xi, weights, taper_px
+        As for :func:`phasepose._lattice.unmodelled_bias`: a converged fit (rigid or
+        affine), its pixel coordinates (px), mask and edge taper (px).
     candidates : (orders, omega, amps, sigma)
         The crop's candidate amplitudes, for the amplitude model
         (:func:`clean_amplitude_model`), which bounds the orders within

@@ -76,6 +76,7 @@ __all__ = [
     "affine_crop",
     "LatticeModel",
     "candidate_amplitudes",
+    "amplitude_sigma_per_noise",
     "select_harmonics",
     "MASKED_CANDIDATE_ORDERS",
     "remove_fixed_harmonics",
@@ -669,9 +670,25 @@ def _projections(crop: CropFit, orders, bases=None) -> tuple[np.ndarray, float, 
     # each order. Untapered, the leakage of the strong components (~a / (pi * bins away))
     # made absent orders look significant.
     S = component_sums(crop.image, cand @ fit.phi, bases)
-    m1, m2 = grid.moments[0, 0], grid.moments2[0, 0]  # sums of t and t^2 over the pixels
     # the noise alone: a large misfit from the harmonics not yet modelled must not hide them
-    return S.real / (0.5 * m1), noise_rms(fit) * math.sqrt(2.0 * m2) / m1, grid
+    return S.real / (0.5 * grid.moments[0, 0]), noise_rms(fit) * amplitude_sigma_per_noise(grid), grid
+
+
+def amplitude_sigma_per_noise(grid: Grid) -> float:
+    """The standard uncertainty of an amplitude by tapered projection over ``grid`` (as
+    :func:`candidate_amplitudes` makes them), per grey level of white pixel noise:
+    ``sqrt(2 sum t^2) / sum t``, ``t`` the taper (times the mask) over the pixels.
+
+    Parameters
+    ----------
+    grid : Grid
+
+    Returns
+    -------
+    float
+        Dimensionless (grey levels of amplitude per grey level rms of noise).
+    """
+    return math.sqrt(2.0 * grid.moments2[0, 0]) / grid.moments[0, 0]
 
 
 def _masked_projections(crop: CropFit, orders) -> tuple[np.ndarray, np.ndarray, float]:
@@ -692,7 +709,7 @@ def _masked_projections(crop: CropFit, orders) -> tuple[np.ndarray, np.ndarray, 
     """
     fit, cand = crop.fit, np.asarray(orders)
     grid = Grid(crop.xi[0], crop.xi[1], crop.weights, crop.taper)
-    sigma = noise_rms(fit) * math.sqrt(2.0 * grid.moments2[0, 0]) / grid.moments[0, 0]  # as _projections
+    sigma = noise_rms(fit) * amplitude_sigma_per_noise(grid)
     even = np.any((cand % 2 == 0) & (cand != 0), axis=1)
     low = np.any(np.all(cand[:, None, :] == CANDIDATE_ORDERS[None], axis=2), axis=1)
     half = low | ~even

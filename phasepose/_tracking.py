@@ -83,6 +83,7 @@ from ._pipeline import (
     CropFit,
     LatticeModel,
     Prepared,
+    amplitude_sigma_per_noise,
     candidate_amplitudes,
     check_fit,
     crop_window,
@@ -289,7 +290,7 @@ def _selection(crop: CropFit, model: LatticeModel, fit: LatticeFit, harmonics: b
     if not harmonics or model.complete:
         return None  # (without harmonics the selection costs nothing)
     grid = Grid(crop.xi[0], crop.xi[1], crop.weights, crop.taper)
-    per_noise = math.sqrt(2.0 * grid.moments2[0, 0]) / grid.moments[0, 0]  # as candidate_amplitudes
+    per_noise = amplitude_sigma_per_noise(grid)
     # the kept orders' crop amplitudes are the model's: most close calls are seen without a projection
     if len(model.orders) > 2 and np.min(np.abs(model.amps[2:])) < _KEEP_MARGIN * per_noise * noise_rms(crop.fit):
         return None
