@@ -10,12 +10,14 @@ import math
 
 import numpy as np
 import pytest
+from conftest import sample_data_dir
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import phasepose
 from phasepose import PatternNotFoundError, PeriodicPattern
-from conftest import sample_data_dir
+from phasepose._aliasing import commensurate
+from phasepose._lattice.model import carrier_matrix
 
 P_UM = 9.0
 
@@ -110,6 +112,8 @@ def test_noise_free_bias_sweep(size):
 @example(period=4.0, theta=0.0, tx=-4.2764396566702345, ty=0.0, h=133, w=182)
 # found by hypothesis: harmonics aliased to 0.74 bin of the fundamentals made the fit diverge
 @example(period=4.03125, theta=0.0, tx=0.0, ty=0.0, h=96, w=96)
+# found by hypothesis: refused, as commensurate periods may be (docs/method.md)
+@example(period=4.0, theta=0.0, tx=1.75, ty=0.0, h=150, w=138)
 @given(
     period=st.floats(4.0, 20.0),
     theta=st.floats(-math.pi, math.pi),
@@ -122,7 +126,16 @@ def test_property_random_poses_noise_free(period, theta, tx, ty, h, w):
     if min(h, w) < 8 * period:  # the documented minimum: about 8 periods per side
         h = w = int(8 * period) + 1
     img = cosine_lattice((h, w), period, theta, (tx, ty))
-    m = phasepose.measure(img, PeriodicPattern(period_um=period, profile="cosine"))
+    try:
+        m = phasepose.measure(img, PeriodicPattern(period_um=period, profile="cosine"))
+    except PatternNotFoundError as err:
+        # A period commensurate with the pixel grid along its axes (4 px at theta 0) aliases
+        # harmonics onto the carriers; where the bound of their bias exceeds 0.01 period the
+        # position cannot be vouched for, and the refusal says so (docs/method.md,
+        # "Commensurate periods"). Only there: any other refusal fails.
+        carriers = carrier_matrix(2 * math.pi / period, theta)
+        assert "commensurate" in str(err) and commensurate(carriers, (h, w)), err
+        return
     e, a = lattice_error_px(m, period, theta, (tx, ty), 1.0)
     assert e <= 1e-5
     assert a <= 1e-7
